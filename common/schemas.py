@@ -1,0 +1,424 @@
+"""Pydantic schemas of the files a user writes (YAML) and of the wire messages.
+
+Every file states its ``kind`` and may state ``schema_version`` (default: the
+current one). Unknown keys are errors. A file newer than this parser is refused
+with both versions in the message.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import ValidationError as PydanticValidationError
+
+from common.errors import SchemaVersionError, ValidationError
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "ControllerFile",
+    "DeployCommand",
+    "FileModel",
+    "LimitsFile",
+    "ModeSpec",
+    "MoveCommand",
+    "MoveRequest",
+    "PlantFile",
+    "ShaperFile",
+    "SimParams",
+    "StatusMsg",
+    "WatchdogParams",
+    "dump_yaml",
+    "load_document",
+    "load_documents",
+    "parse_document",
+]
+
+SCHEMA_VERSION = 1
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,62}$")]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class FileModel(_Strict):
+    """Common header of every user file."""
+
+    schema_version: int = Field(SCHEMA_VERSION, ge=1)
+    name: Name
+
+
+# --------------------------------------------------------------------------- shapers
+
+ShaperMethod = Literal[
+    "zv", "zvd", "zvdd", "mzv", "ei", "2hump-ei", "3hump-ei", "um-zv", "um-zvd", "si", "custom"
+]
+
+
+class Impulse(_Strict):
+    """One impulse of a custom shaper."""
+
+    time_s: NonNegFloat
+    amplitude: FiniteFloat
+
+
+class ModeSpec(_Strict):
+    """One mode to suppress and the method that suppresses it.
+
+    Exactly one of ``freq_hz`` (undamped natural frequency) and ``damped_freq_hz``
+    (what a period measurement gives) is required, except for ``custom`` which
+    takes ``impulses`` and for ``si`` which takes ``band_hz``.
+    """
+
+    method: ShaperMethod
+    freq_hz: PositiveFloat | None = None
+    damped_freq_hz: PositiveFloat | None = None
+    zeta: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.0
+    v_tol: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] | None = None
+    band_hz: tuple[PositiveFloat, PositiveFloat] | None = None
+    impulses: list[Impulse] | None = None
+
+    @model_validator(mode="after")
+    def _check_mode(self) -> ModeSpec:
+        if self.method == "custom":
+            if not self.impulses:
+                raise ValueError("method 'custom' needs a non-empty 'impulses' list")
+            return self
+        if self.impulses is not None:
+            raise ValueError(f"'impulses' is only for method 'custom', not {self.method!r}")
+        if self.method == "si":
+            if self.band_hz is None and (self.freq_hz is None) == (self.damped_freq_hz is None):
+                raise ValueError("method 'si' needs 'band_hz' [low, high] or one frequency")
+            if self.band_hz is not None and not self.band_hz[0] < self.band_hz[1]:
+                raise ValueError(
+                    f"band_hz {list(self.band_hz)} must be [low, high] with low < high"
+                )
+            return self
+        if (self.freq_hz is None) == (self.damped_freq_hz is None):
+            raise ValueError("give exactly one of 'freq_hz' and 'damped_freq_hz'")
+        if self.band_hz is not None:
+            raise ValueError(f"'band_hz' is only allowed with method 'si', not {self.method!r}")
+        return self
+
+    @property
+    def natural_freq_hz(self) -> float:
+        """Undamped natural frequency [Hz] (from ``damped_freq_hz`` when that was given)."""
+        if self.freq_hz is not None:
+            return self.freq_hz
+        if self.damped_freq_hz is not None:
+            return self.damped_freq_hz / math.sqrt(1.0 - self.zeta**2)
+        lo, hi = self.band_hz  # type: ignore[misc]
+        return 0.5 * (lo + hi)
+
+
+class ShaperFile(FileModel):
+    """``kind: shaper`` — modes convolved into one impulse sequence."""
+
+    kind: Literal["shaper"] = "shaper"
+    modes: list[ModeSpec] = Field(min_length=1, max_length=8)
+    discretization: Literal["exact", "floor"] = "exact"
+    description: str = ""
+
+
+# --------------------------------------------------------------------------- controllers
+
+
+class ControllerFile(FileModel):
+    """``kind: controller`` — a discrete transfer function on base-position error.
+
+    ``num`` and ``den`` are in descending powers of z; u = C(z) e with e = ref - base [m],
+    u [V].
+    """
+
+    kind: Literal["controller"] = "controller"
+    sample_rate_hz: PositiveFloat = 1000.0
+    form: Literal["tf"] = "tf"
+    num: list[FiniteFloat] = Field(min_length=1, max_length=64)
+    den: list[FiniteFloat] = Field(min_length=1, max_length=64)
+    output_limit_v: PositiveFloat = 10.0
+    anti_windup: bool = True
+    description: str = ""
+
+    @model_validator(mode="after")
+    def _check_tf(self) -> ControllerFile:
+        if self.den[0] == 0:
+            raise ValueError("den[0] (leading coefficient) must be non-zero")
+        if len(self.num) > len(self.den):
+            raise ValueError(
+                f"controller is improper: len(num) {len(self.num)} > len(den) {len(self.den)}"
+            )
+        return self
+
+
+# --------------------------------------------------------------------------- plants
+
+
+class FrictionParams(_Strict):
+    """Track friction beyond the linear viscous ``b_b`` of the model."""
+
+    coulomb_n: NonNegFloat = 4.0
+    stiction_n: NonNegFloat = 6.0
+    stribeck_velocity_m_s: PositiveFloat = 0.005
+    viscous_quadratic_n_s2_m2: NonNegFloat = 10.0
+
+
+class AmplifierParams(_Strict):
+    limit_v: PositiveFloat = 10.0
+
+
+class EncoderParams(_Strict):
+    resolution_m: PositiveFloat = 1e-6
+    max_speed_m_s: PositiveFloat = 1.25
+
+
+class AccelerometerParams(_Strict):
+    """Piezo accelerometer on the tip: volts = a / calibration + bias + noise."""
+
+    calibration_m_s2_per_v: PositiveFloat = 9.81
+    bias_v: FiniteFloat = 0.002
+    noise_v_rms: NonNegFloat = 0.01
+
+
+class SupportModeParams(_Strict):
+    """The support structure's own mode (the seed saw one near 9–10 Hz)."""
+
+    freq_hz: PositiveFloat = 9.5
+    zeta: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.03
+    mass_kg: PositiveFloat = 60.0
+
+
+class SimParams(_Strict):
+    """What makes the simulated stage behave like the lab's, not like the linear model."""
+
+    substeps: Annotated[int, Field(ge=1, le=100)] = 4
+    friction: FrictionParams = FrictionParams()
+    amplifier: AmplifierParams = AmplifierParams()
+    encoder: EncoderParams = EncoderParams()
+    accelerometer: AccelerometerParams = AccelerometerParams()
+    support: SupportModeParams | None = SupportModeParams()
+    tip_mass_kg: PositiveFloat | None = None  # true tip mass; default params.m_t
+    noise_seed: int = 0
+
+
+_PLANT_PARAMS = {
+    "flexible-two-mass": ("m_b", "m_t", "b_b", "b_t", "k_t", "k_m"),
+    "mass-damper": ("m", "b", "k_m"),
+}
+
+
+class PlantFile(FileModel):
+    """``kind: plant`` — a linear model (eq. 1 or eq. 3 of the seed) and, optionally,
+    the simulated stage's extra physics."""
+
+    kind: Literal["plant"] = "plant"
+    model: Literal["flexible-two-mass", "mass-damper"] = "flexible-two-mass"
+    params: dict[str, FiniteFloat]
+    sim: SimParams | None = None
+    description: str = ""
+
+    @model_validator(mode="after")
+    def _check_params(self) -> PlantFile:
+        want = _PLANT_PARAMS[self.model]
+        missing = [k for k in want if k not in self.params]
+        extra = [k for k in self.params if k not in want]
+        if missing or extra:
+            raise ValueError(
+                f"model {self.model!r} takes params {list(want)}; "
+                + (f"missing {missing}" if missing else "")
+                + ("; " if missing and extra else "")
+                + (f"unknown {extra}" if extra else "")
+            )
+        for key, value in self.params.items():
+            if key in ("b", "b_b", "b_t"):
+                if value < 0:
+                    raise ValueError(f"params.{key} = {value} must be >= 0")
+            elif value <= 0:
+                raise ValueError(f"params.{key} = {value} must be > 0")
+        return self
+
+
+# --------------------------------------------------------------------------- limits
+
+
+class WatchdogParams(_Strict):
+    """What the target does with a move in progress when the host disappears."""
+
+    action: Literal["finish", "stop"] = "stop"
+    timeout_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = 1.0
+
+
+class LimitsFile(FileModel):
+    """``kind: limits`` — what the safety layer enforces every tick."""
+
+    kind: Literal["limits"] = "limits"
+    travel_min_m: FiniteFloat = -0.05
+    travel_max_m: FiniteFloat = 1.45
+    velocity_max_m_s: PositiveFloat = 1.25
+    accel_max_m_s2: PositiveFloat = 20.0
+    output_limit_v: PositiveFloat = 10.0
+    following_error_max_m: PositiveFloat = 0.25
+    watchdog: WatchdogParams = WatchdogParams()
+
+    @model_validator(mode="after")
+    def _check_travel(self) -> LimitsFile:
+        if not self.travel_min_m < self.travel_max_m:
+            raise ValueError(
+                f"travel_min_m {self.travel_min_m} must be < travel_max_m {self.travel_max_m}"
+            )
+        return self
+
+
+# --------------------------------------------------------------------------- wire messages
+
+ProfileName = Literal["ramp", "trapezoid", "scurve", "hold", "chirp"]
+
+
+class ChirpParams(_Strict):
+    """A swept-sine reference about the current position (identification move)."""
+
+    f0_hz: PositiveFloat = 0.5
+    f1_hz: PositiveFloat = 10.0
+    amplitude_m: PositiveFloat = 0.01
+    duration_s: Annotated[float, Field(gt=0, le=600, allow_inf_nan=False)] = 20.0
+
+
+class MoveRequest(_Strict):
+    """A move as a user asks for it (REST ``POST /moves``)."""
+
+    target: Name | None = None
+    position_m: FiniteFloat
+    profile: ProfileName = "ramp"
+    velocity_m_s: PositiveFloat | None = None
+    accel_m_s2: PositiveFloat | None = None
+    jerk_m_s3: PositiveFloat | None = None
+    shaper: Name | None = None
+    dwell_s: Annotated[float, Field(ge=0, le=600, allow_inf_nan=False)] = 3.0
+    tag: Annotated[str, Field(max_length=200)] = ""
+    tip_mass_kg: PositiveFloat | None = None  # simulated stage only
+    tip_offset_m: FiniteFloat | None = None  # simulated stage only: initial tip displacement
+    chirp: ChirpParams | None = None
+
+
+class MoveCommand(MoveRequest):
+    """A move as the host sends it to the target (``cmd/move``)."""
+
+    move_id: Name
+
+
+class DeployCommand(_Strict):
+    """``cmd/deploy``: any subset, validated together, applied together or not at all."""
+
+    controller: ControllerFile | None = None
+    shaper: ShaperFile | None = None
+    plant: PlantFile | None = None
+    limits: LimitsFile | None = None
+    clear_shaper: bool = False
+
+
+class StatusMsg(BaseModel):
+    """Status of one target (published at ~10 Hz, answered on ``cmd/status``)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    stage_id: str
+    state: Literal["UNCONFIGURED", "INACTIVE", "ACTIVE", "FINALIZED", "FAULT"]
+    t_s: float
+    position_m: float | None = None
+    fault: dict[str, Any] | None = None
+    move: dict[str, Any] | None = None
+    last_move: dict[str, Any] | None = None
+    active: dict[str, str | None] = Field(default_factory=dict)
+    timing: dict[str, Any] = Field(default_factory=dict)
+    recorder: dict[str, Any] = Field(default_factory=dict)
+    software_version: str = ""
+
+
+# --------------------------------------------------------------------------- loading
+
+_KINDS: dict[str, type[FileModel]] = {
+    "shaper": ShaperFile,
+    "controller": ControllerFile,
+    "plant": PlantFile,
+    "limits": LimitsFile,
+}
+
+
+def _format_pydantic(err: PydanticValidationError, kind: str) -> ValidationError:
+    """One ValidationError naming every offending field of a pydantic error."""
+    parts = []
+    for e in err.errors():
+        where = ".".join(str(p) for p in e.get("loc", ()))
+        text = "unknown key" if e.get("type") == "extra_forbidden" else e.get("msg", "invalid")
+        text = text.removeprefix("Value error, ")
+        parts.append(f"{where}: {text}" if where else text)
+    first_loc = ".".join(str(p) for p in err.errors()[0].get("loc", ())) if err.errors() else ""
+    return ValidationError(f"{kind}: " + "; ".join(parts), field=first_loc or None)
+
+
+def parse_document(data: Any, expected_kind: str | None = None) -> FileModel:
+    """Validate one already-parsed document (a dict with ``kind``).
+
+    Raises
+    ------
+    SchemaVersionError
+        The document names a schema version newer than :data:`SCHEMA_VERSION`.
+    ValidationError
+        Anything else: wrong kind, unknown keys, out-of-range values.
+    """
+    if not isinstance(data, dict):
+        raise ValidationError(f"document must be a mapping, got {type(data).__name__}")
+    kind = data.get("kind")
+    if kind not in _KINDS:
+        raise ValidationError(f"kind {kind!r} is not one of {', '.join(_KINDS)}", field="kind")
+    if expected_kind is not None and kind != expected_kind:
+        raise ValidationError(f"expected kind {expected_kind!r}, got {kind!r}", field="kind")
+    version = data.get("schema_version", SCHEMA_VERSION)
+    if isinstance(version, int) and not isinstance(version, bool) and version > SCHEMA_VERSION:
+        raise SchemaVersionError(
+            f"{kind} file has schema_version {version}, newer than this lsctl's "
+            f"{SCHEMA_VERSION}; upgrade lsctl",
+            field="schema_version",
+        )
+    try:
+        return _KINDS[kind].model_validate(data)
+    except PydanticValidationError as err:
+        raise _format_pydantic(err, kind) from err
+
+
+def load_documents(text: str | bytes) -> list[FileModel]:
+    """Parse a YAML (or JSON) text holding one or more ``---``-separated documents."""
+    try:
+        docs = [d for d in yaml.safe_load_all(text) if d is not None]
+    except yaml.YAMLError as err:
+        raise ValidationError(f"not valid YAML: {err}") from err
+    if not docs:
+        raise ValidationError("no document found")
+    return [parse_document(d) for d in docs]
+
+
+def load_document(text: str | bytes, expected_kind: str | None = None) -> FileModel:
+    """Parse a YAML text holding exactly one document (of ``expected_kind`` if given)."""
+    docs = load_documents(text)
+    if len(docs) != 1:
+        raise ValidationError(f"expected one document, found {len(docs)}")
+    doc = docs[0]
+    if expected_kind is not None and doc.kind != expected_kind:  # type: ignore[attr-defined]
+        raise ValidationError(
+            f"expected kind {expected_kind!r}, got {doc.kind!r}",
+            field="kind",  # type: ignore[attr-defined]
+        )
+    return doc
+
+
+def dump_yaml(doc: BaseModel) -> str:
+    """Serialise a file model to YAML (``kind`` first, defaults left out)."""
+    data = doc.model_dump(mode="json", exclude_defaults=True)
+    data = {"kind": doc.kind, "schema_version": SCHEMA_VERSION, **data}  # type: ignore[attr-defined]
+    return yaml.safe_dump(data, sort_keys=False)

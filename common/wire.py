@@ -1,0 +1,240 @@
+"""The wire between target and host: key expressions and payload codecs, defined once.
+
+Key expressions for stage id ``<id>``::
+
+    lsctl/<id>/telemetry        telemetry batches (binary, see :func:`encode_batch`)
+    lsctl/<id>/status           status JSON, published at ~10 Hz and answered on query
+    lsctl/<id>/cmd/<verb>       command queryables, JSON in, JSON reply
+    lsctl/<id>/runs/<run_id>    run file chunks (query payload JSON {"offset", "length"},
+                                reply raw bytes)
+    lsctl/<id>/alive            liveliness token of the target
+    lsctl-host/<host_id>/alive  liveliness token of a host (the target's watchdog)
+
+A telemetry batch is ``MAGIC | version u16 | count u32`` followed by ``count``
+records of :data:`SAMPLE_DTYPE` (little-endian, packed). The same records form
+the compact batch channel of the MCAP run files.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import struct
+from typing import Any
+
+import numpy as np
+
+from common.errors import LsctlError, ValidationError, error_from_dict
+
+__all__ = [
+    "BATCH_MAGIC",
+    "CMD_VERBS",
+    "FLAG_BITS",
+    "SAMPLE_DTYPE",
+    "SAMPLE_FIELDS",
+    "WIRE_VERSION",
+    "alive_key",
+    "cmd_key",
+    "decode_batch",
+    "decode_json",
+    "decode_reply",
+    "encode_batch",
+    "encode_json",
+    "encode_reply_error",
+    "encode_reply_ok",
+    "host_alive_key",
+    "run_key",
+    "runs_prefix",
+    "stage_id_from_key",
+    "status_key",
+    "telemetry_key",
+    "validate_stage_id",
+]
+
+WIRE_VERSION = 1
+BATCH_MAGIC = b"LSTB"
+_HEADER = struct.Struct("<4sHI")
+
+#: One telemetry sample; SI units in the names. ``tip_m`` and ``base_true_m`` are
+#: ground truth from the simulator only (NaN from real hardware).
+SAMPLE_DTYPE = np.dtype(
+    [
+        ("seq", "<u8"),
+        ("t_s", "<f8"),
+        ("ref_raw_m", "<f8"),
+        ("ref_m", "<f8"),
+        ("base_m", "<f8"),
+        ("accel_v", "<f8"),
+        ("u_v", "<f8"),
+        ("err_m", "<f8"),
+        ("tet_us", "<f4"),
+        ("late_us", "<f4"),
+        ("flags", "<u4"),
+        ("tip_m", "<f8"),
+        ("base_true_m", "<f8"),
+    ]
+)
+SAMPLE_FIELDS: tuple[str, ...] = tuple(SAMPLE_DTYPE.names or ())
+
+#: Bits of the ``flags`` sample field.
+FLAG_BITS = {
+    "moving": 1 << 0,  # a move's reference is being played
+    "shaped": 1 << 1,  # the reference passes through an input shaper
+    "saturated": 1 << 2,  # the controller output was clipped
+    "fault": 1 << 3,  # the safety layer has tripped; output is 0
+    "amp_enabled": 1 << 4,
+    "overrun": 1 << 5,  # the tick before this one was late and skipped
+    "recording": 1 << 6,
+}
+
+#: Verbs answered on ``lsctl/<id>/cmd/<verb>``.
+CMD_VERBS = ("status", "deploy", "move", "stop", "estop", "reset", "runs", "ack")
+
+_STAGE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,62}$")
+_RUN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,126}$")
+
+
+def validate_stage_id(stage_id: str) -> str:
+    """Return ``stage_id`` if it is a safe single key chunk, else raise ValidationError."""
+    if not isinstance(stage_id, str) or not _STAGE_ID.match(stage_id):
+        raise ValidationError(
+            f"stage id {stage_id!r} must be 1-63 characters of A-Z a-z 0-9 _ . - "
+            "and start with a letter or digit",
+            field="stage_id",
+        )
+    return stage_id
+
+
+def validate_run_id(run_id: str) -> str:
+    """Return ``run_id`` if it is a safe file and key name, else raise ValidationError."""
+    if not isinstance(run_id, str) or not _RUN_ID.match(run_id) or ".." in run_id:
+        raise ValidationError(
+            f"run id {run_id!r} must be 1-127 characters of A-Z a-z 0-9 _ . - "
+            "(no '..'), starting with a letter or digit",
+            field="run_id",
+        )
+    return run_id
+
+
+__all__.append("validate_run_id")
+
+
+def telemetry_key(stage_id: str) -> str:
+    """Key expression of the telemetry batches of one stage."""
+    return f"lsctl/{validate_stage_id(stage_id)}/telemetry"
+
+
+def status_key(stage_id: str) -> str:
+    """Key expression of the status publications of one stage."""
+    return f"lsctl/{validate_stage_id(stage_id)}/status"
+
+
+def cmd_key(stage_id: str, verb: str) -> str:
+    """Key expression of one command queryable."""
+    if verb not in CMD_VERBS:
+        raise ValidationError(f"unknown command verb {verb!r}; known: {', '.join(CMD_VERBS)}")
+    return f"lsctl/{validate_stage_id(stage_id)}/cmd/{verb}"
+
+
+def runs_prefix(stage_id: str) -> str:
+    """Key expression matching every run of one stage."""
+    return f"lsctl/{validate_stage_id(stage_id)}/runs/**"
+
+
+def run_key(stage_id: str, run_id: str) -> str:
+    """Key expression of one run file's chunks."""
+    return f"lsctl/{validate_stage_id(stage_id)}/runs/{validate_run_id(run_id)}"
+
+
+def alive_key(stage_id: str = "*") -> str:
+    """Liveliness key of a target; ``"*"`` gives the pattern matching all targets."""
+    if stage_id != "*":
+        validate_stage_id(stage_id)
+    return f"lsctl/{stage_id}/alive"
+
+
+def host_alive_key(host_id: str = "*") -> str:
+    """Liveliness key of a host; ``"*"`` gives the pattern matching all hosts."""
+    if host_id != "*":
+        validate_stage_id(host_id)
+    return f"lsctl-host/{host_id}/alive"
+
+
+def stage_id_from_key(key: str) -> str:
+    """Stage id from any ``lsctl/<id>/...`` key expression."""
+    parts = str(key).split("/")
+    if len(parts) < 3 or parts[0] != "lsctl":
+        raise ValidationError(f"key {key!r} is not an lsctl stage key")
+    return validate_stage_id(parts[1])
+
+
+def encode_batch(samples: np.ndarray) -> bytes:
+    """Encode an array of :data:`SAMPLE_DTYPE` records as one telemetry payload."""
+    if samples.dtype != SAMPLE_DTYPE:
+        raise ValidationError(f"samples must have SAMPLE_DTYPE, got {samples.dtype}")
+    return _HEADER.pack(BATCH_MAGIC, WIRE_VERSION, len(samples)) + samples.tobytes()
+
+
+def decode_batch(payload: bytes | bytearray | memoryview) -> np.ndarray:
+    """Decode a telemetry payload into a (read-only) array of :data:`SAMPLE_DTYPE`.
+
+    Raises
+    ------
+    ValidationError
+        On a wrong magic, a newer version or a length that does not match the count.
+    """
+    buf = memoryview(payload).cast("B")
+    if len(buf) < _HEADER.size:
+        raise ValidationError(f"telemetry batch of {len(buf)} bytes is shorter than its header")
+    magic, version, count = _HEADER.unpack_from(buf)
+    if magic != BATCH_MAGIC:
+        raise ValidationError(f"telemetry batch has magic {magic!r}, expected {BATCH_MAGIC!r}")
+    if version > WIRE_VERSION:
+        raise ValidationError(
+            f"telemetry batch version {version} is newer than this reader's {WIRE_VERSION}"
+        )
+    expected = _HEADER.size + count * SAMPLE_DTYPE.itemsize
+    if len(buf) != expected:
+        raise ValidationError(
+            f"telemetry batch of {count} samples must be {expected} bytes, got {len(buf)}"
+        )
+    return np.frombuffer(buf, dtype=SAMPLE_DTYPE, offset=_HEADER.size, count=count)
+
+
+def encode_json(obj: Any) -> bytes:
+    """Compact UTF-8 JSON (NaN refused: it is not JSON)."""
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+def decode_json(payload: bytes | bytearray | memoryview | str) -> Any:
+    """Parse a JSON payload; malformed input raises ValidationError."""
+    try:
+        text = payload if isinstance(payload, str) else bytes(payload).decode("utf-8")
+        return json.loads(text, parse_constant=_refuse_constant)
+    except (UnicodeDecodeError, ValueError) as err:
+        raise ValidationError(f"payload is not valid JSON: {err}") from err
+
+
+def _refuse_constant(name: str) -> float:
+    raise ValueError(f"{name} is not allowed in JSON")
+
+
+def encode_reply_ok(result: dict | None = None) -> bytes:
+    """Command reply on success: ``{"ok": true, "result": {...}}``."""
+    return encode_json({"ok": True, "result": result or {}})
+
+
+def encode_reply_error(err: LsctlError) -> bytes:
+    """Command reply on failure: ``{"ok": false, "error": {"type", "message", "field"}}``."""
+    return encode_json({"ok": False, "error": err.to_dict()})
+
+
+def decode_reply(payload: bytes | bytearray | memoryview) -> dict:
+    """Result of a command reply; an error reply is raised as the matching LsctlError."""
+    data = decode_json(payload)
+    if not isinstance(data, dict) or "ok" not in data:
+        raise ValidationError("command reply must be an object with 'ok'")
+    if data["ok"]:
+        result = data.get("result", {})
+        return result if isinstance(result, dict) else {"value": result}
+    raise error_from_dict(data.get("error") or {})

@@ -1,0 +1,1 @@
+"""The ``lsctl`` command line (Typer): thin, parses then calls typed functions."""
