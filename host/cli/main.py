@@ -18,7 +18,9 @@ from host.cli import (
     ops_cmd,
     pipeline_cmd,
     shaper_cmd,
+    sysid_cmd,
     target_cmd,
+    tune_cmd,
 )
 
 app = typer.Typer(
@@ -52,7 +54,9 @@ for _module in (
     target_cmd,
     ops_cmd,
     analyze_cmd,
+    sysid_cmd,
     pipeline_cmd,
+    tune_cmd,
     demo_cmd,
 ):
     _module.register(app)

@@ -1,0 +1,9 @@
+"""CLI commands (registered by host.cli.main): ``lsctl analyze sysid``."""
+
+from __future__ import annotations
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    """Add this module's commands to the ``lsctl`` app (on ``analyze_cmd.analyze_app``)."""
