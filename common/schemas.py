@@ -375,7 +375,7 @@ def parse_document(data: Any, expected_kind: str | None = None) -> FileModel:
     if not isinstance(data, dict):
         raise ValidationError(f"document must be a mapping, got {type(data).__name__}")
     kind = data.get("kind")
-    if kind not in _KINDS:
+    if not isinstance(kind, str) or kind not in _KINDS:
         raise ValidationError(f"kind {kind!r} is not one of {', '.join(_KINDS)}", field="kind")
     if expected_kind is not None and kind != expected_kind:
         raise ValidationError(f"expected kind {expected_kind!r}, got {kind!r}", field="kind")
