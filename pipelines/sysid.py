@@ -1,0 +1,685 @@
+"""System identification of the seed's plant models from recorded runs.
+
+* Mass–damper, eq. (1) of the seed, Y_b/U = K_m/(M s² + b s), from an open-loop
+  constant-voltage run (``u_v`` in, ``base_m`` out) — the seed's "Preliminary
+  System ID" (Table 1).
+* Flexible two-mass model, eq. (3), from a closed-loop ramp run (``ref_m`` in,
+  ``base_m`` out) with the controller in the loop — the seed's "Final System
+  Identification" (Table 2) and the appendix's ``fmincon`` routine
+  (``pos_error``, ``nonlcon``): bounded (the appendix's LB/UB by default) and,
+  optionally, constrained to a measured damped frequency.
+
+The objective is the appendix's: the sum of squared differences between the
+measured and the simulated base position. The model is simulated exactly and
+fast (ZOH plant, closed loop, :func:`pipelines.sysid_sim.modal_lsim`), and the
+residual vector is minimised by ``scipy.optimize.least_squares`` (trust-region
+reflective, bounded).
+
+The frequency constraint is a penalty row appended to the residual vector,
+w·√SS_tot·(f_d − f_target)/f_target. ``least_squares`` takes no equality
+constraints; SLSQP would, but it sees only the scalar cost, so it loses the
+Gauss–Newton structure of the problem and needs many more simulations;
+eliminating k_t by solving f_d(k_t) = f_target inside the objective would be
+exact but needs a root search per evaluation and has no solution for some
+points inside the bounds. With the default weight the constraint is met to a
+few µHz; the result reports the achieved violation.
+
+Identifiability: a base-position response fixes these models only up to a
+common scale — multiplying all masses, dampings, the stiffness and the gain by
+one factor leaves the response unchanged (the plant's transfer function is
+K_m/(M s² + b s) divided through by K_m). The fit therefore always runs on one
+parameter held fixed: the one the user fixes (``fix={"m_t": 1.481}``, as the
+appendix pins the tip mass it weighed), else K_m = 1, i.e. on the ratios
+p/K_m, which are what the data determine. The result always reports those
+ratios (``identifiable``) with confidence intervals, and physical parameters
+when one was fixed; without a fix it gives physical values only at a scale
+taken from the bounds and says so (``scale_source``).
+
+Confidence intervals are 95 % normal intervals from the Jacobian at the
+optimum, cov = s² (JᵀJ)⁻¹ with s² = SSE/(n − p). They assume white residuals;
+on hardware the residuals are correlated (unmodelled friction), so the
+intervals are then optimistic.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from common.controllers import DiscreteTF
+from common.errors import ValidationError
+from common.models import (
+    FlexibleParams,
+    MassDamperParams,
+    PlantParams,
+    closed_loop,
+    continuous_ss,
+    modes,
+    plant_discrete,
+)
+from common.schemas import PlantFile
+from pipelines.sysid_sim import modal_lsim
+
+__all__ = [
+    "APPENDIX_BOUNDS",
+    "APPENDIX_X0",
+    "FLEXIBLE_KEYS",
+    "MASS_DAMPER_BOUNDS",
+    "MASS_DAMPER_KEYS",
+    "SEED_CONTROLLER",
+    "SysIdResult",
+    "appendix_x0_clipped",
+    "identify_flexible",
+    "identify_mass_damper",
+    "simulate_base_m",
+]
+
+FLEXIBLE_KEYS = ("m_b", "m_t", "b_b", "b_t", "k_t", "k_m")
+MASS_DAMPER_KEYS = ("m", "b", "k_m")
+
+#: The appendix's ``LB`` and ``UB`` (SI units), per parameter.
+APPENDIX_BOUNDS: dict[str, tuple[float, float]] = {
+    "m_b": (7.0, 30.0),
+    "m_t": (1.48, 1.49),
+    "b_b": (0.0, 45.0),
+    "b_t": (0.0, 10.0),
+    "k_t": (300.0, 390.0),
+    "k_m": (1.0, 100.0),
+}
+#: The appendix's start ``X0 = [mb mt bb bt kt Km]``. Note that it lies outside
+#: its own bounds (m_t 2 > 1.49, b_b 50 > 45, k_t 3400 > 390): see
+#: :func:`appendix_x0_clipped`.
+APPENDIX_X0: dict[str, float] = {
+    "m_b": 8.0,
+    "m_t": 2.0,
+    "b_b": 50.0,
+    "b_t": 1.0,
+    "k_t": 3400.0,
+    "k_m": 9.9 * 1.35,
+}
+#: Wide default bounds for the mass–damper (the seed gives none).
+MASS_DAMPER_BOUNDS: dict[str, tuple[float, float]] = {
+    "m": (0.1, 1000.0),
+    "b": (0.0, 1e4),
+    "k_m": (0.01, 1e4),
+}
+#: The seed's PD, eq. (2): C(z) = 2750 (z − 0.95)/z at 1 kHz.
+SEED_CONTROLLER = DiscreteTF((2750.0, -2612.5), (1.0, 0.0), 1000.0)
+
+_Z95 = 1.959963984540054
+_FIX_EXAMPLE = {"flexible-two-mass": "m_t=1.481", "mass-damper": "m=13"}
+_UNIFORM_TOL = 0.01
+
+
+@dataclass(frozen=True)
+class SysIdResult:
+    """Outcome of an identification.
+
+    Attributes
+    ----------
+    model : str
+        ``"flexible-two-mass"`` or ``"mass-damper"`` (as in a plant file).
+    params : dict or None
+        Physical parameters (SI, plant-file keys); ``None`` when the scale is
+        neither fixed nor bounded consistently.
+    scale_source : str
+        ``"fixed m_t"`` (etc.) when a parameter was fixed, ``"bounds"`` when the
+        physical values are one point of the unidentified scale picked from the
+        bounds, ``"none"`` otherwise.
+    fixed : dict
+        Parameters held fixed by the user.
+    identifiable : dict
+        The combinations the data determine: each parameter divided by ``k_m``.
+    confidence_95 : dict
+        ``name -> [low, high]`` for the identifiable combinations and, when a
+        parameter is fixed, for the other physical parameters.
+    fit : dict
+        ``cost`` (sum of squared residuals [m²], the appendix's ``F``),
+        ``nrmse`` (‖r‖/‖y − ȳ‖), ``r2`` (1 − nrmse²), ``rmse_m``, ``n_samples``,
+        ``nfev``, ``success``, ``message``, and ``constraint_residual_hz`` when
+        a frequency constraint was given.
+    modes : list of dict
+        Closed-loop modes of the identified model with the controller,
+        ``{"freq_hz", "damped_freq_hz", "zeta"}`` ascending (scale-free).
+    notes : list of str
+        Human-readable remarks (which combinations were identified, bounds hit).
+    """
+
+    model: str
+    params: dict[str, float] | None
+    scale_source: str
+    fixed: dict[str, float]
+    identifiable: dict[str, float]
+    confidence_95: dict[str, list[float]]
+    fit: dict
+    modes: list[dict]
+    notes: list[str] = field(default_factory=list)
+    scale_interval_k_m: tuple[float, float] | None = None
+
+    def as_dict(self) -> dict:
+        """The ``--json`` shape: ``{"model", "params", "fit", "identifiable", ...}``."""
+        out = {
+            "model": self.model,
+            "params": self.params,
+            "scale_source": self.scale_source,
+            "fixed": self.fixed,
+            "fit": self.fit,
+            "identifiable": self.identifiable,
+            "confidence_95": self.confidence_95,
+            "modes": self.modes,
+            "notes": self.notes,
+        }
+        if self.scale_interval_k_m is not None:
+            out["scale_interval_k_m"] = list(self.scale_interval_k_m)
+        return out
+
+    def plant_file(self, name: str = "identified", description: str = "") -> PlantFile:
+        """The identified model as a ``kind: plant`` document.
+
+        Raises
+        ------
+        ValidationError
+            When no physical parameters are available (scale unknown).
+        """
+        if self.params is None:
+            raise ValidationError(
+                "no physical parameters: fix one (e.g. --fix m_t=1.481) to write a plant file",
+                field="fix",
+            )
+        text = description or f"identified by lsctl sysid (scale: {self.scale_source})"
+        return PlantFile(name=name, model=self.model, params=self.params, description=text)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def appendix_x0_clipped(bounds: Mapping[str, tuple[float, float]] | None = None) -> dict:
+    """The appendix's ``X0`` clipped into ``bounds`` (default the appendix's own).
+
+    ``fmincon`` moves an infeasible start into the bounds itself; here it is
+    explicit: m_t 2 → 1.49, b_b 50 → 45, k_t 3400 → 390.
+    """
+    b = APPENDIX_BOUNDS if bounds is None else bounds
+    return {k: float(np.clip(v, *b[k])) for k, v in APPENDIX_X0.items()}
+
+
+def _check_rate_and_series(t_s, series: dict[str, np.ndarray]) -> tuple[float, dict]:
+    t = np.asarray(t_s, dtype=float).ravel()
+    out = {}
+    for name, values in series.items():
+        v = np.asarray(values, dtype=float).ravel()
+        if v.size != t.size:
+            raise ValidationError(f"{name} has {v.size} samples but t_s has {t.size}", field=name)
+        if not np.all(np.isfinite(v)):
+            raise ValidationError(f"{name} has non-finite samples", field=name)
+        out[name] = v
+    if t.size < 20:
+        raise ValidationError(f"t_s has {t.size} samples; at least 20 are needed", field="t_s")
+    dt = np.diff(t)
+    dt_s = float(np.median(dt))
+    if not (dt_s > 0 and np.max(np.abs(dt - dt_s)) <= _UNIFORM_TOL * dt_s):
+        raise ValidationError(
+            f"t_s is not uniformly sampled (median step {dt_s:g} s, worst deviation "
+            f"{np.max(np.abs(dt - dt_s)):g} s > {_UNIFORM_TOL:.0%})",
+            field="t_s",
+        )
+    return 1.0 / dt_s, out
+
+
+def _make_params(model: str, values: Mapping[str, float]) -> PlantParams:
+    if model == "flexible-two-mass":
+        return FlexibleParams(**{k: float(values[k]) for k in FLEXIBLE_KEYS})
+    return MassDamperParams(**{k: float(values[k]) for k in MASS_DAMPER_KEYS})
+
+
+def _controller_at(controller: DiscreteTF | None, rate_hz: float) -> DiscreteTF:
+    ctrl = SEED_CONTROLLER if controller is None else controller
+    if not math.isclose(ctrl.sample_rate_hz, rate_hz, rel_tol=1e-3):
+        raise ValidationError(
+            f"controller sample_rate_hz {ctrl.sample_rate_hz:g} does not match the data's "
+            f"{rate_hz:g} Hz",
+            field="controller",
+        )
+    return DiscreteTF(ctrl.num, ctrl.den, rate_hz)
+
+
+def simulate_base_m(
+    params: PlantParams,
+    input_: np.ndarray,
+    sample_rate_hz: float,
+    controller: DiscreteTF | None = None,
+) -> np.ndarray:
+    """Base position [m] of the linear model from rest, exact to rounding.
+
+    Parameters
+    ----------
+    params : FlexibleParams or MassDamperParams
+    input_ : numpy.ndarray
+        The reference ``ref_m`` [m] when ``controller`` is given (closed loop,
+        the appendix's ``feedback(Cz*Gz,1,1,1)``), else the voltage ``u_v`` [V].
+    sample_rate_hz : float
+        Loop rate [Hz].
+    controller : DiscreteTF, optional
+        Closes the loop on base position.
+
+    Returns
+    -------
+    numpy.ndarray
+        Base position [m], one sample per input sample.
+    """
+    plant = plant_discrete(params, sample_rate_hz)
+    if controller is None:
+        return modal_lsim(plant.A, plant.B, plant.C[:1], plant.D[:1], input_)[0]
+    cl = closed_loop(plant, DiscreteTF(controller.num, controller.den, sample_rate_hz))
+    return modal_lsim(cl.A, cl.B, cl.C[:1], cl.D[:1], input_)[0]
+
+
+def _closed_loop_modes(params: PlantParams, controller: DiscreteTF, rate_hz: float):
+    return modes(closed_loop(plant_discrete(params, rate_hz), controller)).modes
+
+
+def _plant_damped_freq_hz(params: PlantParams) -> float:
+    eig = np.linalg.eigvals(continuous_ss(params).A)
+    osc = eig[eig.imag > 1e-9]
+    return float(np.max(osc.imag) / (2 * math.pi)) if osc.size else 0.0
+
+
+def _check_keys(keys: tuple[str, ...], given: Mapping[str, object], what: str) -> None:
+    unknown = [k for k in given if k not in keys]
+    if unknown:
+        raise ValidationError(
+            f"unknown {what} parameter(s) {unknown}; the model takes {list(keys)}", field=what
+        )
+
+
+# --------------------------------------------------------------------------- the fit engine
+
+
+@dataclass(frozen=True)
+class _Problem:
+    model: str
+    keys: tuple[str, ...]
+    simulate: Callable[[PlantParams], np.ndarray]
+    y_m: np.ndarray
+    fix: dict[str, float]
+    bounds: dict[str, tuple[float, float]]
+    x0: dict[str, float]
+    penalty: Callable[[PlantParams], float] | None = None  # relative violation
+
+
+def _solve(prob: _Problem, max_nfev: int) -> tuple[dict, dict, np.ndarray, object, bool]:
+    """Least squares on the free parameters; returns (full, fit, cov, result, scale_known)."""
+    scale_known = bool(prob.fix)
+    held = dict(prob.fix) if scale_known else {"k_m": 1.0}
+    free = [k for k in prob.keys if k not in held]
+    if not free:
+        raise ValidationError("every parameter is fixed; nothing to identify", field="fix")
+    if scale_known:
+        lo = np.array([prob.bounds[k][0] for k in free])
+        hi = np.array([prob.bounds[k][1] for k in free])
+        x0 = np.array([prob.x0[k] for k in free])
+    else:  # ratios p/k_m: bounds implied by the physical ones
+        km_lo, km_hi = prob.bounds["k_m"]
+        lo = np.array([prob.bounds[k][0] / km_hi for k in free])
+        hi = np.array([prob.bounds[k][1] / km_lo for k in free])
+        x0 = np.array([prob.x0[k] / prob.x0["k_m"] for k in free])
+    if np.any(lo > hi):
+        raise ValidationError(f"bounds are empty for {free}", field="bounds")
+    x0 = np.clip(x0, lo, hi)
+    # keep the start strictly inside so the trust region can move both ways
+    span = hi - lo
+    x0 = np.where(np.isfinite(span), np.clip(x0, lo + 1e-6 * span, hi - 1e-6 * span), x0)
+
+    y = prob.y_m
+    ss_tot = float(np.sum((y - y.mean()) ** 2)) or 1.0
+
+    def full_of(x: np.ndarray) -> dict[str, float]:
+        d = dict(held)
+        d.update(zip(free, (float(v) for v in x), strict=True))
+        return d
+
+    def residual(x: np.ndarray) -> np.ndarray:
+        p = _make_params(prob.model, full_of(x))
+        r = prob.simulate(p) - y
+        if prob.penalty is None:
+            return r
+        return np.append(r, math.sqrt(ss_tot) * prob.penalty(p))
+
+    res = least_squares(
+        residual, x0, bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=max_nfev,
+        ftol=1e-12, xtol=1e-12, gtol=1e-12,
+    )  # fmt: skip
+    full = full_of(res.x)
+    r_data = res.fun[: y.size]
+    sse = float(r_data @ r_data)
+    n, p = y.size, len(free)
+    s2 = sse / max(n - p, 1)
+    J = res.jac
+    cov = s2 * np.linalg.pinv(J.T @ J)
+    nrmse = math.sqrt(sse / ss_tot)
+    fit = {
+        "cost": sse,
+        "nrmse": nrmse,
+        "r2": 1.0 - nrmse**2,
+        "rmse_m": math.sqrt(sse / n),
+        "n_samples": int(n),
+        "nfev": int(res.nfev),
+        "success": bool(res.success),
+        "message": str(res.message),
+    }
+    tol = 1e-9 * np.where(np.isfinite(span), span, 1.0)
+    at_bound = [
+        k
+        for k, v, a, b, e in zip(free, res.x, lo, hi, tol, strict=True)
+        if v <= a + e or v >= b - e
+    ]
+    fit["at_bounds"] = at_bound
+    return full, fit, (free, cov, held), res, scale_known
+
+
+def _finish(
+    prob: _Problem,
+    full: dict[str, float],
+    fit: dict,
+    cov_info,
+    scale_known: bool,
+    modes_fn: Callable[[PlantParams], list[dict]],
+) -> SysIdResult:
+    free, cov, held = cov_info
+    combo_keys = [k for k in prob.keys if k != "k_m"]
+    identifiable = {f"{k}/k_m": full[k] / full["k_m"] for k in combo_keys}
+
+    def combos_of(x: np.ndarray) -> np.ndarray:
+        d = dict(held)
+        d.update(zip(free, x, strict=True))
+        return np.array([d[k] / d["k_m"] for k in combo_keys])
+
+    x = np.array([full[k] for k in free])
+    G = np.empty((len(combo_keys), len(free)))
+    for j in range(len(free)):
+        h = 1e-6 * max(abs(x[j]), 1e-9)
+        xp, xm = x.copy(), x.copy()
+        xp[j] += h
+        xm[j] -= h
+        G[:, j] = (combos_of(xp) - combos_of(xm)) / (2 * h)
+    cov_c = G @ cov @ G.T
+    conf: dict[str, list[float]] = {}
+    for i, k in enumerate(combo_keys):
+        half = _Z95 * math.sqrt(max(cov_c[i, i], 0.0))
+        name = f"{k}/k_m"
+        conf[name] = [identifiable[name] - half, identifiable[name] + half]
+    notes: list[str] = []
+    scale_interval = None
+    if scale_known:
+        params: dict[str, float] | None = {k: float(full[k]) for k in prob.keys}
+        for j, k in enumerate(free):
+            half = _Z95 * math.sqrt(max(cov[j, j], 0.0))
+            conf[k] = [full[k] - half, full[k] + half]
+        names = ", ".join(f"{k}={v:g}" for k, v in prob.fix.items())
+        scale_source = "fixed " + ", ".join(prob.fix)
+        notes.append(f"physical parameters from the identified ratios with {names} fixed")
+    else:
+        lo_s, hi_s = 0.0, math.inf
+        for k in prob.keys:
+            ratio = full[k] / full["k_m"]
+            if ratio > 0:
+                lo_s = max(lo_s, prob.bounds[k][0] / ratio)
+                hi_s = min(hi_s, prob.bounds[k][1] / ratio)
+        notes.append(
+            "no parameter fixed: the data determine only the ratios "
+            + ", ".join(identifiable)
+            + " (a common scale of all masses, dampings, the stiffness and k_m is "
+            f"unobservable); fix one (e.g. --fix {_FIX_EXAMPLE[prob.model]}) for physical values"
+        )
+        if lo_s <= hi_s and math.isfinite(hi_s) and lo_s > 0:
+            k_m = math.sqrt(lo_s * hi_s)
+            params = {k: float(full[k] / full["k_m"] * k_m) for k in prob.keys}
+            scale_source = "bounds"
+            scale_interval = (lo_s, hi_s)
+            notes.append(
+                f"params shown at k_m = {k_m:.6g} N/V, the middle of the scale range "
+                f"[{lo_s:.6g}, {hi_s:.6g}] the bounds allow; not identified"
+            )
+        else:
+            params = None
+            scale_source = "none"
+            notes.append("the bounds admit no common scale for the identified ratios")
+    if fit["at_bounds"]:
+        notes.append(f"at a bound: {fit['at_bounds']} (confidence intervals there are rough)")
+    scaled = _make_params(prob.model, params if params is not None else full)
+    return SysIdResult(
+        model=prob.model,
+        params=params,
+        scale_source=scale_source,
+        fixed=dict(prob.fix),
+        identifiable=identifiable,
+        confidence_95=conf,
+        fit=fit,
+        modes=modes_fn(scaled),
+        notes=notes,
+        scale_interval_k_m=scale_interval,
+    )
+
+
+def _merge_bounds(keys, defaults, bounds) -> dict[str, tuple[float, float]]:
+    merged = dict(defaults)
+    if bounds:
+        _check_keys(keys, bounds, "bounds")
+        for k, (a, b) in bounds.items():
+            if not a <= b:
+                raise ValidationError(f"bounds.{k} = [{a}, {b}] must have low <= high", field=k)
+            merged[k] = (float(a), float(b))
+    return merged
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def identify_flexible(
+    t_s: np.ndarray,
+    ref_m: np.ndarray,
+    base_m: np.ndarray,
+    *,
+    controller: DiscreteTF | None = None,
+    fix: Mapping[str, float] | None = None,
+    bounds: Mapping[str, tuple[float, float]] | None = None,
+    x0: Mapping[str, float] | None = None,
+    freq_constraint_hz: float | None = None,
+    constraint_on: Literal["plant", "closed-loop"] = "plant",
+    constraint_weight: float = 100.0,
+    max_nfev: int = 400,
+) -> SysIdResult:
+    """Identify the flexible two-mass model from a closed-loop ramp run.
+
+    Parameters
+    ----------
+    t_s : numpy.ndarray
+        Sample times [s], uniform (the loop rate is taken from them).
+    ref_m : numpy.ndarray
+        Reference the controller followed [m] (the shaped one, ``ref_m``).
+    base_m : numpy.ndarray
+        Measured base position [m] (encoder). Both are taken relative to
+        ``base_m[0]`` (the model is invariant to a position offset).
+    controller : DiscreteTF, optional
+        The controller in the loop; default the seed's PD, eq. (2).
+    fix : dict, optional
+        Parameters known independently (``{"m_t": 1.481}``, weighed); they
+        override their bounds.
+    bounds : dict, optional
+        ``name -> (low, high)`` overriding :data:`APPENDIX_BOUNDS`.
+    x0 : dict, optional
+        Start; default the appendix's ``X0`` clipped into the bounds.
+    freq_constraint_hz : float, optional
+        Measured damped frequency f_d [Hz] the model must have (the appendix's
+        ``nonlcon``, ``ceq = fd - 2.5``).
+    constraint_on : {"plant", "closed-loop"}
+        ``"plant"`` constrains the open-loop plant's oscillatory pole, as the
+        appendix does (``eig(d2c(Gz))``); ``"closed-loop"`` the closed-loop mode
+        nearest the target (what a free response with the compensator running
+        measures).
+    constraint_weight : float
+        Penalty weight w (see the module docstring).
+    max_nfev : int
+        Cap on simulations of the optimiser.
+
+    Returns
+    -------
+    SysIdResult
+    """
+    rate, s = _check_rate_and_series(t_s, {"ref_m": ref_m, "base_m": base_m})
+    ctrl = _controller_at(controller, rate)
+    fix = {k: float(v) for k, v in (fix or {}).items()}
+    _check_keys(FLEXIBLE_KEYS, fix, "fix")
+    for k, v in fix.items():
+        if not (math.isfinite(v) and (v > 0 or (k in ("b_b", "b_t") and v >= 0))):
+            raise ValidationError(f"fix {k}={v} must be finite and > 0", field=k)
+    merged = _merge_bounds(FLEXIBLE_KEYS, APPENDIX_BOUNDS, bounds)
+    start = appendix_x0_clipped(merged)
+    if x0:
+        _check_keys(FLEXIBLE_KEYS, x0, "x0")
+        start.update({k: float(v) for k, v in x0.items()})
+    y0 = s["base_m"][0]
+    ref = s["ref_m"] - y0
+    y = s["base_m"] - y0
+
+    penalty = None
+    if freq_constraint_hz is not None:
+        target = float(freq_constraint_hz)
+        if not (math.isfinite(target) and 0 < target < rate / 2):
+            raise ValidationError(
+                f"freq_constraint_hz {target} must be in (0, {rate / 2:g})",
+                field="freq_constraint_hz",
+            )
+        if constraint_on == "plant":
+
+            def penalty(p: PlantParams) -> float:
+                return constraint_weight * (_plant_damped_freq_hz(p) - target) / target
+
+        elif constraint_on == "closed-loop":
+
+            def penalty(p: PlantParams) -> float:
+                fds = [m.damped_freq_hz for m in _closed_loop_modes(p, ctrl, rate)]
+                fd = min(fds, key=lambda f: abs(f - target)) if fds else 0.0
+                return constraint_weight * (fd - target) / target
+
+        else:
+            raise ValidationError(
+                f"constraint_on {constraint_on!r} must be 'plant' or 'closed-loop'",
+                field="constraint_on",
+            )
+
+    prob = _Problem(
+        model="flexible-two-mass",
+        keys=FLEXIBLE_KEYS,
+        simulate=lambda p: simulate_base_m(p, ref, rate, ctrl),
+        y_m=y,
+        fix=fix,
+        bounds=merged,
+        x0=start,
+        penalty=penalty,
+    )
+    full, fit, cov_info, _, known = _solve(prob, max_nfev)
+    if freq_constraint_hz is not None:
+        p = _make_params(prob.model, full)
+        if constraint_on == "plant":
+            fd = _plant_damped_freq_hz(p)
+        else:
+            fds = [m.damped_freq_hz for m in _closed_loop_modes(p, ctrl, rate)]
+            fd = min(fds, key=lambda f: abs(f - freq_constraint_hz)) if fds else 0.0
+        fit["constraint_residual_hz"] = fd - float(freq_constraint_hz)
+        fit["constraint_on"] = constraint_on
+
+    def modes_fn(p: PlantParams) -> list[dict]:
+        return [m.as_dict() for m in _closed_loop_modes(p, ctrl, rate)]
+
+    return _finish(prob, full, fit, cov_info, known, modes_fn)
+
+
+def identify_mass_damper(
+    t_s: np.ndarray,
+    u_v: np.ndarray,
+    base_m: np.ndarray,
+    *,
+    fix: Mapping[str, float] | None = None,
+    bounds: Mapping[str, tuple[float, float]] | None = None,
+    x0: Mapping[str, float] | None = None,
+    controller: DiscreteTF | None = None,
+    max_nfev: int = 200,
+) -> SysIdResult:
+    """Identify the mass–damper K_m/(M s² + b s) from an open-loop voltage run.
+
+    Parameters
+    ----------
+    t_s : numpy.ndarray
+        Sample times [s], uniform.
+    u_v : numpy.ndarray
+        Amplifier voltage applied [V] (after saturation), held over each period.
+    base_m : numpy.ndarray
+        Measured base position [m], taken relative to ``base_m[0]``; the stage
+        starts at rest.
+    fix : dict, optional
+        Known parameters, e.g. ``{"m": 13.0}``.
+    bounds : dict, optional
+        ``name -> (low, high)`` overriding :data:`MASS_DAMPER_BOUNDS`.
+    x0 : dict, optional
+        Start; default from the data (terminal velocity and a 0.2 s time constant).
+    controller : DiscreteTF, optional
+        Only for the reported closed-loop modes; default the seed's PD.
+    max_nfev : int
+        Cap on simulations of the optimiser.
+
+    Returns
+    -------
+    SysIdResult
+        ``identifiable`` holds ``m/k_m`` [kg·V/N] and ``b/k_m`` [N·s/m·V/N].
+    """
+    rate, s = _check_rate_and_series(t_s, {"u_v": u_v, "base_m": base_m})
+    ctrl = _controller_at(controller, rate)
+    fix = {k: float(v) for k, v in (fix or {}).items()}
+    _check_keys(MASS_DAMPER_KEYS, fix, "fix")
+    for k, v in fix.items():
+        if not (math.isfinite(v) and (v > 0 or (k == "b" and v >= 0))):
+            raise ValidationError(f"fix {k}={v} must be finite and > 0", field=k)
+    merged = _merge_bounds(MASS_DAMPER_KEYS, MASS_DAMPER_BOUNDS, bounds)
+    u = s["u_v"]
+    y = s["base_m"] - s["base_m"][0]
+    start = _mass_damper_start(u, y, rate, fix)
+    if x0:
+        _check_keys(MASS_DAMPER_KEYS, x0, "x0")
+        start.update({k: float(v) for k, v in x0.items()})
+    prob = _Problem(
+        model="mass-damper",
+        keys=MASS_DAMPER_KEYS,
+        simulate=lambda p: simulate_base_m(p, u, rate),
+        y_m=y,
+        fix=fix,
+        bounds=merged,
+        x0=start,
+    )
+    full, fit, cov_info, _, known = _solve(prob, max_nfev)
+
+    def modes_fn(p: PlantParams) -> list[dict]:
+        return [m.as_dict() for m in _closed_loop_modes(p, ctrl, rate)]
+
+    return _finish(prob, full, fit, cov_info, known, modes_fn)
+
+
+def _mass_damper_start(u, y, rate, fix) -> dict[str, float]:
+    """Start from the run: terminal velocity v = K u/b, time constant M/b ≈ 0.2 s."""
+    n = y.size
+    tail = slice(int(0.8 * n), n)
+    t = np.arange(n) / rate
+    v_end = float(np.polyfit(t[tail], y[tail], 1)[0]) if n - int(0.8 * n) > 2 else 0.0
+    u_end = float(np.mean(u[tail]))
+    b_per_k = abs(u_end / v_end) if v_end != 0 and u_end != 0 else 1.0
+    start = {"k_m": 1.0, "b": b_per_k, "m": 0.2 * b_per_k}
+    scale = 1.0
+    for k, v in fix.items():  # put the start on the fixed parameter's scale
+        if start[k] > 0:
+            scale = v / start[k]
+    return {k: v * scale for k, v in start.items()}
