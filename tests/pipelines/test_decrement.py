@@ -1,0 +1,80 @@
+"""Log decrement (seed eqs. 4–5) on synthetic free responses with known f_d and ζ.
+
+Reference values: the parameters the signals are generated with
+(tests/pipelines/_signals.py); the two-regime shape is the seed's Figure 8
+observation. Tolerances are the issue's: f within 1 %, ζ within 10 %.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from common.errors import ValidationError
+from pipelines.decrement import log_decrement, zeta_from_log_decrement
+from tests.pipelines._signals import free_response
+
+
+def test_eq5_against_closed_form():
+    # eq. (5) inverts δ = 2πζ/√(1-ζ²) exactly (the decrement of a damped sinusoid)
+    zeta = np.array([0.0178, 0.0582, 0.2])
+    delta = 2 * np.pi * zeta / np.sqrt(1 - zeta**2)
+    assert_allclose(zeta_from_log_decrement(delta), zeta, rtol=1e-12)
+
+
+@pytest.mark.parametrize("fd_hz, zeta", [(2.5, 0.0178), (1.829, 0.0582)])  # seed Table 3
+def test_single_regime_recovers_table3_modes(fd_hz, zeta):
+    rng = np.random.default_rng(3)
+    t, x, _ = free_response(rng, damped_freq_hz=fd_hz, zeta_stopped=zeta, t_stop_s=None)
+    res = log_decrement(t, x)
+    assert res.detected_by == "none" and len(res.regimes) == 1
+    assert_allclose(res.damped_freq_hz, fd_hz, rtol=0.01)
+    assert_allclose(res.zeta, zeta, rtol=0.10)
+    # per-cycle values follow eq. 4 and eq. 5
+    c = res.cycles[0]
+    assert_allclose(c.log_decrement, math.log(c.amplitude / res.cycles[1].amplitude))
+    assert_allclose(c.zeta, zeta_from_log_decrement(c.log_decrement))
+
+
+@pytest.mark.parametrize("use_base", [False, True])
+def test_two_regimes_reported_separately(use_base):
+    rng = np.random.default_rng(4)
+    t, x, base = free_response(rng, zeta_moving=0.06, zeta_stopped=0.0178, t_stop_s=1.6)
+    res = log_decrement(t, x, base_m=base if use_base else None)
+    assert res.detected_by == ("base" if use_base else "change_point")
+    moving, stopped = res.regimes
+    assert (moving.name, stopped.name) == ("base_moving", "base_stopped")
+    assert_allclose([moving.damped_freq_hz, stopped.damped_freq_hz], 2.5, rtol=0.01)
+    assert_allclose(moving.zeta, 0.06, rtol=0.10)
+    assert_allclose(stopped.zeta, 0.0178, rtol=0.10)
+    assert 1.0 < stopped.t_start_s < 2.3  # the switch is at 1.6 s
+    assert res.zeta == moving.zeta  # top-level values are the first regime's
+    d = res.to_dict()
+    assert set(d) >= {"damped_freq_hz", "zeta", "log_decrement", "cycles", "regimes"}
+
+
+def test_one_regime_over_two_regime_data_is_biased():
+    # why regimes matter: forcing one line mixes the two rates (ζ off by far more than 10 %)
+    rng = np.random.default_rng(4)
+    t, x, _ = free_response(rng, zeta_moving=0.06, zeta_stopped=0.0178, t_stop_s=1.6)
+    res = log_decrement(t, x, detect_regimes=False)
+    assert abs(res.zeta / 0.0178 - 1) > 0.3 and abs(res.zeta / 0.06 - 1) > 0.3
+
+
+def test_offset_and_filter_do_not_bias():
+    # a 2 V accelerometer bias and 50 Hz interference removed by the 20 Hz filter
+    rng = np.random.default_rng(5)
+    t, x, _ = free_response(rng, t_stop_s=None, offset=2.0)
+    x = x + 0.2 * np.sin(2 * np.pi * 50 * t)
+    res = log_decrement(t, x, cutoff_hz=20.0)
+    assert_allclose(res.damped_freq_hz, 2.5, rtol=0.01)
+    assert_allclose(res.zeta, 0.0178, rtol=0.10)
+
+
+def test_no_oscillation_is_refused():
+    t = np.arange(0, 2, 0.001)
+    with pytest.raises(ValidationError):
+        log_decrement(t, np.random.default_rng(0).standard_normal(t.size) * 1e-3 + 1.0)
