@@ -1,0 +1,206 @@
+"""From modes (a :class:`~common.schemas.ShaperFile`) to one impulse sequence.
+
+Each mode is designed with its method from :data:`~common.shapers.methods.METHODS`;
+several modes are convolved (the seed's ZV ⊗ ZVD, eq. 8). :func:`validate_shaper`
+is what a target runs before it accepts a shaper: everything it must refuse
+raises :class:`~common.errors.ValidationError` naming the field.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.errors import ValidationError
+from common.schemas import ModeSpec, ShaperFile
+from common.shapers.impulses import ImpulseSequence, convolve
+from common.shapers.methods import DEFAULT_V_TOL, METHODS, check_mode_inputs
+from common.shapers.sensitivity import insensitivity, residual_vibration
+from common.shapers.si import SI_DEFAULT_HALF_WIDTH, si
+
+__all__ = [
+    "CUSTOM_SUM_TOL",
+    "MAX_DURATION_S",
+    "design_mode",
+    "design_shaper",
+    "mode_band_hz",
+    "shaper_summary",
+    "validate_shaper",
+]
+
+#: A custom shaper's amplitudes must sum to 1 within this [-].
+CUSTOM_SUM_TOL = 1e-9
+#: Longest shaper a target accepts [s] (a delay line of this many seconds).
+MAX_DURATION_S = 30.0
+
+
+def mode_band_hz(mode: ModeSpec) -> tuple[float, float]:
+    """The band an ``si`` mode covers [Hz]: ``band_hz``, else its frequency ± 10 %."""
+    if mode.band_hz is not None:
+        return float(mode.band_hz[0]), float(mode.band_hz[1])
+    f = mode.natural_freq_hz
+    return f * (1 - SI_DEFAULT_HALF_WIDTH), f * (1 + SI_DEFAULT_HALF_WIDTH)
+
+
+def _custom(mode: ModeSpec, field: str) -> ImpulseSequence:
+    impulses = mode.impulses or []
+    if mode.v_tol is not None:
+        raise ValidationError("v_tol does not apply to method 'custom'", field=f"{field}.v_tol")
+    seq = ImpulseSequence([i.time_s for i in impulses], [i.amplitude for i in impulses])
+    total = seq.amplitude_sum
+    if abs(total - 1.0) > CUSTOM_SUM_TOL:
+        raise ValidationError(
+            f"custom impulse amplitudes sum to {total!r}; must be 1 within {CUSTOM_SUM_TOL}",
+            field=f"{field}.impulses",
+        )
+    if min(i.time_s for i in impulses) != 0.0:
+        raise ValidationError("custom impulses must start at time_s = 0", field=f"{field}.impulses")
+    return seq
+
+
+def design_mode(mode: ModeSpec, field: str = "mode") -> ImpulseSequence:
+    """Impulses for one mode.
+
+    Parameters
+    ----------
+    mode : ModeSpec
+        Method, frequency (``freq_hz`` or ``damped_freq_hz`` [Hz]), ``zeta`` [-],
+        and ``v_tol`` / ``band_hz`` / ``impulses`` where the method takes them.
+    field : str
+        Prefix for error fields (``"modes.0"``).
+
+    Returns
+    -------
+    ImpulseSequence
+        Times from 0 [s], amplitudes summing to 1.
+
+    Raises
+    ------
+    ValidationError
+        An input out of its method's range (the field and bound named).
+    """
+    if mode.method == "custom":
+        return _custom(mode, field)
+    try:
+        if mode.method == "si":
+            return si(mode_band_hz(mode), mode.zeta, mode.v_tol)
+        info = METHODS[mode.method]
+        f = mode.natural_freq_hz
+        v_tol = check_mode_inputs(mode.method, f, mode.zeta, mode.v_tol)
+        if info.takes_v_tol:
+            return info.design(f, mode.zeta, v_tol)  # type: ignore[misc]
+        return info.design(f, mode.zeta)  # type: ignore[misc]
+    except ValidationError as err:
+        sub = f"{field}.{err.field}" if err.field else field
+        raise ValidationError(f"{sub}: {err.message}", field=sub) from err
+
+
+def design_shaper(shaper: ShaperFile) -> ImpulseSequence:
+    """The shaper of a file: its modes designed and convolved (in file order).
+
+    Parameters
+    ----------
+    shaper : ShaperFile
+        The validated file.
+
+    Returns
+    -------
+    ImpulseSequence
+        The multi-mode impulse sequence [s].
+    """
+    return convolve(*(design_mode(m, f"modes.{i}") for i, m in enumerate(shaper.modes)))
+
+
+def validate_shaper(shaper: ShaperFile) -> ImpulseSequence:
+    """Design and check a shaper the way a target does before accepting it.
+
+    Refused: any mode out of its method's range, a custom shaper whose amplitudes
+    do not sum to 1 within :data:`CUSTOM_SUM_TOL` or that does not start at 0, a
+    shaper longer than :data:`MAX_DURATION_S`, and (for every non-negative
+    method) residual vibration at a mode above its bound (0 within 1e-6, or
+    ``v_tol`` for the EI family and SI).
+
+    Parameters
+    ----------
+    shaper : ShaperFile
+        The file to deploy.
+
+    Returns
+    -------
+    ImpulseSequence
+        The designed sequence (what the target will run).
+
+    Raises
+    ------
+    ValidationError
+        The first problem found, naming its field.
+    """
+    if not isinstance(shaper, ShaperFile):
+        raise ValidationError(f"expected a ShaperFile, got {type(shaper).__name__}", field="kind")
+    seq = design_shaper(shaper)
+    if not math.isclose(seq.amplitude_sum, 1.0, abs_tol=CUSTOM_SUM_TOL):
+        raise ValidationError(
+            f"shaper amplitudes sum to {seq.amplitude_sum!r}, not 1", field="modes"
+        )
+    if seq.duration_s > MAX_DURATION_S:
+        raise ValidationError(
+            f"shaper duration {seq.duration_s:.3f} s exceeds {MAX_DURATION_S} s",
+            field="modes",
+        )
+    for i, mode in enumerate(shaper.modes):
+        if mode.method in ("custom", "si"):
+            continue
+        takes_v_tol = METHODS[mode.method].takes_v_tol
+        bound = (mode.v_tol or DEFAULT_V_TOL) * (1 + 1e-6) if takes_v_tol else 1e-6
+        v = float(residual_vibration(seq, mode.natural_freq_hz, mode.zeta))
+        if v > bound:  # another mode's (negative) shaper amplifies this frequency
+            raise ValidationError(
+                f"the convolved shaper leaves residual vibration {v:.3g} at modes.{i}, "
+                f"above {bound:.3g}",
+                field=f"modes.{i}",
+            )
+    return seq
+
+
+def shaper_summary(shaper: ShaperFile, n_points: int = 301) -> dict:
+    """JSON-ready description: impulses, per-mode V and insensitivity, and sensitivity curves.
+
+    Parameters
+    ----------
+    shaper : ShaperFile
+        The shaper.
+    n_points : int
+        Points of each sensitivity curve, from 0 to 2.5 x the highest mode frequency.
+
+    Returns
+    -------
+    dict
+        ``{"impulses", "duration_s", "modes": [{"method", "freq_hz", "damped_freq_hz",
+        "zeta", "v_at_mode", "insensitivity_5pct"}], "sensitivity": {"freq_hz": [...],
+        "curves": [{"zeta", "v": [...]}]}}``.
+    """
+    seq = design_shaper(shaper)
+    out = seq.to_dict()
+    modes = []
+    for mode in shaper.modes:
+        f = mode.natural_freq_hz
+        modes.append(
+            {
+                "method": mode.method,
+                "freq_hz": f,
+                "damped_freq_hz": f * math.sqrt(1 - mode.zeta**2),
+                "zeta": mode.zeta,
+                "v_at_mode": float(residual_vibration(seq, f, mode.zeta)),
+                "insensitivity_5pct": insensitivity(seq, f, mode.zeta, 0.05),
+            }
+        )
+    out["modes"] = modes
+    f_max = 2.5 * max(m["freq_hz"] for m in modes)
+    freqs = np.linspace(0.0, f_max, int(n_points))
+    zetas = sorted({m["zeta"] for m in modes})
+    out["sensitivity"] = {
+        "freq_hz": freqs.tolist(),
+        "curves": [{"zeta": z, "v": residual_vibration(seq, freqs, z).tolist()} for z in zetas],
+    }
+    return out
