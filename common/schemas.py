@@ -18,9 +18,14 @@ from common.errors import SchemaVersionError, ValidationError
 
 __all__ = [
     "SCHEMA_VERSION",
+    "SIM_TRUE_PARAM_KEYS",
+    "AccelerometerParams",
+    "AmplifierParams",
     "ControllerFile",
     "DeployCommand",
+    "EncoderParams",
     "FileModel",
+    "FrictionParams",
     "LimitsFile",
     "ModeSpec",
     "MoveCommand",
@@ -29,6 +34,7 @@ __all__ = [
     "ShaperFile",
     "SimParams",
     "StatusMsg",
+    "SupportModeParams",
     "WatchdogParams",
     "dump_yaml",
     "load_document",
@@ -161,50 +167,96 @@ class ControllerFile(FileModel):
 
 
 class FrictionParams(_Strict):
-    """Track friction beyond the linear viscous ``b_b`` of the model."""
+    """Track friction beyond the linear viscous ``b_b`` (docs/simulated-stage.md).
+
+    F = sign(v)·(coulomb + (stiction − coulomb)·exp(−(v/stribeck)²)) + b_b·v + quad·v·|v|,
+    so the effective viscous coefficient is b_b + quad·|v| [N·s/m]; below break-away
+    (max(stiction, coulomb)) a base at rest stays stuck.
+    """
 
     coulomb_n: NonNegFloat = 4.0
     stiction_n: NonNegFloat = 6.0
     stribeck_velocity_m_s: PositiveFloat = 0.005
-    viscous_quadratic_n_s2_m2: NonNegFloat = 10.0
+    viscous_quadratic_n_s2_m2: NonNegFloat = 60.0
 
 
 class AmplifierParams(_Strict):
+    """Amplifier: the command saturates at ±``limit_v``."""
+
     limit_v: PositiveFloat = 10.0
 
 
 class EncoderParams(_Strict):
+    """Quadrature encoder and counter card: resolution and the card's speed limit."""
+
     resolution_m: PositiveFloat = 1e-6
     max_speed_m_s: PositiveFloat = 1.25
 
 
 class AccelerometerParams(_Strict):
-    """Piezo accelerometer on the tip: volts = a / calibration + bias + noise."""
+    """Piezo accelerometer on the tip: volts = a / calibration + bias + noise.
+
+    ``highpass_hz`` (optional) is the first-order AC-coupling corner of a piezo
+    sensor; ``range_v`` is the A/D card's input range (the reading clips there).
+    """
 
     calibration_m_s2_per_v: PositiveFloat = 9.81
     bias_v: FiniteFloat = 0.002
     noise_v_rms: NonNegFloat = 0.01
+    highpass_hz: PositiveFloat | None = None
+    range_v: PositiveFloat = 10.0
 
 
 class SupportModeParams(_Strict):
-    """The support structure's own mode (the seed saw one near 9–10 Hz)."""
+    """The support structure's own mode (the seed saw one near 9–10 Hz).
+
+    The frame is a mass on a spring and damper to ground; the motor force and the
+    track friction react on it, and the encoder measures the base relative to it.
+    """
 
     freq_hz: PositiveFloat = 9.5
     zeta: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.03
     mass_kg: PositiveFloat = 60.0
 
 
-class SimParams(_Strict):
-    """What makes the simulated stage behave like the lab's, not like the linear model."""
+#: Parameters of ``params`` whose true value the simulated stage may override.
+SIM_TRUE_PARAM_KEYS = ("m_b", "b_b", "b_t", "k_t", "k_m")
 
-    substeps: Annotated[int, Field(ge=1, le=100)] = 4
+
+class SimParams(_Strict):
+    """What makes the simulated stage behave like the lab's, not like the linear model.
+
+    ``true_params`` are the stage's actual values where the identified model
+    (``params``, Table 2) is only approximate; the tip mass is ``tip_mass_kg``
+    (None: ``params.m_t``). The defaults are calibrated so that the seed's PD and
+    ramp give the seed's results (docs/simulated-stage.md); ``true_params: {}``
+    makes the stage follow ``params`` exactly.
+    """
+
+    substeps: Annotated[int, Field(ge=1, le=100)] = 2
     friction: FrictionParams = FrictionParams()
     amplifier: AmplifierParams = AmplifierParams()
     encoder: EncoderParams = EncoderParams()
     accelerometer: AccelerometerParams = AccelerometerParams()
     support: SupportModeParams | None = SupportModeParams()
-    tip_mass_kg: PositiveFloat | None = None  # true tip mass; default params.m_t
+    tip_mass_kg: PositiveFloat | None = 1.481  # true (weighed) tip mass; None: params.m_t
+    true_params: dict[str, NonNegFloat] = Field(
+        default_factory=lambda: {"b_b": 40.0, "b_t": 0.83, "k_t": 365.0}
+    )
     noise_seed: int = 0
+
+    @model_validator(mode="after")
+    def _check_true_params(self) -> SimParams:
+        extra = [k for k in self.true_params if k not in SIM_TRUE_PARAM_KEYS]
+        if extra:
+            raise ValueError(
+                f"true_params takes {list(SIM_TRUE_PARAM_KEYS)} (tip mass: tip_mass_kg); "
+                f"unknown {extra}"
+            )
+        for key, value in self.true_params.items():
+            if key not in ("b_b", "b_t") and value <= 0:
+                raise ValueError(f"true_params.{key} = {value} must be > 0")
+        return self
 
 
 _PLANT_PARAMS = {
@@ -310,6 +362,7 @@ class MoveCommand(MoveRequest):
     """A move as the host sends it to the target (``cmd/move``)."""
 
     move_id: Name
+    host_id: Name | None = None  # the host that sent it: its liveliness token is watched
 
 
 class DeployCommand(_Strict):
