@@ -1,0 +1,161 @@
+"""The MCAP run-file format, defined once: topics, encodings, schemas, metadata keys.
+
+Constants only (no I/O): the target's recorder writes this format and the
+pipelines' loaders read it. One file per run, ``<run_id>.mcap``:
+
+==========  ==========================  ==========================================
+topic       message encoding / schema   content
+==========  ==========================  ==========================================
+/samples    json / ``lsctl.Sample``     one message per tick (Foxglove plots it)
+/batch      lsctl.batch.v1 /            :func:`common.wire.encode_batch` payloads
+            ``lsctl.SampleBatch``       (fast loading)
+/events     json / ``lsctl.Event``      ``{"t_s", "type", ...}``
+/run        json / ``lsctl.RunInfo``    one message at the start: the metadata
+==========  ==========================  ==========================================
+
+A metadata record named :data:`RUN_METADATA_NAME` (a string map with the keys of
+:data:`RUN_METADATA_KEYS`) is written at the start; :data:`RUN_END_METADATA_NAME`
+at the end (``complete``, ``reason``); a recovered file also carries
+:data:`RECOVERY_METADATA_NAME`. Message log times are nanoseconds:
+``time_origin_ns + round(t_s * 1e9)``. Non-finite sample values are ``null`` in
+the JSON of ``/samples`` (JSON has no NaN); ``/batch`` keeps them bit-exact.
+"""
+
+from __future__ import annotations
+
+import json
+
+from common.wire import SAMPLE_DTYPE, SAMPLE_FIELDS, WIRE_VERSION
+
+__all__ = [
+    "BATCH_MESSAGE_ENCODING",
+    "BATCH_SCHEMA",
+    "BATCH_SCHEMA_ENCODING",
+    "BATCH_SCHEMA_NAME",
+    "EVENT_SCHEMA",
+    "EVENT_SCHEMA_NAME",
+    "FORMAT_VERSION",
+    "INDEX_SUFFIX",
+    "JSON_ENCODING",
+    "JSON_SCHEMA_ENCODING",
+    "PART_SUFFIX",
+    "PROFILE",
+    "RECOVERY_METADATA_NAME",
+    "RUN_END_METADATA_NAME",
+    "RUN_INFO_SCHEMA",
+    "RUN_INFO_SCHEMA_NAME",
+    "RUN_METADATA_KEYS",
+    "RUN_METADATA_NAME",
+    "RUN_SUFFIX",
+    "SAMPLE_SCHEMA",
+    "SAMPLE_SCHEMA_NAME",
+    "TOPIC_BATCH",
+    "TOPIC_EVENTS",
+    "TOPIC_RUN",
+    "TOPIC_SAMPLES",
+    "schema_bytes",
+]
+
+#: Version of this run format (stored in the ``lsctl.run`` metadata as ``format_version``).
+FORMAT_VERSION = 1
+#: MCAP header profile (free-form; names the writer's convention).
+PROFILE = "lsctl"
+
+RUN_SUFFIX = ".mcap"  # a finished run
+PART_SUFFIX = ".mcap.part"  # a run being written, or left by a crash
+INDEX_SUFFIX = ".json"  # sidecar index entry of a finished run (size, sha256, ...)
+
+TOPIC_SAMPLES = "/samples"
+TOPIC_BATCH = "/batch"
+TOPIC_EVENTS = "/events"
+TOPIC_RUN = "/run"
+
+JSON_ENCODING = "json"
+JSON_SCHEMA_ENCODING = "jsonschema"
+BATCH_MESSAGE_ENCODING = f"lsctl.batch.v{WIRE_VERSION}"
+#: The batch schema's data is JSON describing the record layout (not a JSON schema).
+BATCH_SCHEMA_ENCODING = "lsctl.dtype"
+
+SAMPLE_SCHEMA_NAME = "lsctl.Sample"
+BATCH_SCHEMA_NAME = "lsctl.SampleBatch"
+EVENT_SCHEMA_NAME = "lsctl.Event"
+RUN_INFO_SCHEMA_NAME = "lsctl.RunInfo"
+
+RUN_METADATA_NAME = "lsctl.run"
+RUN_END_METADATA_NAME = "lsctl.run_end"
+RECOVERY_METADATA_NAME = "lsctl.recovery"
+
+#: Keys of the ``lsctl.run`` metadata record (all values are strings; ``plant``,
+#: ``controller`` and ``shaper`` hold YAML, ``move`` holds JSON; empty when unknown).
+RUN_METADATA_KEYS: tuple[str, ...] = (
+    "run_id",
+    "stage_id",
+    "move_id",
+    "tag",
+    "sample_rate_hz",
+    "software_version",
+    "tip_mass_kg",
+    "plant",
+    "controller",
+    "shaper",
+    "move",
+    "format_version",
+)
+
+_INTEGER_FIELDS = ("seq", "flags")
+
+
+def _sample_property(name: str) -> dict:
+    if name in _INTEGER_FIELDS:
+        return {"type": "integer", "minimum": 0}
+    return {"type": ["number", "null"]}
+
+
+#: JSON schema of one ``/samples`` message: every sample field, SI units in the names.
+SAMPLE_SCHEMA: dict = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": SAMPLE_SCHEMA_NAME,
+    "description": "One 1 kHz tick of the lsctl target; null where a value is not finite.",
+    "type": "object",
+    "properties": {name: _sample_property(name) for name in SAMPLE_FIELDS},
+    "required": list(SAMPLE_FIELDS),
+    "additionalProperties": False,
+}
+
+#: JSON schema of one ``/events`` message.
+EVENT_SCHEMA: dict = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": EVENT_SCHEMA_NAME,
+    "description": "A run event: move start/end, fault, deploy, run end.",
+    "type": "object",
+    "properties": {"t_s": {"type": "number"}, "type": {"type": "string", "minLength": 1}},
+    "required": ["t_s", "type"],
+    "additionalProperties": True,
+}
+
+#: JSON schema of the ``/run`` message: the metadata record plus the sample fields.
+RUN_INFO_SCHEMA: dict = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": RUN_INFO_SCHEMA_NAME,
+    "description": "The run's metadata (as in the lsctl.run metadata record).",
+    "type": "object",
+    "properties": {
+        **{key: {"type": "string"} for key in RUN_METADATA_KEYS},
+        "sample_fields": {"type": "array", "items": {"type": "string"}},
+    },
+    "required": ["run_id", "sample_fields"],
+    "additionalProperties": {"type": "string"},
+}
+
+#: Layout of a ``/batch`` payload (the schema data of ``lsctl.SampleBatch``).
+BATCH_SCHEMA: dict = {
+    "title": BATCH_SCHEMA_NAME,
+    "header": "<4sHI: magic b'LSTB', wire version, sample count",
+    "wire_version": WIRE_VERSION,
+    "dtype": [[name, SAMPLE_DTYPE.fields[name][0].str] for name in SAMPLE_FIELDS],
+}
+
+
+def schema_bytes(schema: dict) -> bytes:
+    """Schema data as stored in the MCAP ``Schema`` record (compact UTF-8 JSON)."""
+    return json.dumps(schema, separators=(",", ":"), sort_keys=True).encode()

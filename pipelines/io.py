@@ -1,0 +1,509 @@
+"""Load recorded runs into pandas: MCAP run files, CSV and Parquet.
+
+Every loader returns a :class:`RunData` whose ``samples`` DataFrame has one row
+per tick and the columns :data:`common.wire.SAMPLE_FIELDS` (``t_s`` is a column,
+seconds; dtypes as in :data:`common.wire.SAMPLE_DTYPE`), in that order.
+
+- MCAP (``.mcap``): from the compact ``/batch`` channel (bit-exact; the chunks of
+  the viewable ``/samples`` channel are never decompressed), plus the ``lsctl.run``
+  metadata and the ``/events``. A file with only ``/samples`` loads from those.
+- CSV (``.csv``) and Parquet (``.parquet``/``.pq``): a header row / columns named
+  ``t_s`` and any sample fields (DESIGN.md "CSV input"). ``t_s`` is required and
+  must increase; missing float columns become NaN, a missing ``seq`` becomes
+  0, 1, 2, ... and a missing ``flags`` 0. Other columns are kept after the sample fields.
+
+A corrupt, truncated or non-lsctl file raises :class:`common.errors.ValidationError`
+naming the file and what is wrong.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from common import runformat as rf
+from common.errors import ValidationError
+from common.wire import BATCH_MAGIC, SAMPLE_DTYPE, SAMPLE_FIELDS, WIRE_VERSION
+
+__all__ = [
+    "RunData",
+    "load_any",
+    "load_csv",
+    "load_many",
+    "load_mcap",
+    "load_parquet",
+    "load_run",
+    "samples_frame",
+]
+
+_PARQUET_SUFFIXES = (".parquet", ".pq")
+# MCAP record layouts (mcap.dev spec): record header, chunk head, message head.
+_RECORD = struct.Struct("<BQ")
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, len(compression)
+_U64 = struct.Struct("<Q")
+_U16 = struct.Struct("<H")
+_MESSAGE_HEAD = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
+_OP_CHUNK = 0x06
+_OP_MESSAGE = 0x05
+_BATCH_HEADER = struct.Struct("<4sHI")  # as common.wire.encode_batch
+_RECOVER_HINT = "; a truncated run can be rewritten with `lsctl runs recover FILE`"
+
+
+@dataclass(frozen=True)
+class RunData:
+    """One loaded run.
+
+    Attributes
+    ----------
+    samples : pandas.DataFrame
+        One row per tick, columns :data:`common.wire.SAMPLE_FIELDS` (SI units).
+    metadata : dict of str
+        The ``lsctl.run`` metadata (empty for CSV/Parquet).
+    events : pandas.DataFrame
+        ``/events`` messages, columns ``t_s``, ``type`` and any others.
+    source : Path
+        The file it came from.
+    run_id : str
+        From the metadata, else the file name without its suffix.
+    end : dict of str
+        The ``lsctl.run_end`` record (``complete``, ``reason``); empty if absent.
+    recovery : dict of str
+        The ``lsctl.recovery`` record of a recovered file; empty otherwise.
+    """
+
+    samples: pd.DataFrame
+    metadata: dict[str, str]
+    events: pd.DataFrame
+    source: Path
+    run_id: str
+    end: dict[str, str] = field(default_factory=dict)
+    recovery: dict[str, str] = field(default_factory=dict)
+
+
+def samples_frame(samples: np.ndarray) -> pd.DataFrame:
+    """DataFrame of an array of :data:`common.wire.SAMPLE_DTYPE` records (columns copied)."""
+    return pd.DataFrame({name: samples[name] for name in SAMPLE_FIELDS}, copy=True)
+
+
+def load_any(path: str | Path) -> RunData:
+    """Load a run from ``.mcap``, ``.csv``, ``.parquet``/``.pq`` (by suffix)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".mcap":
+        return load_mcap(path)
+    if suffix == ".csv":
+        return load_csv(path)
+    if suffix in _PARQUET_SUFFIXES:
+        return load_parquet(path)
+    raise ValidationError(
+        f"{path}: unknown file type {suffix or '(none)'!r}; expected .mcap, .csv, .parquet",
+        field="path",
+    )
+
+
+def load_run(path: str | Path) -> tuple[pd.DataFrame, dict[str, str], pd.DataFrame]:
+    """``(samples, metadata, events)`` of any run file: :func:`load_any` as a tuple."""
+    run = load_any(path)
+    return run.samples, run.metadata, run.events
+
+
+def load_many(paths: Iterable[str | Path]) -> pd.DataFrame:
+    """Samples of several runs in one table, with a ``run_id`` column first."""
+    frames = []
+    for path in paths:
+        run = load_any(path)
+        frame = run.samples
+        frame.insert(0, "run_id", run.run_id)
+        frames.append(frame)
+    if not frames:
+        return pd.DataFrame({"run_id": pd.Series(dtype=str), **_empty_columns()})
+    return pd.concat(frames, ignore_index=True)
+
+
+# --------------------------------------------------------------------------- MCAP
+
+
+def load_mcap(
+    path: str | Path, *, channel: str = "batch", max_duration_s: float | None = None
+) -> RunData:
+    """Load an lsctl MCAP run.
+
+    Parameters
+    ----------
+    path : str or Path
+        A complete run file (``.mcap`` with a footer).
+    channel : {"batch", "samples"}
+        Where the samples come from: ``/batch`` (fast, bit-exact) or the per-tick
+        JSON of ``/samples`` (slow; NaN where the JSON has null). A file without
+        ``/batch`` falls back to ``/samples``.
+    max_duration_s : float, optional
+        Only ``/samples`` messages logged in the first ``max_duration_s`` [s] of the
+        run (``channel="samples"`` only).
+
+    Raises
+    ------
+    ValidationError
+        Not an MCAP file, truncated or corrupt, or not an lsctl run.
+    """
+    from mcap.reader import make_reader
+
+    path = Path(path)
+    if channel not in ("batch", "samples"):
+        raise ValidationError(f"channel {channel!r} must be 'batch' or 'samples'", field="channel")
+    try:
+        f = open(path, "rb")  # noqa: SIM115 - closed below
+    except OSError as err:
+        raise ValidationError(f"{path}: cannot open: {err.strerror}", field="path") from err
+    with f:
+        try:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        except Exception as err:  # any mcap/struct/zstd error means a bad file
+            raise ValidationError(
+                f"{path}: not a readable MCAP run file (truncated or corrupt: "
+                f"{type(err).__name__}: {err}){_RECOVER_HINT}",
+                field="path",
+            ) from err
+        if summary is None:
+            raise ValidationError(f"{path}: MCAP file has no summary{_RECOVER_HINT}", field="path")
+        run_meta = metadata.get(rf.RUN_METADATA_NAME)
+        topics = {ch.topic: ch for ch in summary.channels.values()}
+        if run_meta is None:
+            raise ValidationError(
+                f"{path}: not an lsctl run: no {rf.RUN_METADATA_NAME!r} metadata "
+                f"(topics: {sorted(topics) or 'none'})",
+                field="path",
+            )
+        _check_format(path, run_meta, topics, summary)
+        use_batch = channel == "batch" and rf.TOPIC_BATCH in topics
+        if not use_batch and rf.TOPIC_SAMPLES not in topics:
+            raise ValidationError(
+                f"{path}: lsctl run has neither {rf.TOPIC_BATCH} nor {rf.TOPIC_SAMPLES}",
+                field="path",
+            )
+        try:
+            if use_batch:
+                samples, events = _read_batches(f, summary)
+            else:
+                samples, events = _read_json_samples(reader, summary, max_duration_s)
+        except ValidationError as err:
+            raise ValidationError(f"{path}: {err.message}", field="path") from err
+        except Exception as err:
+            raise ValidationError(
+                f"{path}: corrupt data ({type(err).__name__}: {err}){_RECOVER_HINT}",
+                field="path",
+            ) from err
+    return RunData(
+        samples=samples,
+        metadata=run_meta,
+        events=_events_frame(events),
+        source=path,
+        run_id=run_meta.get("run_id") or _stem(path),
+        end=metadata.get(rf.RUN_END_METADATA_NAME, {}),
+        recovery=metadata.get(rf.RECOVERY_METADATA_NAME, {}),
+    )
+
+
+def _check_format(path: Path, run_meta: dict, topics: dict, summary) -> None:
+    version = run_meta.get("format_version", "1")
+    if not version.isdigit() or int(version) > rf.FORMAT_VERSION:
+        raise ValidationError(
+            f"{path}: run format_version {version!r} is newer than this reader's "
+            f"{rf.FORMAT_VERSION}; upgrade lsctl",
+            field="format_version",
+        )
+    batch = topics.get(rf.TOPIC_BATCH)
+    if batch is None:
+        return
+    if batch.message_encoding != rf.BATCH_MESSAGE_ENCODING:
+        raise ValidationError(
+            f"{path}: {rf.TOPIC_BATCH} has encoding {batch.message_encoding!r}, "
+            f"this reader knows {rf.BATCH_MESSAGE_ENCODING!r}",
+            field="path",
+        )
+    schema = summary.schemas.get(batch.schema_id)
+    if schema is not None and schema.data:
+        try:
+            layout = json.loads(schema.data)["dtype"]
+        except (ValueError, KeyError, TypeError) as err:
+            raise ValidationError(f"{path}: unreadable {rf.BATCH_SCHEMA_NAME} schema") from err
+        if [tuple(x) for x in layout] != [tuple(x) for x in rf.BATCH_SCHEMA["dtype"]]:
+            raise ValidationError(
+                f"{path}: {rf.BATCH_SCHEMA_NAME} layout {layout} differs from this reader's",
+                field="path",
+            )
+
+
+def _read_batches(f, summary) -> tuple[pd.DataFrame, list[dict]]:
+    """Samples of every ``/batch`` message, read chunk by chunk.
+
+    Only the chunks whose message index names ``/batch`` or ``/events`` are read;
+    they are decompressed on a small thread pool (zstd and crc32 release the GIL).
+    The payload bodies of a chunk are joined and decoded by one ``np.frombuffer``
+    while still in cache and split into contiguous columns, which are concatenated
+    at the end.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    ids = {ch.id: ch.topic for ch in summary.channels.values()}
+    batch_id = next(i for i, topic in ids.items() if topic == rf.TOPIC_BATCH)
+    event_ids = {i for i, topic in ids.items() if topic == rf.TOPIC_EVENTS}
+    wanted = {batch_id, *event_ids}
+    chunks = [
+        index
+        for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+        if not index.message_index_offsets or wanted & set(index.message_index_offsets)
+    ]
+    columns: dict[str, list[np.ndarray]] = {name: [] for name in SAMPLE_FIELDS}
+    events: list[dict] = []
+    count = 0
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        for data in _prefetched(pool, f, chunks):
+            bodies = []
+            for channel_id, body in _messages(data, wanted):
+                if channel_id == batch_id:
+                    count += _check_batch(body, count)
+                    bodies.append(body[_BATCH_HEADER.size :])
+                else:
+                    events.append(json.loads(bytes(body)))
+            if bodies:
+                block = np.frombuffer(b"".join(bodies), dtype=SAMPLE_DTYPE)
+                for name in SAMPLE_FIELDS:
+                    columns[name].append(block[name].copy())
+    if count == 0:
+        return pd.DataFrame(_empty_columns()), events
+    return _frame_from_columns(columns, count), events
+
+
+def _frame_from_columns(columns: dict[str, list[np.ndarray]], count: int) -> pd.DataFrame:
+    """One DataFrame with a single float64 block (no consolidation copy)."""
+    floats = [n for n in SAMPLE_FIELDS if SAMPLE_DTYPE.fields[n][0] == np.float64]
+    block = np.empty((len(floats), count), dtype=np.float64)
+    for row, name in enumerate(floats):
+        np.concatenate(columns[name], out=block[row])
+    frame = pd.DataFrame(block.T, columns=floats, copy=False)
+    for loc, name in enumerate(SAMPLE_FIELDS):
+        if name not in floats:
+            frame.insert(loc, name, np.concatenate(columns[name]))
+    return frame
+
+
+def _prefetched(pool, f, chunks, depth: int = 8):
+    """Decompressed chunks in file order, at most ``depth`` in flight."""
+    from collections import deque
+
+    pending: deque = deque()
+    for index in chunks:
+        pending.append(pool.submit(_decompress, _read_chunk(f, index)))
+        if len(pending) >= depth:
+            yield pending.popleft().result()
+    while pending:
+        yield pending.popleft().result()
+
+
+def _read_chunk(f, index) -> tuple[int, bytes]:
+    f.seek(index.chunk_start_offset)
+    raw = f.read(index.chunk_length)
+    if len(raw) != index.chunk_length:
+        raise ValidationError(f"chunk at byte {index.chunk_start_offset} is truncated")
+    return index.chunk_start_offset, raw
+
+
+def _decompress(item: tuple[int, bytes]) -> memoryview:
+    """The decompressed records of one chunk record, its size and CRC checked."""
+    offset, raw = item
+    opcode, _length = _RECORD.unpack_from(raw, 0)
+    if opcode != _OP_CHUNK:
+        raise ValidationError(f"no chunk record at byte {offset}")
+    _t0, _t1, size, crc, name_len = _CHUNK_HEAD.unpack_from(raw, _RECORD.size)
+    pos = _RECORD.size + _CHUNK_HEAD.size
+    compression = raw[pos : pos + name_len].decode()
+    pos += name_len
+    (records_len,) = _U64.unpack_from(raw, pos)
+    pos += _U64.size
+    body = memoryview(raw)[pos : pos + records_len]
+    if compression == "zstd":
+        import zstandard
+
+        data = zstandard.ZstdDecompressor().decompress(body, max_output_size=size)
+    elif compression == "lz4":
+        import lz4.frame
+
+        data = lz4.frame.decompress(body)
+    elif compression == "":
+        data = bytes(body)
+    else:
+        raise ValidationError(f"chunk compression {compression!r} is not supported")
+    if len(data) != size or (crc != 0 and zlib.crc32(data) != crc):
+        raise ValidationError(f"chunk at byte {offset} fails its CRC / size check (corrupt)")
+    return memoryview(data)
+
+
+def _messages(data: memoryview, wanted: set[int]):
+    """``(channel_id, data)`` of each message record of a chunk on a wanted channel."""
+    pos, end = 0, len(data)
+    while pos < end:
+        opcode, length = _RECORD.unpack_from(data, pos)
+        pos += _RECORD.size
+        if pos + length > end:
+            raise ValidationError("chunk record runs past the end of its chunk")
+        if opcode == _OP_MESSAGE:
+            (channel_id,) = _U16.unpack_from(data, pos)
+            if channel_id in wanted:
+                yield channel_id, data[pos + _MESSAGE_HEAD : pos + length]
+        pos += length
+
+
+def _check_batch(body: memoryview, before: int) -> int:
+    """Sample count of one /batch payload, its header and length checked."""
+    if len(body) < _BATCH_HEADER.size:
+        raise ValidationError(f"/batch message after sample {before} is shorter than its header")
+    magic, version, count = _BATCH_HEADER.unpack_from(body, 0)
+    if magic != BATCH_MAGIC or version > WIRE_VERSION:
+        raise ValidationError(
+            f"/batch message after sample {before} has magic {magic!r} version {version}"
+        )
+    if len(body) != _BATCH_HEADER.size + count * SAMPLE_DTYPE.itemsize:
+        raise ValidationError(
+            f"/batch message after sample {before}: {count} samples but {len(body)} bytes"
+        )
+    return count
+
+
+def _read_json_samples(reader, summary, max_duration_s) -> tuple[pd.DataFrame, list[dict]]:
+    end_ns = None
+    if max_duration_s is not None and summary.statistics is not None:
+        end_ns = summary.statistics.message_start_time + round(max_duration_s * 1e9)
+    rows: list[dict] = []
+    for _schema, _channel, message in reader.iter_messages(
+        topics=[rf.TOPIC_SAMPLES], end_time=end_ns, log_time_order=False
+    ):
+        rows.append(json.loads(message.data))
+    events = [
+        json.loads(m.data)
+        for _s, _c, m in reader.iter_messages(topics=[rf.TOPIC_EVENTS], log_time_order=False)
+    ]
+    frame = pd.DataFrame.from_records(rows, columns=list(SAMPLE_FIELDS))
+    return _typed(frame, "/samples"), events
+
+
+def _events_frame(events: list[dict]) -> pd.DataFrame:
+    if not events:
+        return pd.DataFrame({"t_s": pd.Series(dtype=float), "type": pd.Series(dtype=str)})
+    frame = pd.DataFrame.from_records(events)
+    return frame.sort_values("t_s", kind="stable", ignore_index=True)
+
+
+# --------------------------------------------------------------------------- CSV / Parquet
+
+
+def load_csv(path: str | Path) -> RunData:
+    """Load a CSV file with a header row: ``t_s`` and any sample field names."""
+    path = Path(path)
+    try:
+        frame = pd.read_csv(path)
+    except (OSError, ValueError, pd.errors.ParserError) as err:
+        raise ValidationError(f"{path}: not a readable CSV file: {err}", field="path") from err
+    return _table_run(path, frame)
+
+
+def load_parquet(path: str | Path) -> RunData:
+    """Load a Parquet file with columns ``t_s`` and any sample field names."""
+    path = Path(path)
+    try:
+        frame = pd.read_parquet(path)
+    except Exception as err:  # pyarrow raises its own error types
+        raise ValidationError(
+            f"{path}: not a readable Parquet file: {type(err).__name__}: {err}", field="path"
+        ) from err
+    return _table_run(path, frame)
+
+
+def _table_run(path: Path, frame: pd.DataFrame) -> RunData:
+    frame.columns = [str(c).strip() for c in frame.columns]
+    if "t_s" not in frame.columns:
+        raise ValidationError(
+            f"{path}: no 't_s' column; columns are {list(frame.columns)} "
+            f"(expected t_s and any of {', '.join(SAMPLE_FIELDS[2:])})",
+            field="t_s",
+        )
+    if not set(frame.columns) & (set(SAMPLE_FIELDS) - {"seq", "t_s", "flags"}):
+        raise ValidationError(
+            f"{path}: no signal column besides t_s; expected any of {', '.join(SAMPLE_FIELDS[2:])}",
+            field="path",
+        )
+    try:
+        samples = _typed(frame, str(path))
+    except ValidationError as err:
+        raise ValidationError(f"{path}: {err.message}", field=err.field) from err
+    t_s = samples["t_s"].to_numpy()
+    if len(t_s) and not np.isfinite(t_s).all():
+        raise ValidationError(f"{path}: t_s has non-finite values", field="t_s")
+    steps = np.diff(t_s)
+    if len(steps) and not (steps > 0).all():
+        row = int(np.flatnonzero(steps <= 0)[0]) + 1
+        raise ValidationError(
+            f"{path}: t_s must increase; row {row} has t_s = {t_s[row]} after {t_s[row - 1]}",
+            field="t_s",
+        )
+    return RunData(
+        samples=samples,
+        metadata={},
+        events=_events_frame([]),
+        source=path,
+        run_id=_stem(path),
+    )
+
+
+def _typed(frame: pd.DataFrame, where: str) -> pd.DataFrame:
+    """Columns of SAMPLE_FIELDS in order and dtype (missing ones filled), then extras."""
+    n = len(frame)
+    out: dict[str, np.ndarray] = {}
+    for name in SAMPLE_FIELDS:
+        dtype = SAMPLE_DTYPE.fields[name][0]
+        if name not in frame.columns:
+            if name == "seq":
+                out[name] = np.arange(n, dtype=dtype)
+            elif dtype.kind == "u":
+                out[name] = np.zeros(n, dtype=dtype)
+            else:
+                out[name] = np.full(n, np.nan, dtype=dtype)
+            continue
+        try:
+            values = pd.to_numeric(frame[name], errors="raise").to_numpy(dtype=np.float64)
+        except (ValueError, TypeError) as err:
+            raise ValidationError(f"column {name!r} is not numeric: {err}", field=name) from err
+        if dtype.kind == "u":
+            bad = ~np.isfinite(values) | (values < 0) | (values != np.round(values))
+            if bad.any():
+                row = int(np.flatnonzero(bad)[0])
+                raise ValidationError(
+                    f"column {name!r} must hold non-negative integers; row {row} is {values[row]}",
+                    field=name,
+                )
+        out[name] = values.astype(dtype)
+    samples = pd.DataFrame(out)
+    for extra in frame.columns:
+        if extra not in out:
+            samples[extra] = frame[extra].to_numpy()
+    return samples
+
+
+def _empty_columns() -> dict[str, pd.Series]:
+    return {name: pd.Series(dtype=SAMPLE_DTYPE.fields[name][0]) for name in SAMPLE_FIELDS}
+
+
+def _stem(path: Path) -> str:
+    name = path.name
+    for suffix in (rf.RUN_SUFFIX, ".csv", *_PARQUET_SUFFIXES):
+        if name.lower().endswith(suffix):
+            return name[: -len(suffix)]
+    return path.stem

@@ -1,0 +1,575 @@
+"""The run recorder: one MCAP file per run, written by one background thread.
+
+Every public call only validates its arguments and enqueues; the writer thread
+owns the file. The format is :mod:`common.runformat`. Each chunk is closed, written
+and fsynced once it holds ``0.9 * flush_interval_s`` of samples (or, when samples
+stop arriving, after ``flush_interval_s`` of wall time), so a process killed with
+SIGKILL loses at most the last ``flush_interval_s`` of samples: the ``.part`` file
+it leaves is turned into a valid run by :mod:`target.recover`.
+
+The ``/batch`` messages of an interval go in one chunk and its ``/samples``
+messages in the next, so a loader of ``/batch`` never decompresses the JSON.
+
+A run is written to ``<run_id>.mcap.part``; only once it is closed is it renamed
+to ``<run_id>.mcap`` and its SHA-256 (hashed while writing) stored in the sidecar
+index entry ``<run_id>.json``. An I/O failure (disk full, unwritable directory)
+never raises into the caller: it is reported by :meth:`Recorder.status`, the run
+is dropped as incomplete and later calls are still accepted.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import queue
+import shutil
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from common import runformat as rf
+from common.errors import ValidationError
+from common.wire import SAMPLE_DTYPE, SAMPLE_FIELDS, encode_batch, validate_run_id
+
+__all__ = ["Recorder", "write_index_entry"]
+
+_FLUSH_FILL = 0.9  # close a chunk at this fraction of flush_interval_s of samples
+_JSON_SLICE = 100  # samples formatted per slice; the GIL is offered between slices
+_SAMPLE_FMT = "{" + ",".join(f'"{name}":%s' for name in SAMPLE_FIELDS) + "}"
+
+
+class _HashingFile:
+    """Write-through file wrapper that hashes every byte written (SHA-256)."""
+
+    def __init__(self, path: Path) -> None:
+        self._file = open(path, "xb")  # noqa: SIM115 - closed by _Run.close
+        self.sha256 = hashlib.sha256()
+        self.size_bytes = 0
+
+    def write(self, data: bytes) -> int:
+        self._file.write(data)
+        self.sha256.update(data)
+        self.size_bytes += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self.size_bytes
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def sync(self) -> None:
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        self._file.close()
+
+
+@dataclass
+class _Run:
+    """State of the run being written (owned by the writer thread)."""
+
+    run_id: str
+    metadata: dict[str, str]
+    part_path: Path
+    final_path: Path
+    created_s: float
+    origin_ns: int | None
+    file: _HashingFile | None = None
+    writer: Writer | None = None
+    channels: dict[str, int] = field(default_factory=dict)
+    pending: list[np.ndarray] = field(default_factory=list)
+    pending_t0_s: float = 0.0
+    last_t_s: float = 0.0
+    last_flush_wall_s: float = 0.0
+    samples: int = 0
+    batch_seq: int = 0
+    sample_seq: int = 0
+    event_seq: int = 0
+
+    def log_time_ns(self, t_s: float) -> int:
+        if not np.isfinite(t_s):
+            t_s = self.last_t_s
+        if self.origin_ns is None:  # first timed record: anchor t_s to the wall clock
+            self.origin_ns = max(0, time.time_ns() - round(t_s * 1e9))
+        return max(0, self.origin_ns + round(t_s * 1e9))
+
+
+class Recorder:
+    """Record runs to MCAP files in ``run_dir`` from one background writer thread.
+
+    Parameters
+    ----------
+    run_dir : Path
+        Directory of the run files (created if missing).
+    flush_interval_s : float
+        Longest span of samples [s] held in memory before it is written and fsynced;
+        what a crash can lose at most.
+    max_queue : int
+        Sample batches that may wait for the writer; beyond that, batches are
+        dropped (counted in ``status()["dropped_samples"]``), never blocking the caller.
+    fsync : bool
+        fsync the file after each flush (survives a power cut, not only a crash).
+    """
+
+    def __init__(
+        self,
+        run_dir: Path,
+        *,
+        flush_interval_s: float = 1.0,
+        max_queue: int = 4096,
+        fsync: bool = True,
+    ) -> None:
+        if not flush_interval_s > 0:
+            raise ValidationError(
+                f"flush_interval_s = {flush_interval_s} must be > 0", field="flush_interval_s"
+            )
+        self.run_dir = Path(run_dir)
+        self.flush_interval_s = float(flush_interval_s)
+        self._max_queue = int(max_queue)
+        self._fsync = bool(fsync)
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._closed = False
+        self._close_lock = threading.Lock()
+        # Status, written by the writer thread only.
+        self._error: str | None = None
+        self._run_id: str | None = None
+        self._dropped_samples = 0
+        self._samples_written = 0
+        self._runs_completed = 0
+        self._runs_failed = 0
+        self._thread = threading.Thread(target=self._main, name="lsctl-recorder", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------ caller side
+
+    def start_run(
+        self, run_id: str, metadata: dict[str, Any], *, time_origin_ns: int | None = None
+    ) -> None:
+        """Begin a run; a run still open is first closed as incomplete.
+
+        Parameters
+        ----------
+        run_id : str
+            Safe file name (:func:`common.wire.validate_run_id`).
+        metadata : dict
+            ``lsctl.run`` metadata (:data:`common.runformat.RUN_METADATA_KEYS`); values
+            are strings (numbers and booleans are converted, None becomes "").
+        time_origin_ns : int, optional
+            Unix time [ns] of sample time ``t_s = 0``; MCAP log times are
+            ``time_origin_ns + t_s * 1e9``. Default: anchored to the wall clock at
+            the first sample (pass it for bit-identical files from identical input).
+
+        Raises
+        ------
+        ValidationError
+            An unsafe run id or a metadata value that is not a scalar.
+        """
+        validate_run_id(run_id)
+        meta = _as_metadata(metadata)
+        meta["run_id"] = run_id
+        meta.setdefault("format_version", str(rf.FORMAT_VERSION))
+        self._put(("start", run_id, meta, time_origin_ns))
+
+    def write(self, samples: np.ndarray) -> None:
+        """Enqueue a batch of samples (:data:`common.wire.SAMPLE_DTYPE`, copied).
+
+        Never blocks: when the writer is ``max_queue`` batches behind, the batch is dropped.
+        """
+        if not isinstance(samples, np.ndarray) or samples.dtype != SAMPLE_DTYPE:
+            raise ValidationError(
+                f"samples must be an array of SAMPLE_DTYPE, got "
+                f"{getattr(samples, 'dtype', type(samples).__name__)}",
+                field="samples",
+            )
+        if len(samples) == 0:
+            return
+        if self._closed or self._queue.qsize() >= self._max_queue:
+            self._dropped_samples += len(samples)
+            return
+        self._queue.put(("samples", np.array(samples, copy=True).reshape(-1)))
+
+    def event(self, event: dict) -> None:
+        """Enqueue one ``/events`` message: ``{"t_s": float, "type": str, ...}``.
+
+        Raises
+        ------
+        ValidationError
+            ``type`` is not a string or ``t_s`` not a finite number.
+        """
+        if not isinstance(event, dict) or not isinstance(event.get("type"), str):
+            raise ValidationError("event must be a dict with a string 'type'", field="type")
+        t_s = event.get("t_s")
+        if isinstance(t_s, bool) or not isinstance(t_s, int | float) or not np.isfinite(t_s):
+            raise ValidationError(f"event t_s = {t_s!r} must be a finite number", field="t_s")
+        # Values are never refused: NaN/Inf become null, unknown objects their str().
+        data = json.dumps(
+            _finite_json(event), separators=(",", ":"), allow_nan=False, default=str
+        ).encode()
+        self._put(("event", float(t_s), data))
+
+    def finish_run(self, *, complete: bool = True, reason: str = "") -> None:
+        """Close the run: rename it to ``<run_id>.mcap`` and write its index entry.
+
+        ``complete=False`` (with a ``reason``) marks a recording that ended early
+        (a fault, an abort); the file is still closed and listed with its SHA-256.
+        """
+        self._put(("finish", bool(complete), str(reason)))
+
+    def status(self) -> dict:
+        """``{"ok", "error", "run_dir", "writing", "run_id", "queue_depth", "free_bytes",
+        "dropped_samples", "samples_written", "runs_completed", "runs_failed"}``."""
+        try:
+            free_bytes: int | None = shutil.disk_usage(self.run_dir).free
+        except OSError:
+            free_bytes = None
+        return {
+            "ok": self._error is None,
+            "error": self._error,
+            "run_dir": str(self.run_dir),
+            "writing": self._run_id is not None,
+            "run_id": self._run_id,
+            "queue_depth": self._queue.qsize(),
+            "free_bytes": free_bytes,
+            "dropped_samples": self._dropped_samples,
+            "samples_written": self._samples_written,
+            "runs_completed": self._runs_completed,
+            "runs_failed": self._runs_failed,
+        }
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Write out everything queued, close an open run as incomplete, join. Idempotent."""
+        with self._close_lock:
+            if not self._closed:
+                self._closed = True
+                self._queue.put(("close",))
+        self._thread.join(timeout_s)
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _put(self, item: tuple) -> None:
+        if not self._closed:
+            self._queue.put(item)
+
+    # ------------------------------------------------------------------ writer thread
+
+    def _main(self) -> None:
+        run: _Run | None = None
+        while True:
+            try:
+                item = self._queue.get(timeout=self._idle_timeout_s(run))
+            except queue.Empty:
+                run = self._guard(run, self._flush_if_idle, run)
+                continue
+            kind = item[0]
+            if kind == "samples":
+                run = self._guard(run, self._on_samples, run, item[1])
+            elif kind == "event":
+                run = self._guard(run, self._on_event, run, item[1], item[2])
+            elif kind == "start":
+                if run is not None:
+                    self._guard(run, self._finish, run, False, f"superseded by run {item[1]}")
+                run = self._start(*item[1:])
+            elif kind == "finish":
+                if run is not None:
+                    self._guard(run, self._finish, run, item[1], item[2])
+                run = None
+            elif kind == "close":
+                if run is not None:
+                    self._guard(run, self._finish, run, False, "recorder closed")
+                self._run_id = None
+                return
+            self._run_id = run.run_id if run is not None else None
+
+    def _idle_timeout_s(self, run: _Run | None) -> float | None:
+        if run is None or not run.pending:
+            return None if run is None else self.flush_interval_s
+        waited_s = time.monotonic() - run.last_flush_wall_s
+        return max(0.0, self.flush_interval_s - waited_s)
+
+    def _guard(self, run: _Run | None, fn, *args) -> _Run | None:
+        """Run one writer step; an error drops the run as incomplete, never the thread."""
+        if run is None:
+            return None
+        try:
+            fn(*args)
+            return run
+        except Exception as err:  # the writer thread must survive anything
+            self._fail(run, err)
+            return None
+
+    def _start(self, run_id: str, metadata: dict[str, str], origin_ns: int | None) -> _Run | None:
+        run = _Run(
+            run_id=run_id,
+            metadata=metadata,
+            part_path=self.run_dir / f"{run_id}{rf.PART_SUFFIX}",
+            final_path=self.run_dir / f"{run_id}{rf.RUN_SUFFIX}",
+            created_s=time.time(),
+            origin_ns=origin_ns,
+            last_flush_wall_s=time.monotonic(),
+        )
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            if run.final_path.exists():
+                raise FileExistsError(f"run {run_id} already exists: {run.final_path}")
+            run.file = _HashingFile(run.part_path)
+            run.writer = _open_writer(run)
+            run.file.flush()
+        except Exception as err:
+            self._fail(run, err)
+            return None
+        self._error = None
+        return run
+
+    def _on_samples(self, run: _Run, samples: np.ndarray) -> None:
+        assert run.writer is not None
+        t0_s = float(samples["t_s"][0])
+        log_ns = run.log_time_ns(t0_s)
+        run.writer.add_message(
+            run.channels[rf.TOPIC_BATCH],
+            log_time=log_ns,
+            data=encode_batch(samples),
+            publish_time=log_ns,
+            sequence=run.batch_seq,
+        )
+        run.batch_seq += 1
+        if not run.pending:
+            run.pending_t0_s = t0_s
+        run.pending.append(samples)
+        run.samples += len(samples)
+        run.last_t_s = float(samples["t_s"][-1])
+        if run.last_t_s - run.pending_t0_s >= _FLUSH_FILL * self.flush_interval_s:
+            self._flush(run)
+
+    def _on_event(self, run: _Run, t_s: float, data: bytes) -> None:
+        assert run.writer is not None
+        log_ns = run.log_time_ns(t_s)
+        run.writer.add_message(
+            run.channels[rf.TOPIC_EVENTS],
+            log_time=log_ns,
+            data=data,
+            publish_time=log_ns,
+            sequence=run.event_seq,
+        )
+        run.event_seq += 1
+
+    def _flush_if_idle(self, run: _Run) -> None:
+        if run.pending and time.monotonic() - run.last_flush_wall_s >= self.flush_interval_s:
+            self._flush(run)
+
+    def _flush(self, run: _Run) -> None:
+        """Write the interval's /batch chunk, then its /samples chunk, then fsync."""
+        assert run.writer is not None and run.file is not None
+        run.writer.flush()  # the /batch (and /events) chunk
+        samples_id = run.channels[rf.TOPIC_SAMPLES]
+        for batch in run.pending:
+            for start in range(0, len(batch), _JSON_SLICE):
+                part = batch[start : start + _JSON_SLICE]
+                times_ns = _log_times_ns(run, part["t_s"])
+                for log_ns, data in zip(times_ns, _samples_json(part), strict=True):
+                    run.writer.add_message(
+                        samples_id,
+                        log_time=log_ns,
+                        data=data,
+                        publish_time=log_ns,
+                        sequence=run.sample_seq,
+                    )
+                    run.sample_seq += 1
+                time.sleep(0)  # offer the GIL to the real-time loop between slices
+        run.writer.flush()  # the /samples chunk
+        if self._fsync:
+            run.file.sync()
+        self._samples_written += sum(len(b) for b in run.pending)
+        run.pending.clear()
+        run.last_flush_wall_s = time.monotonic()
+
+    def _finish(self, run: _Run, complete: bool, reason: str) -> None:
+        assert run.writer is not None and run.file is not None
+        if run.pending:
+            self._flush(run)
+        run.writer.add_metadata(
+            rf.RUN_END_METADATA_NAME,
+            {"complete": "true" if complete else "false", "reason": reason},
+        )
+        run.writer.finish()
+        run.file.sync()
+        run.file.close()
+        os.replace(run.part_path, run.final_path)
+        _fsync_dir(self.run_dir)
+        entry = {
+            "run_id": run.run_id,
+            "size_bytes": run.file.size_bytes,
+            "sha256": run.file.sha256.hexdigest(),
+            "complete": True,
+            "recovered": False,
+            "truncated": not complete,
+            "reason": reason,
+            "samples": run.samples,
+            "move_id": run.metadata.get("move_id", ""),
+            "tag": run.metadata.get("tag", ""),
+            "stage_id": run.metadata.get("stage_id", ""),
+            "created_s": run.created_s,
+        }
+        write_index_entry(self.run_dir, entry)
+        self._runs_completed += 1
+
+    def _fail(self, run: _Run, err: BaseException) -> None:
+        """Drop the run as incomplete: close what can be closed, keep the ``.part``."""
+        text = f"run {run.run_id}: {type(err).__name__}: {err}"
+        self._error = text
+        self._runs_failed += 1
+        if run.file is not None:
+            with contextlib.suppress(Exception):
+                run.file.close()
+        if run.final_path.exists():  # never overwrite the entry of a finished run
+            return
+        with contextlib.suppress(Exception):
+            entry = {
+                "run_id": run.run_id,
+                "size_bytes": run.file.size_bytes if run.file else 0,
+                "sha256": None,
+                "complete": False,
+                "recovered": False,
+                "truncated": True,
+                "reason": text,
+                "samples": run.samples,
+                "move_id": run.metadata.get("move_id", ""),
+                "tag": run.metadata.get("tag", ""),
+                "stage_id": run.metadata.get("stage_id", ""),
+                "created_s": run.created_s,
+            }
+            write_index_entry(self.run_dir, entry)
+
+
+def write_index_entry(run_dir: Path, entry: dict) -> Path:
+    """Atomically write the sidecar index entry ``<run_id>.json`` of a run.
+
+    Parameters
+    ----------
+    run_dir : Path
+        Directory of the run files.
+    entry : dict
+        At least ``run_id``; as listed by :meth:`target.runstore.RunIndex.list`.
+
+    Returns
+    -------
+    Path
+        The entry's path.
+    """
+    run_id = validate_run_id(entry["run_id"])
+    path = Path(run_dir) / f"{run_id}{rf.INDEX_SUFFIX}"
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(entry, f, indent=1, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def _open_writer(run: _Run) -> Writer:
+    assert run.file is not None
+    writer = Writer(run.file, compression=CompressionType.ZSTD, chunk_size=4 * 1024 * 1024)
+    writer.start(profile=rf.PROFILE, library="lsctl")
+    writer.add_metadata(rf.RUN_METADATA_NAME, run.metadata)
+    schemas = {
+        rf.TOPIC_SAMPLES: (rf.SAMPLE_SCHEMA_NAME, rf.JSON_SCHEMA_ENCODING, rf.SAMPLE_SCHEMA),
+        rf.TOPIC_BATCH: (rf.BATCH_SCHEMA_NAME, rf.BATCH_SCHEMA_ENCODING, rf.BATCH_SCHEMA),
+        rf.TOPIC_EVENTS: (rf.EVENT_SCHEMA_NAME, rf.JSON_SCHEMA_ENCODING, rf.EVENT_SCHEMA),
+        rf.TOPIC_RUN: (rf.RUN_INFO_SCHEMA_NAME, rf.JSON_SCHEMA_ENCODING, rf.RUN_INFO_SCHEMA),
+    }
+    for topic, (name, encoding, schema) in schemas.items():
+        schema_id = writer.register_schema(name, encoding, rf.schema_bytes(schema))
+        message_encoding = rf.BATCH_MESSAGE_ENCODING if topic == rf.TOPIC_BATCH else "json"
+        run.channels[topic] = writer.register_channel(topic, message_encoding, schema_id)
+    info = {**run.metadata, "sample_fields": list(SAMPLE_FIELDS)}
+    log_ns = run.origin_ns or 0
+    writer.add_message(
+        run.channels[rf.TOPIC_RUN],
+        log_time=log_ns,
+        data=json.dumps(info, separators=(",", ":")).encode(),
+        publish_time=log_ns,
+    )
+    # The schemas, channels and /run go out at once, so a crash keeps them.
+    writer.flush()
+    return writer
+
+
+def _as_metadata(metadata: dict[str, Any]) -> dict[str, str]:
+    if not isinstance(metadata, dict):
+        raise ValidationError("metadata must be a dict of strings", field="metadata")
+    out: dict[str, str] = {}
+    for key, value in metadata.items():
+        if not isinstance(key, str):
+            raise ValidationError(f"metadata key {key!r} must be a string", field="metadata")
+        if value is None:
+            out[key] = ""
+        elif isinstance(value, bool):
+            out[key] = "true" if value else "false"
+        elif isinstance(value, str | int | float):
+            out[key] = str(value)
+        else:
+            raise ValidationError(
+                f"metadata[{key!r}] is a {type(value).__name__}; give a string (YAML/JSON text)",
+                field=f"metadata.{key}",
+            )
+    return out
+
+
+def _finite_json(obj: Any) -> Any:
+    """``obj`` with non-finite floats replaced by None (JSON has no NaN)."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): _finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite_json(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return _finite_json(obj.item())
+    return obj
+
+
+def _log_times_ns(run: _Run, t_s: np.ndarray) -> list[int]:
+    first = run.log_time_ns(float(t_s[0]))  # anchors the origin if needed
+    assert run.origin_ns is not None
+    t = np.where(np.isfinite(t_s), t_s, t_s[0] if np.isfinite(t_s[0]) else 0.0)
+    times = np.round(t.astype(np.float64) * 1e9).astype(np.int64) + run.origin_ns
+    times[0] = first
+    return np.maximum(times, 0).tolist()
+
+
+def _samples_json(samples: np.ndarray) -> list[bytes]:
+    """One compact JSON object per sample; non-finite values become ``null``."""
+    columns = []
+    for name in SAMPLE_FIELDS:
+        col = samples[name]
+        if col.dtype.kind == "f":
+            text = list(map(repr, col.tolist()))
+            bad = np.flatnonzero(~np.isfinite(col))
+            for i in bad.tolist():
+                text[i] = "null"
+        else:
+            text = list(map(str, col.tolist()))
+        columns.append(text)
+    return [(_SAMPLE_FMT % row).encode() for row in zip(*columns, strict=True)]
+
+
+def _fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
