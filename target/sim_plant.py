@@ -41,7 +41,7 @@ __all__ = [
 UNLOADED_TIP_MASS_KG = 1.481
 
 #: Sensor faults :meth:`SimPlant.inject_fault` accepts.
-FAULT_KINDS = ("encoder-glitch", "accel-stuck", "nan", "clear")
+FAULT_KINDS = ("encoder-glitch", "accel-stuck", "nan", "over-speed", "clear")
 
 _NOISE_BLOCK = 4096
 
@@ -281,10 +281,13 @@ class SimPlant:
 
         Parameters
         ----------
-        kind : {"encoder-glitch", "accel-stuck", "nan", "clear"}
+        kind : {"encoder-glitch", "accel-stuck", "nan", "over-speed", "clear"}
             ``encoder-glitch``: the count jumps by ``counts`` (and stays offset);
             ``accel-stuck``: the accelerometer repeats its last value;
-            ``nan``: the encoder reads NaN; ``clear``: all faults and the
+            ``nan``: the encoder reads NaN; ``over-speed``: the card latches its
+            over-speed fault as if the limit had been exceeded (the default
+            stage's friction caps the open-loop speed at 10 V near 1.15 m/s,
+            so a real over-speed needs a lighter-friction plant); ``clear``: all faults and the
             over-speed latch cleared (lost counts stay lost).
         counts : int
             Size of the ``encoder-glitch`` jump [counts of ``resolution_m``].
@@ -300,6 +303,9 @@ class SimPlant:
             self._accel_stuck = True
         elif kind == "nan":
             self._nan = True
+        elif kind == "over-speed":
+            self.ok = False
+            self.reason = "encoder over-speed"
         elif kind == "clear":
             self._glitch_counts = 0
             self._nan = False
