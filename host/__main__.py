@@ -1,0 +1,75 @@
+"""``python -m host`` (= ``lsctl host``): serve the REST API with uvicorn.
+
+Flags beat ``LSCTL_*`` environment variables, which beat the config file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from host.core.config import Settings
+
+__all__ = ["main", "serve"]
+
+
+def serve(settings: Settings) -> None:
+    """Run the host until SIGINT/SIGTERM (one process, no worker fork).
+
+    Parameters
+    ----------
+    settings : host.core.config.Settings
+    """
+    import uvicorn
+
+    from host.api.main import create_app
+
+    logging.basicConfig(
+        level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    uvicorn.run(
+        create_app(settings),
+        host=settings.bind_host,
+        port=settings.port,
+        log_level=settings.log_level,
+        access_log=False,
+        timeout_graceful_shutdown=3,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse flags, load settings, serve. Returns the exit code."""
+    from common.errors import LsctlError
+    from host.core.config import load_settings
+
+    parser = argparse.ArgumentParser(prog="python -m host", description=__doc__)
+    parser.add_argument("--config", help="YAML settings file (LSCTL_CONFIG)")
+    parser.add_argument("--bind", dest="bind_host", help="bind address (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, help="HTTP port (default 8000)")
+    parser.add_argument("--zenoh", help="Zenoh endpoint(s) to connect to, comma-separated")
+    parser.add_argument("--data-dir", help="registry, runs and reports live here")
+    parser.add_argument("--host-id", help="id of this host's liveliness token")
+    parser.add_argument("--log-level", help="debug | info | warning")
+    args = parser.parse_args(argv)
+    try:
+        settings = load_settings(
+            args.config,
+            bind_host=args.bind_host,
+            port=args.port,
+            zenoh=args.zenoh,
+            data_dir=args.data_dir,
+            host_id=args.host_id,
+            log_level=args.log_level,
+        )
+    except LsctlError as err:
+        print(f"error: {err.message}", file=sys.stderr)
+        return 2
+    serve(settings)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

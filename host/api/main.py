@@ -1,0 +1,171 @@
+"""Build the host's FastAPI app: :func:`create_app` (and nothing else happens here).
+
+The lifespan opens the Zenoh session (in a worker thread, after any fork the
+server may do) and builds the services; errors map to status codes in one
+place: ValidationError 422, NotFoundError 404, StateError 409,
+LsctlTimeoutError 504, any other LsctlError 400. A body is always
+``{"detail": {"type", "message", "field"}}``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from common import __version__
+from common.errors import (
+    LsctlError,
+    LsctlTimeoutError,
+    NotFoundError,
+    StateError,
+    ValidationError,
+)
+from host.api.deps import Services
+from host.api.routes import ROUTERS
+from host.core.config import Settings, token_file
+from host.core.security import BodySizeLimitMiddleware, ensure_token
+from host.moves import MoveTracker
+from host.registry import Registry
+from host.runstore import RunStore
+from host.telemetry import TelemetryHub
+from host.zenoh_client import ZenohClient
+
+__all__ = ["create_app", "error_status"]
+
+log = logging.getLogger("lsctl.host")
+
+STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
+
+
+def error_status(err: LsctlError) -> int:
+    """HTTP status of an lsctl error."""
+    if isinstance(err, NotFoundError):
+        return 404
+    if isinstance(err, StateError):
+        return 409
+    if isinstance(err, LsctlTimeoutError):
+        return 504
+    if isinstance(err, ValidationError):
+        return 422
+    return 400
+
+
+def _request_error(err: RequestValidationError) -> dict:
+    parts, first = [], None
+    for e in err.errors():
+        loc = [str(p) for p in e.get("loc", ()) if p not in ("body", "query", "path")]
+        where = ".".join(loc) or "body"
+        first = first or where
+        if e.get("type") == "extra_forbidden":
+            text = "unknown key"
+        elif e.get("type") == "missing":
+            text = "field required"
+        else:
+            text = str(e.get("msg", "invalid")).removeprefix("Value error, ")
+            ctx = e.get("ctx") or {}
+            bound = {
+                k: v
+                for k, v in ctx.items()
+                if k in ("gt", "ge", "lt", "le", "pattern", "max_length", "min_length")
+            }
+            if bound and not any(str(v) in text for v in bound.values()):
+                text += f" ({', '.join(f'{k} {v}' for k, v in bound.items())})"
+        if e.get("type") != "missing" and "input" in e and not isinstance(e["input"], dict):
+            text += f", got {e['input']!r}"[:120]
+        parts.append(f"{where}: {text}")
+    return {"type": "ValidationError", "message": "; ".join(parts), "field": first}
+
+
+def create_app(settings: Settings) -> FastAPI:
+    """The host's ASGI app for ``settings`` (build a fresh one per server or test).
+
+    Parameters
+    ----------
+    settings : Settings
+        Bind address, Zenoh endpoints, data directory, token, limits.
+    """
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        import asyncio
+
+        data_dir = Path(settings.data_dir)
+        data_dir.mkdir(parents=True, exist_ok=True)
+        configured = settings.token.get_secret_value() if settings.token else None
+        token = ensure_token(configured, token_file(data_dir))
+        if configured is None:
+            log.info("no token configured: the token is in %s", token_file(data_dir))
+        zenoh = ZenohClient(
+            settings.zenoh,
+            settings.host_id,
+            offline_after_s=settings.offline_after_s,
+            command_timeout_s=settings.command_timeout_s,
+        )
+        hub = TelemetryHub(settings.telemetry_rate_hz)
+        hub.bind(asyncio.get_running_loop())
+        zenoh.subscribe("telemetry", hub.on_batch)
+        registry = Registry(data_dir / "registry")
+        runs = RunStore(data_dir, zenoh)
+        moves = MoveTracker(
+            zenoh,
+            registry,
+            runs,
+            run_wait_s=settings.run_wait_s,
+            deploy_timeout_s=settings.deploy_timeout_s,
+        )
+        await zenoh.start()
+        app.state.services = Services(settings, token, zenoh, registry, runs, moves, hub)
+        try:
+            yield
+        finally:
+            app.state.services = None
+            await moves.close()
+            await zenoh.stop()
+
+    app = FastAPI(
+        title="lsctl host",
+        version=__version__,
+        description="Upload controllers and input shapers, start moves on servo stages, "
+        "pull and analyse their runs. Mutating endpoints need `Authorization: Bearer <token>`.",
+        lifespan=lifespan,
+    )
+    app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_body_bytes)
+
+    @app.exception_handler(LsctlError)
+    async def _lsctl_error(_request: Request, err: LsctlError) -> JSONResponse:
+        return JSONResponse({"detail": err.to_dict()}, status_code=error_status(err))
+
+    @app.exception_handler(RequestValidationError)
+    async def _bad_request(_request: Request, err: RequestValidationError) -> JSONResponse:
+        return JSONResponse({"detail": _request_error(err)}, status_code=422)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(_request: Request, err: Exception) -> JSONResponse:
+        log.exception("unexpected error")
+        return JSONResponse(
+            {
+                "detail": {
+                    "type": type(err).__name__,
+                    "message": f"internal error: {err}",
+                    "field": None,
+                }
+            },
+            status_code=500,
+        )
+
+    for router in ROUTERS:
+        app.include_router(router)
+
+    @app.get("/", include_in_schema=False)
+    async def index() -> FileResponse:
+        return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
+
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    return app

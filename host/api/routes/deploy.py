@@ -1,0 +1,47 @@
+"""``POST /deploy``: activate registry objects on a target, all or nothing."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from host.api.deps import AuthDep, RegistryDep, SettingsDep, ZenohDep
+from host.api.schemas import DeployIn, DeployOut, ErrorOut
+from host.deploy import deploy as deploy_to_target
+
+__all__ = ["router"]
+
+router = APIRouter(tags=["deploy"])
+_ERRORS = {
+    401: {"model": ErrorOut},
+    403: {"model": ErrorOut},
+    404: {"model": ErrorOut},
+    409: {"model": ErrorOut},
+    422: {"model": ErrorOut},
+    504: {"model": ErrorOut},
+}
+
+
+@router.post("/deploy", response_model=DeployOut, responses=_ERRORS)
+async def deploy(
+    body: DeployIn,
+    _auth: AuthDep,
+    zenoh: ZenohDep,
+    registry: RegistryDep,
+    settings: SettingsDep,
+) -> DeployOut:
+    """Validate controller/shaper/plant (stability against the plant that will be
+    active) and send one ``cmd/deploy``; a refusal changes nothing."""
+    stage = zenoh.resolve(body.target)
+    status = await zenoh.command(stage, "status", {})
+    result = await deploy_to_target(
+        zenoh,
+        registry,
+        stage,
+        status,
+        controller=body.controller,
+        shaper=body.shaper,
+        plant=body.plant,
+        clear_shaper=body.clear_shaper,
+        timeout_s=settings.deploy_timeout_s,
+    )
+    return DeployOut(target=stage, active=result.get("active", result))

@@ -1,0 +1,87 @@
+"""``GET /status`` and the state commands ``POST /stop``, ``/estop``, ``/reset``."""
+
+from __future__ import annotations
+
+import asyncio
+
+from fastapi import APIRouter, Query
+
+from common.errors import LsctlError, StateError
+from host.api.deps import AuthDep, ZenohDep
+from host.api.schemas import CommandOut, ErrorOut, EstopOut, StatusOut, TargetIn
+
+__all__ = ["router"]
+
+router = APIRouter(tags=["status"])
+
+TargetQuery = Query(None, description="stage id; may be omitted when one target is online")
+_ERRORS = {
+    401: {"model": ErrorOut},
+    403: {"model": ErrorOut},
+    404: {"model": ErrorOut},
+    409: {"model": ErrorOut},
+    422: {"model": ErrorOut},
+}
+
+
+def _target(query: str | None, body: TargetIn | None) -> str | None:
+    return query if query is not None else (body.target if body is not None else None)
+
+
+@router.get("/status", response_model=StatusOut, responses=_ERRORS)
+async def get_status(zenoh: ZenohDep, target: str | None = TargetQuery) -> StatusOut:
+    """The target's status, asked for now (``cmd/status``)."""
+    stage = zenoh.resolve(target)
+    return StatusOut(**await zenoh.command(stage, "status", {}))
+
+
+@router.post("/stop", response_model=CommandOut, responses=_ERRORS)
+async def stop(
+    _auth: AuthDep,
+    zenoh: ZenohDep,
+    body: TargetIn | None = None,
+    target: str | None = TargetQuery,
+) -> CommandOut:
+    """Controlled stop of the move in progress (it ends ``aborted``)."""
+    stage = zenoh.resolve(_target(target, body))
+    return CommandOut(target=stage, result=await zenoh.command(stage, "stop", {}))
+
+
+@router.post("/reset", response_model=CommandOut, responses=_ERRORS)
+async def reset(
+    _auth: AuthDep,
+    zenoh: ZenohDep,
+    body: TargetIn | None = None,
+    target: str | None = TargetQuery,
+) -> CommandOut:
+    """Leave FAULT (back to ACTIVE, holding the current position)."""
+    stage = zenoh.resolve(_target(target, body))
+    return CommandOut(target=stage, result=await zenoh.command(stage, "reset", {}))
+
+
+@router.post("/estop", response_model=EstopOut, responses=_ERRORS)
+async def estop(
+    _auth: AuthDep,
+    zenoh: ZenohDep,
+    body: TargetIn | None = None,
+    target: str | None = TargetQuery,
+) -> EstopOut:
+    """E-stop: FAULT, output 0, amplifier off. Without ``target``: every online target."""
+    name = _target(target, body)
+    if name is not None:
+        stages = [zenoh.resolve(name)]
+    else:
+        stages = sorted(s for s, t in zenoh.targets.items() if t.online)
+        if not stages:
+            raise StateError("no target is online", field="target")
+    results = await asyncio.gather(
+        *(zenoh.command(s, "estop", {}) for s in stages), return_exceptions=True
+    )
+    out = []
+    for stage, res in zip(stages, results, strict=True):
+        if isinstance(res, LsctlError):
+            raise res
+        if isinstance(res, BaseException):
+            raise res
+        out.append(CommandOut(target=stage, result=res))
+    return EstopOut(targets=out)

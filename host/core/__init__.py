@@ -1,0 +1,1 @@
+"""Host infrastructure: settings and request security."""

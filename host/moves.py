@@ -1,0 +1,327 @@
+"""Move tracker: start moves on targets and follow them to their end.
+
+``POST /moves`` -> :meth:`MoveTracker.start`: the request is checked against
+the target (online, not FAULT, no move running) and its limits (through
+:func:`common.profiles.make_profile`); when it names a shaper other than the
+one deployed, that shaper is deployed first; then ``cmd/move`` is sent and the
+move is ``running``. The tracker follows the target's status: ``last_move``
+with this move's id ends it. A target that goes offline during a move fails
+the move with the reason. A finished move's run is pulled into the run store
+and its metrics computed by the pipeline before the move shows ``done`` (while
+that happens ``phase`` says ``transferring`` / ``analyzing``).
+
+States: ``queued`` (accepted by the host, not yet by the target), ``running``,
+``done``, ``failed``, ``aborted``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import math
+import secrets
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from common.errors import LsctlError, NotFoundError, StateError
+from common.schemas import MoveCommand, MoveRequest
+from host.deploy import deploy, known_limits
+from host.registry import Registry
+from host.runstore import RunStore
+from host.zenoh_client import ZenohClient
+
+__all__ = ["MOVE_STATES", "MoveRecord", "MoveTracker", "compute_metrics"]
+
+log = logging.getLogger("lsctl.host.moves")
+
+MOVE_STATES = ("queued", "running", "done", "failed", "aborted")
+_TERMINAL = ("done", "failed", "aborted")
+
+
+@dataclass
+class MoveRecord:
+    """One move as the host follows it."""
+
+    id: str
+    target: str
+    request: dict[str, Any]
+    state: str = "queued"
+    phase: str = ""  # running: moving | transferring | analyzing
+    run_id: str | None = None
+    reason: str = ""
+    created_s: float = field(default_factory=time.time)
+    started_s: float | None = None
+    ended_s: float | None = None
+    duration_s: float | None = None  # the profile's duration [s]
+    metrics: dict[str, Any] | None = None
+    run_stored: bool = False
+    run_error: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form of ``GET /moves/{id}``."""
+        return asdict(self)
+
+
+def compute_metrics(path: str) -> dict[str, Any]:
+    """Move metrics of one run file via the pipeline (runs in a worker thread).
+
+    Returns
+    -------
+    dict
+        ``pipelines.metrics.move_metrics`` output with non-finite values as None.
+    """
+    from pipelines.io import load_run
+    from pipelines.metrics import move_metrics
+
+    loaded = load_run(path)  # (samples, metadata[, events])
+    df, meta = loaded[0], loaded[1]
+    return _jsonable(move_metrics(df, meta))
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, bool) or obj is None or isinstance(obj, str):
+        return obj
+    try:
+        value = float(obj)
+    except (TypeError, ValueError):
+        return str(obj)
+    if isinstance(obj, int) or (hasattr(obj, "dtype") and obj.dtype.kind in "iu"):
+        return int(obj)
+    return value if math.isfinite(value) else None
+
+
+class MoveTracker:
+    """Starts and follows moves; keeps the last ``keep`` of them in memory.
+
+    Parameters
+    ----------
+    zenoh : ZenohClient
+    registry : Registry
+    runs : RunStore
+    run_wait_s : float
+        How long a finished run may take to be listed complete by the target [s].
+    """
+
+    def __init__(
+        self,
+        zenoh: ZenohClient,
+        registry: Registry,
+        runs: RunStore,
+        *,
+        run_wait_s: float = 20.0,
+        deploy_timeout_s: float = 30.0,
+        keep: int = 1000,
+    ) -> None:
+        self.zenoh = zenoh
+        self.registry = registry
+        self.runs = runs
+        self.run_wait_s = run_wait_s
+        self.deploy_timeout_s = deploy_timeout_s
+        self.moves: collections.OrderedDict[str, MoveRecord] = collections.OrderedDict()
+        self._keep = keep
+        self._tasks: set[asyncio.Task] = set()
+        self._busy: dict[str, str] = {}  # stage -> id of the move being started or run
+        zenoh.subscribe("status", self._on_status)
+        zenoh.subscribe("offline", self._on_offline)
+        zenoh.subscribe("online", self._on_online)
+
+    # ------------------------------------------------------------------ API
+
+    def get(self, move_id: str) -> MoveRecord:
+        """The move ``move_id``; NotFoundError if unknown."""
+        rec = self.moves.get(move_id)
+        if rec is None:
+            raise NotFoundError(f"move {move_id!r} is unknown to this host", field="id")
+        return rec
+
+    async def start(self, req: MoveRequest) -> MoveRecord:
+        """Validate a move request, deploy its shaper if needed, and start it.
+
+        Raises
+        ------
+        StateError
+            Target offline, in FAULT, not ACTIVE, or busy with another move.
+        LimitError, ValidationError
+            The move would break the target's limits or is malformed.
+        NotFoundError
+            Unknown target or shaper.
+        """
+        from common.profiles import make_profile
+
+        stage = self.zenoh.resolve(req.target)
+        if stage in self._busy:
+            raise StateError(
+                f"target {stage!r} is busy with move {self._busy[stage]!r}", field="target"
+            )
+        move_id = f"m{secrets.token_hex(6)}"
+        self._busy[stage] = move_id
+        try:
+            status = await self.zenoh.command(stage, "status", {})
+            _check_state(stage, status)
+            start_m = status.get("position_m")
+            start_m = float(start_m) if isinstance(start_m, (int, float)) else 0.0
+            profile = make_profile(req, start_m, known_limits(status))
+            active_shaper = (status.get("active") or {}).get("shaper")
+            if req.shaper is not None and req.shaper != active_shaper:
+                await deploy(
+                    self.zenoh,
+                    self.registry,
+                    stage,
+                    status,
+                    shaper=req.shaper,
+                    timeout_s=self.deploy_timeout_s,
+                )
+            rec = MoveRecord(
+                id=move_id,
+                target=stage,
+                request=req.model_dump(mode="json"),
+                duration_s=float(profile.duration_s),
+            )
+            cmd = MoveCommand(
+                **{**req.model_dump(), "target": stage},
+                move_id=move_id,
+                host_id=self.zenoh.host_id,
+            )
+            result = await self.zenoh.command(stage, "move", cmd.model_dump(mode="json"))
+        except BaseException:
+            self._busy.pop(stage, None)
+            raise
+        rec.state = "running"
+        rec.phase = "moving"
+        rec.run_id = result.get("run_id")
+        rec.started_s = time.time()
+        self._remember(rec)
+        return rec
+
+    # ------------------------------------------------------------------ following (loop thread)
+
+    def _remember(self, rec: MoveRecord) -> None:
+        self.moves[rec.id] = rec
+        while len(self.moves) > self._keep:
+            old_id, old = next(iter(self.moves.items()))
+            if old.state not in _TERMINAL:
+                break
+            del self.moves[old_id]
+
+    def _running_on(self, stage: str) -> list[MoveRecord]:
+        return [
+            r
+            for r in self.moves.values()
+            if r.target == stage and r.state == "running" and r.phase == "moving"
+        ]
+
+    def _on_status(self, stage: str, status: dict[str, Any]) -> None:
+        running = self._running_on(stage)
+        if not running:
+            return
+        last = status.get("last_move") or {}
+        current = (status.get("move") or {}).get("move_id")
+        for rec in running:
+            if last.get("move_id") == rec.id:
+                state = str(last.get("state", "done"))
+                if state not in _TERMINAL:
+                    state = "failed"
+                self._move_ended(rec, state, str(last.get("reason") or ""))
+            elif current != rec.id and status.get("state") == "FAULT":
+                fault = status.get("fault") or {}
+                self._move_ended(rec, "failed", f"target fault: {fault.get('message', fault)}")
+
+    def _on_offline(self, stage: str, reason: str) -> None:
+        for rec in self._running_on(stage):
+            rec.run_error = "the target went offline before the run was transferred"
+            self._finish(rec, "failed", f"target {stage!r} went offline during the move: {reason}")
+
+    def _on_online(self, stage: str, _reason: str) -> None:
+        # Runs a crash or an outage left on the target come over when it is back.
+        self._spawn(self._sync(stage))
+
+    async def _sync(self, stage: str) -> None:
+        await asyncio.sleep(0.5)
+        try:
+            pulled = await self.runs.sync(stage)
+        except LsctlError as err:
+            log.info("run sync with %s: %s", stage, err)
+            return
+        for rec in self.moves.values():
+            if rec.run_id in pulled:
+                rec.run_stored = True
+                rec.run_error = ""
+
+    def _move_ended(self, rec: MoveRecord, state: str, reason: str) -> None:
+        rec.reason = reason
+        rec.ended_s = time.time()
+        rec.phase = "transferring"
+        self._spawn(self._collect(rec, state))
+
+    def _finish(self, rec: MoveRecord, state: str, reason: str | None = None) -> None:
+        if reason is not None:
+            rec.reason = reason
+        rec.ended_s = rec.ended_s or time.time()
+        rec.state = state
+        rec.phase = ""
+        if self._busy.get(rec.target) == rec.id:
+            del self._busy[rec.target]
+
+    def _spawn(self, coro: Any) -> None:
+        task = asyncio.get_running_loop().create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _collect(self, rec: MoveRecord, state: str) -> None:
+        """Pull the run of a finished move, compute its metrics, then end the move."""
+        # The target is free for the next move as soon as its move has ended.
+        if self._busy.get(rec.target) == rec.id:
+            del self._busy[rec.target]
+        try:
+            if rec.run_id:
+                wait_s = self.run_wait_s if state == "done" else min(self.run_wait_s, 5.0)
+                await self.runs.pull(rec.target, rec.run_id, wait_s=wait_s)
+                rec.run_stored = True
+                if state == "done":
+                    rec.phase = "analyzing"
+                    path = str(self.runs.mcap_path(rec.run_id))
+                    try:
+                        rec.metrics = await asyncio.to_thread(compute_metrics, path)
+                        self.runs.update(rec.run_id, metrics=rec.metrics, move_id=rec.id)
+                    except Exception as err:  # the analysis is not the move: report, go on
+                        log.warning("metrics of run %s failed: %s", rec.run_id, err)
+                        rec.run_error = f"metrics failed: {type(err).__name__}: {err}"
+        except LsctlError as err:
+            rec.run_error = f"run not transferred: {err.message}"
+        except Exception as err:
+            log.exception("collecting run %s failed", rec.run_id)
+            rec.run_error = f"run not transferred: {type(err).__name__}: {err}"
+        finally:
+            if rec.state == "running":
+                self._finish(rec, state)
+
+    async def close(self) -> None:
+        """Cancel the background collections (at shutdown)."""
+        for task in list(self._tasks):
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+
+
+def _check_state(stage: str, status: dict[str, Any]) -> None:
+    state = status.get("state")
+    if state == "FAULT":
+        fault = status.get("fault") or {}
+        raise StateError(
+            f"target {stage!r} is in FAULT ({fault.get('code', '?')}: "
+            f"{fault.get('message', '')}); POST /reset first",
+            field="target",
+        )
+    if state != "ACTIVE":
+        raise StateError(f"target {stage!r} is {state}, moves need ACTIVE", field="target")
+    move = status.get("move")
+    if move:
+        raise StateError(
+            f"target {stage!r} is running move {move.get('move_id')!r}; wait or POST /stop",
+            field="target",
+        )

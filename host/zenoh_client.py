@@ -1,0 +1,401 @@
+"""The host's Zenoh side: session, target discovery, status, telemetry, commands.
+
+Threading model: Zenoh runs callbacks on its own threads. They do nothing but
+hand the raw sample to the asyncio loop with ``loop.call_soon_threadsafe`` (status,
+liveliness, query replies) or drop it into a Zenoh ring channel drained by one
+worker thread (telemetry, which arrives at ~50 batches/s per target). Every
+state this module keeps (the target table, pending queries) is touched only on
+the event loop's thread, so it needs no locks. No Zenoh call here blocks the
+loop: opening and closing the session run in a worker thread; ``session.get``
+with a callback handler only enqueues the query.
+
+Presence: a target is online while its liveliness token ``lsctl/<id>/alive``
+exists and, once it has published status, while that status is younger than
+``offline_after_s`` (a SIGSTOPped target keeps its token until the lease runs
+out; the status silence is seen sooner).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from common import wire
+from common.errors import (
+    LsctlError,
+    LsctlTimeoutError,
+    NotFoundError,
+    StateError,
+    ValidationError,
+)
+
+__all__ = ["TargetInfo", "ZenohClient", "session_config"]
+
+log = logging.getLogger("lsctl.host.zenoh")
+
+#: Lease of the host's links [ms]: a hung host is seen by the target within ~1 s.
+LEASE_MS = 1000
+
+
+def session_config(endpoints: list[str]) -> Any:
+    """Zenoh config of the host: peer, no multicast scouting, connect with retry.
+
+    Parameters
+    ----------
+    endpoints : list of str
+        Endpoints to connect to (``tcp/127.0.0.1:7447``): targets or a router.
+    """
+    import zenoh
+
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"peer"')
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "true")
+    cfg.insert_json5("listen/endpoints", "[]")
+    cfg.insert_json5("connect/endpoints", json.dumps(list(endpoints)))
+    # Keep retrying forever (never timeout_ms 0: that disables the reconnect), so a
+    # host started before its target finds it, and finds it again after a restart.
+    cfg.insert_json5(
+        "connect/retry", "{period_init_ms: 200, period_max_ms: 1000, period_increase_factor: 2}"
+    )
+    cfg.insert_json5("connect/exit_on_failure", "false")
+    cfg.insert_json5("transport/link/tx/lease", str(LEASE_MS))
+    return cfg
+
+
+@dataclass
+class TargetInfo:
+    """What the host knows of one target (touched on the event loop only)."""
+
+    stage_id: str
+    alive: bool = False
+    online: bool = False
+    changed_s: float = 0.0  # wall clock of the last online/offline change [s]
+    reason: str = ""  # why it is offline
+    status: dict[str, Any] | None = None
+    status_rx_s: float | None = None  # monotonic time the last status arrived [s]
+
+    def summary(self) -> dict[str, Any]:
+        """JSON form for ``GET /targets``."""
+        st = self.status or {}
+        age = None if self.status_rx_s is None else time.monotonic() - self.status_rx_s
+        return {
+            "id": self.stage_id,
+            "online": self.online,
+            "since_s": self.changed_s,
+            "reason": self.reason,
+            "state": st.get("state"),
+            "position_m": st.get("position_m"),
+            "active": st.get("active") or {},
+            "status_age_s": age,
+        }
+
+
+@dataclass
+class _Pending:
+    future: asyncio.Future
+    chunks: list[bytes] = field(default_factory=list)
+    error: bytes | None = None
+
+
+Listener = Callable[[str, Any], None]
+
+
+class ZenohClient:
+    """One Zenoh session of the host and the target table built from it.
+
+    Parameters
+    ----------
+    endpoints : list of str
+        Zenoh endpoints to connect to.
+    host_id : str
+        Id of this host's liveliness token ``lsctl-host/<host_id>/alive``.
+    offline_after_s : float
+        A target whose status is older than this [s] is shown offline.
+    command_timeout_s : float
+        Default timeout of a command query [s].
+    """
+
+    def __init__(
+        self,
+        endpoints: list[str],
+        host_id: str,
+        *,
+        offline_after_s: float = 1.5,
+        command_timeout_s: float = 5.0,
+    ) -> None:
+        self.endpoints = list(endpoints)
+        self.host_id = wire.validate_stage_id(host_id)
+        self.offline_after_s = float(offline_after_s)
+        self.command_timeout_s = float(command_timeout_s)
+        self.targets: dict[str, TargetInfo] = {}
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._session: Any = None
+        self._decls: list[Any] = []
+        self._worker: threading.Thread | None = None
+        self._watch_task: asyncio.Task | None = None
+        self._listeners: dict[str, list[Listener]] = {
+            "status": [],
+            "online": [],
+            "offline": [],
+            "telemetry": [],
+        }
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def subscribe(self, event: str, fn: Listener) -> None:
+        """Call ``fn(stage_id, data)`` on the event loop for ``event``.
+
+        Events: ``status`` (data: status dict), ``online`` / ``offline`` (data:
+        reason str), ``telemetry`` (data: SAMPLE_DTYPE array, whole batch; runs on
+        the telemetry worker thread, not the loop).
+        """
+        self._listeners[event].append(fn)
+
+    async def start(self) -> None:
+        """Open the session (in a worker thread) and declare token and subscribers."""
+        import zenoh
+
+        self._loop = asyncio.get_running_loop()
+        cfg = session_config(self.endpoints)
+        self._session = await asyncio.to_thread(zenoh.open, cfg)
+        await asyncio.to_thread(self._declare)
+        self._watch_task = asyncio.create_task(self._watch(), name="lsctl-target-watch")
+
+    def _declare(self) -> None:
+        import zenoh
+
+        s = self._session
+        live = s.liveliness()
+        self._decls.append(live.declare_token(wire.host_alive_key(self.host_id)))
+        self._decls.append(
+            live.declare_subscriber(wire.alive_key("*"), self._on_alive, history=True)
+        )
+        self._decls.append(s.declare_subscriber("lsctl/*/status", self._on_status))
+        tele = s.declare_subscriber("lsctl/*/telemetry", zenoh.handlers.RingChannel(256))
+        self._decls.append(tele)
+        self._worker = threading.Thread(
+            target=self._telemetry_worker, args=(tele,), name="lsctl-telemetry", daemon=True
+        )
+        self._worker.start()
+
+    async def stop(self) -> None:
+        """Close the session (in a worker thread); idempotent."""
+        if self._watch_task is not None:
+            self._watch_task.cancel()
+            self._watch_task = None
+        session, self._session = self._session, None
+        if session is None:
+            return
+        await asyncio.to_thread(session.close)  # also ends the telemetry worker's recv()
+        if self._worker is not None:
+            await asyncio.to_thread(self._worker.join, 2.0)
+        self._decls.clear()
+
+    # ------------------------------------------------------------------ callbacks (zenoh threads)
+
+    def _post(self, fn: Callable[..., None], *args: Any) -> None:
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):  # the loop is closing
+                loop.call_soon_threadsafe(fn, *args)
+
+    def _on_alive(self, sample: Any) -> None:
+        import zenoh
+
+        self._post(self._alive_changed, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+    def _on_status(self, sample: Any) -> None:
+        self._post(self._status_received, str(sample.key_expr), sample.payload.to_bytes())
+
+    def _telemetry_worker(self, sub: Any) -> None:
+        while True:
+            try:
+                sample = sub.recv()
+            except Exception:  # the session closed: the channel is empty and closed
+                return
+            try:
+                stage = wire.stage_id_from_key(str(sample.key_expr))
+                batch = wire.decode_batch(sample.payload.to_bytes())
+            except ValidationError as err:
+                log.warning("dropped a telemetry batch: %s", err)
+                continue
+            for fn in self._listeners["telemetry"]:
+                try:
+                    fn(stage, batch)
+                except Exception:  # a listener bug must not end the worker
+                    log.exception("telemetry listener failed")
+
+    # ------------------------------------------------------------------ target table (loop thread)
+
+    def _target(self, stage: str) -> TargetInfo:
+        info = self.targets.get(stage)
+        if info is None:
+            info = self.targets[stage] = TargetInfo(stage_id=stage, changed_s=time.time())
+        return info
+
+    def _alive_changed(self, key: str, alive: bool) -> None:
+        try:
+            stage = wire.stage_id_from_key(key)
+        except ValidationError:
+            return
+        info = self._target(stage)
+        info.alive = alive
+        if alive:
+            info.status_rx_s = None
+            self._set_online(info, True, "")
+        else:
+            self._set_online(info, False, "liveliness token lost (target exited or unreachable)")
+
+    def _status_received(self, key: str, payload: bytes) -> None:
+        try:
+            stage = wire.stage_id_from_key(key)
+            status = wire.decode_json(payload)
+        except ValidationError:
+            return
+        if not isinstance(status, dict):
+            return
+        info = self._target(stage)
+        info.status = status
+        info.status_rx_s = time.monotonic()
+        if info.alive and not info.online:
+            self._set_online(info, True, "")
+        self._emit("status", stage, status)
+
+    def _set_online(self, info: TargetInfo, online: bool, reason: str) -> None:
+        if info.online == online:
+            return
+        info.online = online
+        info.reason = reason
+        info.changed_s = time.time()
+        log.info("target %s %s %s", info.stage_id, "online" if online else "offline", reason)
+        self._emit("online" if online else "offline", info.stage_id, reason)
+
+    def _emit(self, event: str, stage: str, data: Any) -> None:
+        for fn in self._listeners[event]:
+            try:
+                fn(stage, data)
+            except Exception:
+                log.exception("%s listener failed", event)
+
+    async def _watch(self) -> None:
+        period_s = min(0.2, self.offline_after_s / 4)
+        while True:
+            await asyncio.sleep(period_s)
+            now = time.monotonic()
+            for info in list(self.targets.values()):
+                if info.online and info.status_rx_s is not None:
+                    age = now - info.status_rx_s
+                    if age > self.offline_after_s:
+                        self._set_online(
+                            info, False, f"no status for {age:.1f} s (target hung or cut off)"
+                        )
+
+    # ------------------------------------------------------------------ queries
+
+    def resolve(self, target: str | None) -> str:
+        """The stage id a request means; ``None`` = the only online target.
+
+        Raises
+        ------
+        NotFoundError
+            ``target`` names no known target.
+        StateError
+            The target is offline, or no target (or more than one) is online.
+        """
+        if target is None:
+            online = sorted(s for s, t in self.targets.items() if t.online)
+            if len(online) == 1:
+                return online[0]
+            if not online:
+                raise StateError("no target is online; start one (lsctl target)", field="target")
+            raise ValidationError(
+                f"field 'target' is required: {len(online)} targets are online "
+                f"({', '.join(online)})",
+                field="target",
+            )
+        wire.validate_stage_id(target)
+        info = self.targets.get(target)
+        if info is None:
+            known = ", ".join(sorted(self.targets)) or "none"
+            raise NotFoundError(f"target {target!r} is unknown (known: {known})", field="target")
+        if not info.online:
+            raise StateError(f"target {target!r} is offline: {info.reason}", field="target")
+        return target
+
+    async def command(
+        self, stage: str, verb: str, payload: dict | None = None, timeout_s: float | None = None
+    ) -> dict:
+        """Send ``cmd/<verb>`` to a target and return its result.
+
+        Raises
+        ------
+        LsctlError
+            The target's error reply, rebuilt as its lsctl class.
+        LsctlTimeoutError
+            No reply within ``timeout_s``.
+        StateError
+            No target answered (it is not there).
+        """
+        raw = await self.query(
+            wire.cmd_key(stage, verb), wire.encode_json(payload or {}), timeout_s
+        )
+        return wire.decode_reply(raw)
+
+    async def query(self, key: str, payload: bytes, timeout_s: float | None = None) -> bytes:
+        """One Zenoh query resolved into bytes without blocking the loop."""
+        import zenoh
+
+        session = self._session
+        if session is None:
+            raise StateError("the host's Zenoh session is not open")
+        timeout_s = self.command_timeout_s if timeout_s is None else float(timeout_s)
+        loop = asyncio.get_running_loop()
+        pending = _Pending(loop.create_future())
+
+        def on_reply(reply: Any) -> None:  # zenoh thread
+            if reply.ok is not None:
+                pending.chunks.append(reply.ok.payload.to_bytes())
+            else:
+                pending.error = reply.err.payload.to_bytes()
+
+        def on_done() -> None:  # zenoh thread: all replies in (or timed out)
+            self._post(_resolve, pending, key)
+
+        session.get(
+            key,
+            zenoh.handlers.Callback(on_reply, on_done),
+            payload=payload,
+            timeout=timeout_s,
+            target=zenoh.QueryTarget.BEST_MATCHING,
+        )
+        try:
+            return await asyncio.wait_for(pending.future, timeout_s + 1.0)
+        except TimeoutError as err:
+            raise LsctlTimeoutError(f"no reply on {key} within {timeout_s:g} s") from err
+
+
+def _resolve(pending: _Pending, key: str) -> None:
+    if pending.future.done():
+        return
+    if pending.chunks:
+        pending.future.set_result(pending.chunks[0])
+    elif pending.error is not None:
+        text = pending.error.decode("utf-8", "replace")
+        try:
+            wire.decode_reply(pending.error)
+        except LsctlError as err:
+            pending.future.set_exception(err)
+            return
+        pending.future.set_exception(LsctlError(f"error reply on {key}: {text}"))
+    else:
+        pending.future.set_exception(
+            StateError(f"no reply on {key}: the target is not reachable", field="target")
+        )
