@@ -1,0 +1,86 @@
+"""Helpers shared by the recorder, recovery and loader tests: sample arrays and real runs."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+from common.wire import FLAG_BITS, SAMPLE_DTYPE, SAMPLE_FIELDS
+
+__all__ = ["METADATA", "bits", "make_samples", "record_run", "tmpfs"]
+
+METADATA = {
+    "stage_id": "stage1",
+    "move_id": "m1",
+    "tag": "unit-test",
+    "sample_rate_hz": "1000.0",
+    "software_version": "0.1.0",
+    "tip_mass_kg": "1.481",
+    "plant": "kind: plant\nname: table2\n",
+    "controller": "kind: controller\nname: seed-pd\nnum: [2750, -2612.5]\nden: [1, 0]\n",
+    "shaper": "",
+    "move": '{"position_m": 1.0, "profile": "ramp"}',
+}
+
+
+def make_samples(n: int, *, start_seq: int = 0, rate_hz: float = 1000.0, seed: int = 0):
+    """``n`` samples with distinct, awkward values: random floats over many decades,
+    float32 timing fields, flag bits, and NaN ground truth every 7th sample."""
+    rng = np.random.default_rng(seed)
+    out = np.zeros(n, SAMPLE_DTYPE)
+    out["seq"] = np.arange(start_seq, start_seq + n, dtype=np.uint64)
+    out["t_s"] = out["seq"] / rate_hz
+    for name in SAMPLE_FIELDS:
+        if name in ("seq", "t_s", "flags"):
+            continue
+        scale = 10.0 ** rng.integers(-9, 3, n)
+        out[name] = rng.standard_normal(n) * scale
+    out["flags"] = rng.integers(0, 1 << 7, n) | FLAG_BITS["recording"]
+    out["tip_m"][::7] = np.nan
+    out["base_true_m"][3::7] = np.inf
+    return out
+
+
+def record_run(run_dir: Path, run_id: str, samples, *, batch: int = 50, events=(), **finish):
+    """Record ``samples`` as one run with a real Recorder; return the Recorder's status."""
+    from target.recorder import Recorder
+
+    with Recorder(run_dir, fsync=False) as rec:
+        rec.start_run(run_id, METADATA, time_origin_ns=1_700_000_000_000_000_000)
+        for event in events:
+            rec.event(event)
+        for i in range(0, len(samples), batch):
+            rec.write(samples[i : i + batch])
+        rec.finish_run(**finish)
+    return rec.status()
+
+
+def bits(values) -> np.ndarray:
+    """The raw bits of an array (so NaN payloads compare too)."""
+    values = np.ascontiguousarray(values)
+    return values.view(f"u{values.dtype.itemsize}")
+
+
+@contextlib.contextmanager
+def tmpfs(path: Path, options: str):
+    """Mount a tmpfs at ``path`` (root only); yields False when mounting is not possible."""
+    path.mkdir(parents=True, exist_ok=True)
+    if os.geteuid() != 0:
+        yield False
+        return
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)],
+        capture_output=True,
+        check=False,
+    )
+    if done.returncode != 0:
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        subprocess.run(["umount", "-l", str(path)], capture_output=True, check=False)

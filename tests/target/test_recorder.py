@@ -1,0 +1,252 @@
+"""The recorder writes real MCAP files: read back bit-exact, schema-valid, failures reported.
+
+Reference values are the recorded inputs themselves (round trip) and
+hashlib's SHA-256 over the file on disk.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from common import runformat as rf
+from common.errors import ValidationError
+from common.wire import SAMPLE_FIELDS
+from pipelines.io import load_mcap
+from target.recorder import Recorder
+from target.runstore import RunIndex
+from tests._runfiles import METADATA, bits, make_samples, record_run, tmpfs
+
+EVENTS = [
+    {"t_s": 0.0105, "type": "move_start", "move_id": "m1"},
+    {"t_s": 2.5, "type": "fault", "code": "following_error", "value_m": float("nan")},
+]
+
+
+def _complete(run_dir: Path) -> list[dict]:
+    return [r for r in RunIndex(run_dir).list() if r["complete"]]
+
+
+def test_round_trip_is_bit_exact_with_metadata_and_events(tmp_path):
+    samples = make_samples(3217)  # not a multiple of the batch size
+    status = record_run(tmp_path, "stage1-run1", samples, events=EVENTS)
+    assert status["ok"] and status["error"] is None
+    assert status["samples_written"] == len(samples)
+
+    run = load_mcap(tmp_path / "stage1-run1.mcap")
+    assert list(run.samples.columns) == list(SAMPLE_FIELDS)
+    for name in SAMPLE_FIELDS:
+        got = run.samples[name].to_numpy()
+        assert got.dtype == samples.dtype.fields[name][0], name
+        np.testing.assert_array_equal(bits(got), bits(samples[name]), err_msg=name)
+    assert {k: run.metadata[k] for k in METADATA} == METADATA
+    assert run.metadata["run_id"] == run.run_id == "stage1-run1"
+    assert run.metadata["format_version"] == str(rf.FORMAT_VERSION)
+    assert run.end == {"complete": "true", "reason": ""}
+    assert list(run.events["type"]) == ["move_start", "fault"]
+    assert run.events["value_m"].isna().iloc[1]  # NaN became null in the JSON
+
+
+def test_index_entry_sha256_equals_hashlib_over_the_file(tmp_path):
+    record_run(tmp_path, "r-sha", make_samples(2000))
+    path = tmp_path / "r-sha.mcap"
+    want = hashlib.sha256(path.read_bytes()).hexdigest()
+    (entry,) = RunIndex(tmp_path).list()
+    assert entry["sha256"] == want
+    assert entry["size_bytes"] == path.stat().st_size
+    assert entry["complete"] and not entry["recovered"] and not entry["truncated"]
+    assert (entry["move_id"], entry["tag"], entry["samples"]) == ("m1", "unit-test", 2000)
+    assert not (tmp_path / "r-sha.mcap.part").exists()
+
+
+def test_samples_json_validates_against_its_schema_and_matches_batch(tmp_path):
+    samples = make_samples(700)
+    record_run(tmp_path, "r-json", samples, events=EVENTS)
+    rows, by_topic, validators = [], {}, {}
+    with open(tmp_path / "r-json.mcap", "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            by_topic.setdefault(channel.topic, (schema, channel))
+            if channel.message_encoding != "json":
+                continue
+            assert schema.encoding == "jsonschema"  # what Foxglove needs to plot it
+            doc = json.loads(message.data)
+            validators.setdefault(
+                schema.id, jsonschema.Draft202012Validator(json.loads(schema.data))
+            ).validate(doc)
+            if channel.topic == rf.TOPIC_SAMPLES:
+                rows.append(doc)
+                assert message.log_time == 1_700_000_000_000_000_000 + round(doc["t_s"] * 1e9)
+    assert set(by_topic) == {rf.TOPIC_SAMPLES, rf.TOPIC_BATCH, rf.TOPIC_EVENTS, rf.TOPIC_RUN}
+    assert by_topic[rf.TOPIC_SAMPLES][0].name == rf.SAMPLE_SCHEMA_NAME
+    assert by_topic[rf.TOPIC_BATCH][1].message_encoding == rf.BATCH_MESSAGE_ENCODING
+    assert len(rows) == len(samples)
+    for name in SAMPLE_FIELDS:
+        col = samples[name]
+        got = np.array([np.nan if r[name] is None else r[name] for r in rows], dtype=col.dtype)
+        finite = np.isfinite(col) if col.dtype.kind == "f" else np.ones(len(col), bool)
+        np.testing.assert_array_equal(got[finite], col[finite], err_msg=name)
+        assert all(r[name] is None for r, ok in zip(rows, finite, strict=True) if not ok)
+    # A deliberately wrong message is refused by the same schema (the check can fail).
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({**rows[0], "seq": -1}, rf.SAMPLE_SCHEMA)
+
+
+def test_batch_and_samples_live_in_separate_chunks(tmp_path):
+    """So the /batch loader never decompresses the JSON (ARCHITECTURE: fast loading)."""
+    record_run(tmp_path, "r-chunks", make_samples(5000))
+    with open(tmp_path / "r-chunks.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    ids = {ch.topic: ch.id for ch in summary.channels.values()}
+    mixed = [
+        c
+        for c in summary.chunk_indexes
+        if ids[rf.TOPIC_SAMPLES] in c.message_index_offsets and len(c.message_index_offsets) > 1
+    ]
+    assert mixed == []
+    assert summary.statistics.channel_message_counts[ids[rf.TOPIC_BATCH]] == 100
+
+
+def test_finish_incomplete_marks_the_run_truncated(tmp_path):
+    record_run(tmp_path, "r-fault", make_samples(300), complete=False, reason="fault: estop")
+    (entry,) = RunIndex(tmp_path).list()
+    assert entry["complete"] and entry["truncated"] and entry["reason"] == "fault: estop"
+    assert load_mcap(tmp_path / "r-fault.mcap").end == {
+        "complete": "false",
+        "reason": "fault: estop",
+    }
+
+
+def test_flushes_within_the_interval_while_running(tmp_path):
+    """Data reaches the .part file while the run is open, not only at the end."""
+    with Recorder(tmp_path, flush_interval_s=0.2, fsync=False) as rec:
+        rec.start_run("r-live", METADATA)
+        part = tmp_path / "r-live.mcap.part"
+        size0 = None
+        for k in range(8):  # 0.4 s of samples
+            rec.write(make_samples(50, start_seq=50 * k))
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline and rec.status()["samples_written"] < 300:
+            time.sleep(0.01)
+        size0 = part.stat().st_size
+        assert rec.status()["samples_written"] >= 300
+        assert rec.status()["writing"] and rec.status()["run_id"] == "r-live"
+        rec.finish_run()
+    assert size0 > 1000
+    assert len(load_mcap(tmp_path / "r-live.mcap").samples) == 400
+
+
+def test_bad_arguments_raise_but_io_never_does(tmp_path):
+    with Recorder(tmp_path, fsync=False) as rec:
+        with pytest.raises(ValidationError, match="run id"):
+            rec.start_run("../escape", {})
+        with pytest.raises(ValidationError, match="SAMPLE_DTYPE"):
+            rec.write(np.zeros(3))
+        with pytest.raises(ValidationError, match="t_s"):
+            rec.event({"type": "x", "t_s": float("nan")})
+        with pytest.raises(ValidationError, match="metadata"):
+            rec.start_run("ok-id", {"plant": {"not": "a string"}})
+    assert list(tmp_path.iterdir()) == []
+
+
+def _read_only_dir(tmp_path: Path):
+    """A directory even root cannot write: a read-only tmpfs (or chmod when not root)."""
+    path = tmp_path / "ro"
+    if os.geteuid() != 0:
+        path.mkdir()
+        path.chmod(0o555)
+        return path, None
+    ctx = tmpfs(path, "ro,size=1m")
+    if not ctx.__enter__():
+        pytest.skip("cannot mount a read-only tmpfs here")
+    return path, ctx
+
+
+def test_unwritable_run_dir_is_reported_and_calls_keep_working(tmp_path):
+    path, ctx = _read_only_dir(tmp_path)
+    try:
+        with Recorder(path, fsync=False) as rec:
+            rec.start_run("r-ro", METADATA)
+            rec.write(make_samples(100))
+            rec.event({"t_s": 0.0, "type": "move_start"})
+            rec.finish_run()
+            rec.start_run("r-ro2", METADATA)  # still accepted, fails the same way
+            rec.write(make_samples(100))
+            rec.finish_run()
+        status = rec.status()
+        assert not status["ok"]
+        assert "r-ro2" in status["error"]
+        assert any(s in status["error"] for s in ("Read-only", "Permission")), status
+        assert status["runs_failed"] == 2 and status["runs_completed"] == 0
+        assert _complete(path) == []
+    finally:
+        if ctx is not None:
+            ctx.__exit__(None, None, None)
+
+
+def test_disk_full_on_tiny_tmpfs_is_reported_and_yields_no_complete_run(tmp_path):
+    path = tmp_path / "tiny"
+    with tmpfs(path, "size=256k") as mounted:
+        if not mounted:
+            pytest.skip("cannot mount a tmpfs here (needs root)")
+        with Recorder(path, flush_interval_s=0.5, fsync=False) as rec:
+            rec.start_run("r-full", METADATA)
+            samples = make_samples(20_000)  # ~1.8 MB of batches, far over 256 KiB
+            for i in range(0, len(samples), 50):
+                rec.write(samples[i : i + 50])
+            rec.finish_run()
+            rec.start_run("r-after", METADATA)  # calls are still accepted
+            rec.finish_run()
+        status = rec.status()
+        assert not status["ok"] and "No space left" in status["error"], status
+        assert status["runs_failed"] >= 1
+        listed = {r["run_id"]: r for r in RunIndex(path).list()}
+        assert not listed["r-full"]["complete"] and listed["r-full"]["sha256"] is None
+        assert not (path / "r-full.mcap").exists()
+
+
+_FSIZE_CHILD = textwrap.dedent(
+    """
+    import json, resource, signal, sys
+    from pathlib import Path
+    sys.path.insert(0, sys.argv[2])
+    from target.recorder import Recorder
+    from tests._runfiles import METADATA, make_samples
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # get EFBIG instead of being killed
+    resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
+    rec = Recorder(Path(sys.argv[1]), flush_interval_s=0.5, fsync=False)
+    rec.start_run("r-fsize", METADATA)
+    samples = make_samples(20_000)
+    for i in range(0, len(samples), 50):
+        rec.write(samples[i : i + 50])
+    rec.finish_run()
+    rec.close()
+    print(json.dumps(rec.status()))
+    """
+)
+
+
+def test_file_size_limit_in_child_is_reported_and_yields_no_complete_run(tmp_path):
+    root = Path(__file__).resolve().parents[2]
+    done = subprocess.run(
+        [sys.executable, "-c", _FSIZE_CHILD, str(tmp_path), str(root)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    status = json.loads(done.stdout.strip().splitlines()[-1])
+    assert not status["ok"] and "File too large" in status["error"], status
+    assert _complete(tmp_path) == []
+    (entry,) = RunIndex(tmp_path).list()
+    assert entry["run_id"] == "r-fsize" and not entry["complete"]
