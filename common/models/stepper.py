@@ -9,6 +9,14 @@ from common.models.params import PlantParams
 __all__ = ["PlantStepper"]
 
 
+def _selector(row: list[float]) -> int | None:
+    """Index i when ``row`` is the unit vector e_i, else None."""
+    ones = [i for i, v in enumerate(row) if v == 1.0]
+    if len(ones) == 1 and all(v == 0.0 for i, v in enumerate(row) if i != ones[0]):
+        return ones[0]
+    return None
+
+
 class PlantStepper:
     """x[k+1] = A x[k] + B u[k], y[k] = C x[k] for a ZOH-discrete plant.
 
@@ -33,7 +41,10 @@ class PlantStepper:
         Second output (tip position [m]); equals ``base_m`` for one-output plants.
     """
 
-    __slots__ = ("_a", "_b", "_c_base", "_c_tip", "_n", "_x", "base_m", "model", "tip_m")
+    __slots__ = (
+        "_a", "_b", "_c_base", "_c_tip", "_coef4", "_i_base", "_i_tip", "_n", "_x",
+        "base_m", "model", "tip_m",
+    )  # fmt: skip
 
     def __init__(self, plant: PlantParams | StateSpaceModel, sample_rate_hz: float | None = None):
         if isinstance(plant, StateSpaceModel):
@@ -53,6 +64,13 @@ class PlantStepper:
         self._c_base = [float(v) for v in model.C[0]]
         tip_row = model.C[1] if model.C.shape[0] > 1 else model.C[0]
         self._c_tip = [float(v) for v in tip_row]
+        # a 4-state plant steps through one flat tuple unpacked into locals (fastest in CPython)
+        self._coef4 = (
+            tuple(float(v) for v in model.A.ravel()) + tuple(self._b) if self._n == 4 else ()
+        )
+        # outputs that pick one state (eqs. 1 and 3 do) are read without a dot product
+        self._i_base = _selector(self._c_base)
+        self._i_tip = _selector(self._c_tip)
         self._x = [0.0] * self._n
         self.base_m = 0.0
         self.tip_m = 0.0
@@ -89,15 +107,19 @@ class PlantStepper:
         a = self._a
         b = self._b
         if self._n == 4:
+            (a00, a01, a02, a03, a10, a11, a12, a13, a20, a21, a22, a23,
+             a30, a31, a32, a33, b0, b1, b2, b3) = self._coef4  # fmt: skip
             x0, x1, x2, x3 = x
-            r0, r1, r2, r3 = a
-            x[0] = r0[0] * x0 + r0[1] * x1 + r0[2] * x2 + r0[3] * x3 + b[0] * u_v
-            x[1] = r1[0] * x0 + r1[1] * x1 + r1[2] * x2 + r1[3] * x3 + b[1] * u_v
-            x[2] = r2[0] * x0 + r2[1] * x1 + r2[2] * x2 + r2[3] * x3 + b[2] * u_v
-            x[3] = r3[0] * x0 + r3[1] * x1 + r3[2] * x2 + r3[3] * x3 + b[3] * u_v
-            cb, ct = self._c_base, self._c_tip
-            self.base_m = cb[0] * x[0] + cb[1] * x[1] + cb[2] * x[2] + cb[3] * x[3]
-            self.tip_m = ct[0] * x[0] + ct[1] * x[1] + ct[2] * x[2] + ct[3] * x[3]
+            x[0] = a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 + b0 * u_v
+            x[1] = a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3 + b1 * u_v
+            x[2] = a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 + b2 * u_v
+            x[3] = a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + b3 * u_v
+            ib, it = self._i_base, self._i_tip
+            if ib is not None and it is not None:
+                self.base_m = base = x[ib]
+                self.tip_m = x[it]
+                return base
+            self._outputs()
             return self.base_m
         old = tuple(x)
         n = self._n

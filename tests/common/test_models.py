@@ -23,6 +23,7 @@ from common.models import (
     FlexibleParams,
     MassDamperParams,
     PlantStepper,
+    StateSpaceModel,
     check_stability,
     closed_loop,
     continuous_ss,
@@ -297,6 +298,21 @@ def test_plant_stepper_equals_dlsim_on_random_input():
         got = np.array(out)
         assert_allclose(got[:, 0], y[:, 0], rtol=1e-10, atol=1e-14)
         assert_allclose(got[:, 1], y[:, -1], rtol=1e-10, atol=1e-14)
+
+
+def test_plant_stepper_with_general_output_rows():
+    # a 4-state model whose outputs mix states (not the unit selectors of eq. 3)
+    base = plant_discrete(FlexibleParams(), 1000)
+    C = np.array([[1.0, 0.01, 0.0, 0.0], [0.5, 0.0, 0.5, 0.0]])
+    model = StateSpaceModel(base.A, base.B, C, np.zeros((2, 1)), base.dt_s)
+    u = np.random.default_rng(5).normal(size=300)
+    stepper = PlantStepper(model)
+    got = []
+    for uk in u:
+        got.append((stepper.base_m, stepper.tip_m))
+        stepper.step(float(uk))
+    _, y, _ = dlsim((model.A, model.B, model.C, model.D, model.dt_s), u)
+    assert_allclose(np.array(got), y, rtol=1e-10, atol=1e-14)
 
 
 def test_plant_stepper_reset():
