@@ -46,16 +46,21 @@ def mode_band_hz(mode: ModeSpec) -> tuple[float, float]:
 def _custom(mode: ModeSpec, field: str) -> ImpulseSequence:
     impulses = mode.impulses or []
     if mode.v_tol is not None:
-        raise ValidationError("v_tol does not apply to method 'custom'", field=f"{field}.v_tol")
+        raise ValidationError(
+            f"{field}.v_tol: v_tol does not apply to method 'custom'", field=f"{field}.v_tol"
+        )
     seq = ImpulseSequence([i.time_s for i in impulses], [i.amplitude for i in impulses])
     total = seq.amplitude_sum
     if abs(total - 1.0) > CUSTOM_SUM_TOL:
         raise ValidationError(
-            f"custom impulse amplitudes sum to {total!r}; must be 1 within {CUSTOM_SUM_TOL}",
+            f"{field}.impulses: amplitudes sum to {total!r}; must be 1 within {CUSTOM_SUM_TOL}",
             field=f"{field}.impulses",
         )
     if min(i.time_s for i in impulses) != 0.0:
-        raise ValidationError("custom impulses must start at time_s = 0", field=f"{field}.impulses")
+        raise ValidationError(
+            f"{field}.impulses: the first impulse must be at time_s = 0",
+            field=f"{field}.impulses",
+        )
     return seq
 
 

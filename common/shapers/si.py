@@ -32,6 +32,7 @@ _GRID_POINTS = 160
 _MARGIN = 2e-3  # the optimiser aims at V_tol (1 - margin) so the dense check passes
 _CHECK_POINTS = 4001
 _MAX_BAND_RATIO = 3.0
+_MERGE_GAP = 1e-5  # gaps shorter than this fraction of the start's duration are closed
 
 
 def _candidates(zeta: float, v_tol: float):
@@ -102,7 +103,9 @@ def _optimise(start: ImpulseSequence, lo: float, hi: float, zeta: float, v_tol: 
         constraints=constraints,
         options={"maxiter": 300, "ftol": 1e-12},
     )
-    a, t = split(res.x)
+    x = res.x.copy()
+    x[n:][x[n:] < _MERGE_GAP] = 0.0  # impulses the optimiser pushed together become one
+    a, t = split(x)
     a = np.clip(a, 0.0, None)
     return ImpulseSequence(t, a / a.sum())
 
