@@ -341,8 +341,17 @@ class ControllerStepper:
         The last output before clamping [V].
     """
 
-    __slots__ = ("_a", "_b", "_n", "_z", "anti_windup", "last_unsat_v", "output_limit_v",
-                 "saturated", "tf")  # fmt: skip
+    __slots__ = (
+        "_a",
+        "_b",
+        "_n",
+        "_z",
+        "anti_windup",
+        "last_unsat_v",
+        "output_limit_v",
+        "saturated",
+        "tf",
+    )
 
     def __init__(
         self,

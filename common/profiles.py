@@ -548,9 +548,12 @@ def make_profile(request: MoveRequest, start_m: float, limits: LimitsFile) -> Pr
                 "chirp.amplitude_m", value, limits, what="chirp excursion start_m ± amplitude_m"
             )
         _check_max(
-            "chirp", chirp.peak_velocity_m_s, "velocity_max_m_s", v_max,
+            "chirp",
+            chirp.peak_velocity_m_s,
+            "velocity_max_m_s",
+            v_max,
             what="chirp peak velocity [m/s]",
-        )  # fmt: skip
+        )
         return chirp
     _check_travel("position_m", request.position_m, limits)
     velocity = request.velocity_m_s or min(DEFAULT_VELOCITY_M_S, v_max)

@@ -79,11 +79,15 @@ def closed_loop(plant_d: StateSpaceModel, controller: DiscreteTF) -> StateSpaceM
     Dcl = np.vstack([D * u_r, [[u_r]]])
     Acl = Acl.reshape(n + nc, n + nc)
     return StateSpaceModel(
-        Acl, Bcl.reshape(n + nc, 1), Ccl, Dcl.reshape(-1, 1), plant_d.dt_s,
+        Acl,
+        Bcl.reshape(n + nc, 1),
+        Ccl,
+        Dcl.reshape(-1, 1),
+        plant_d.dt_s,
         states=plant_d.states + tuple(f"controller_{i}" for i in range(nc)),
         inputs=("ref_m",),
         outputs=(*plant_d.outputs, "u_v"),
-    )  # fmt: skip
+    )
 
 
 def closed_loop_tfs(

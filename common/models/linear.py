@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass
 
 import numpy as np
 from scipy.signal import cont2discrete
@@ -92,9 +92,7 @@ def continuous_ss(params: PlantParams) -> StateSpaceModel:
         With ``dt_s = None``.
     """
     if isinstance(params, FlexibleParams):
-        mb, mt, bb, bt, kt, km = (
-            params.m_b, params.m_t, params.b_b, params.b_t, params.k_t, params.k_m
-        )  # fmt: skip
+        mb, mt, bb, bt, kt, km = astuple(params)  # field order m_b, m_t, b_b, b_t, k_t, k_m
         A = np.array(
             [
                 [0.0, 1.0, 0.0, 0.0],
@@ -106,19 +104,29 @@ def continuous_ss(params: PlantParams) -> StateSpaceModel:
         B = np.array([[0.0], [km / mb], [0.0], [0.0]])
         C = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
         return StateSpaceModel(
-            A, B, C, np.zeros((2, 1)), None,
+            A,
+            B,
+            C,
+            np.zeros((2, 1)),
+            None,
             states=("base_m", "base_m_s", "tip_m", "tip_m_s"),
             inputs=("u_v",),
             outputs=("base_m", "tip_m"),
-        )  # fmt: skip
+        )
     if isinstance(params, MassDamperParams):
         A = np.array([[0.0, 1.0], [0.0, -params.b / params.m]])
         B = np.array([[0.0], [params.k_m / params.m]])
         C = np.array([[1.0, 0.0]])
         return StateSpaceModel(
-            A, B, C, np.zeros((1, 1)), None,
-            states=("base_m", "base_m_s"), inputs=("u_v",), outputs=("base_m",),
-        )  # fmt: skip
+            A,
+            B,
+            C,
+            np.zeros((1, 1)),
+            None,
+            states=("base_m", "base_m_s"),
+            inputs=("u_v",),
+            outputs=("base_m",),
+        )
     raise ValidationError(f"unsupported parameter set {type(params).__name__}", field="params")
 
 
@@ -153,9 +161,15 @@ def discretize(model: StateSpaceModel, dt_s: float) -> StateSpaceModel:
     rate = 1.0 / float(dt_s)
     Ad, Bd, Cd, Dd, _ = cont2discrete((model.A, model.B, model.C, model.D), 1.0 / rate, "zoh")
     return StateSpaceModel(
-        np.asarray(Ad), np.asarray(Bd), np.asarray(Cd), np.asarray(Dd), 1.0 / rate,
-        states=model.states, inputs=model.inputs, outputs=model.outputs,
-    )  # fmt: skip
+        np.asarray(Ad),
+        np.asarray(Bd),
+        np.asarray(Cd),
+        np.asarray(Dd),
+        1.0 / rate,
+        states=model.states,
+        inputs=model.inputs,
+        outputs=model.outputs,
+    )
 
 
 def plant_discrete(params: PlantParams, sample_rate_hz: float) -> StateSpaceModel:

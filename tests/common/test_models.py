@@ -17,7 +17,7 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.signal import dlsim
 
-from common.controllers import ControllerStepper, DiscreteTF, pd_z
+from common.controllers import ControllerStepper, DiscreteTF, pd_z, pid
 from common.errors import UnstableError, ValidationError
 from common.models import (
     FlexibleParams,
@@ -168,6 +168,22 @@ def test_closed_loop_poles_equal_python_control_poles():
     ours = np.sort_complex(closed_loop(plant_discrete(FlexibleParams(), 1000), SEED_PD).poles())
     ref = np.sort_complex(control.poles(_control_closed_loop()).astype(complex))
     assert_allclose(ours, ref, rtol=1e-10, atol=1e-12)
+
+
+def test_second_order_controller_closed_loop_matches_python_control():
+    # a PID (2 controller states): closed loop of order 6, poles per python-control
+    tf = pid(150.0, 30.0, 2.5, 1000.0, tau_d_s=0.002)
+    cl = closed_loop(plant_discrete(FlexibleParams(), 1000), tf)
+    assert cl.order == 6
+    gz = control.c2d(_linear_track(12.8, 1.5, 45, 3.2, 333, 13), T_S)
+    cz = control.tf(list(tf.num), list(tf.den), T_S)
+    ref = control.feedback(control.series(cz, gz), np.array([[1.0, 0.0]]))
+    assert_allclose(
+        np.sort_complex(cl.poles()),
+        np.sort_complex(control.poles(ref).astype(complex)),
+        rtol=1e-9,
+        atol=1e-12,
+    )
 
 
 def test_open_loop_mode_is_the_appendix_constraint():
