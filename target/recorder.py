@@ -2,7 +2,7 @@
 
 Every public call only validates its arguments and enqueues; the writer thread
 owns the file. The format is :mod:`common.runformat`. Each chunk is closed, written
-and fsynced once it holds ``0.9 * flush_interval_s`` of samples (or, when samples
+and fsynced once it holds ``0.8 * flush_interval_s`` of samples (or, when samples
 stop arriving, after ``flush_interval_s`` of wall time), so a process killed with
 SIGKILL loses at most the last ``flush_interval_s`` of samples: the ``.part`` file
 it leaves is turned into a valid run by :mod:`target.recover`.
@@ -40,7 +40,7 @@ from common.wire import SAMPLE_DTYPE, SAMPLE_FIELDS, encode_batch, validate_run_
 
 __all__ = ["Recorder", "write_index_entry"]
 
-_FLUSH_FILL = 0.9  # close a chunk at this fraction of flush_interval_s of samples
+_FLUSH_FILL = 0.8  # close a chunk at this fraction of flush_interval_s: margin for queueing
 _JSON_SLICE = 100  # samples formatted per slice; the GIL is offered between slices
 _SAMPLE_FMT = "{" + ",".join(f'"{name}":%s' for name in SAMPLE_FIELDS) + "}"
 

@@ -22,6 +22,7 @@ import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from mcap.exceptions import EndOfFile
 from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
@@ -219,6 +220,8 @@ def _copy(reader: StreamReader, writer: Writer, src: Path, stopped: str):
                 complete = True
             else:
                 take(record)
+    except EndOfFile:
+        pass  # the end of the whole-record prefix: ``stopped`` says why it ends there
     except Exception as err:  # any parse error ends the scan there
         stopped = f"corrupt record: {type(err).__name__}: {err}"
         complete = False
