@@ -142,15 +142,22 @@ def test_complete_file_is_copied_whole(tmp_path):
 def test_corrupt_chunk_stops_the_scan_there(tmp_path):
     samples = make_samples(5000)
     record_run(tmp_path, "r-bad", samples)
-    data = bytearray((tmp_path / "r-bad.mcap").read_bytes())
-    data[len(data) // 2 : len(data) // 2 + 64] = bytes(64)  # zero a block mid-file
+    path = tmp_path / "r-bad.mcap"
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    batch_id = next(c.id for c in summary.channels.values() if c.topic == rf.TOPIC_BATCH)
+    chunks = [c for c in summary.chunk_indexes if batch_id in c.message_index_offsets]
+    middle = chunks[len(chunks) // 2]
+    data = bytearray(path.read_bytes())
+    at = middle.chunk_start_offset + middle.chunk_length - 200  # inside its compressed data
+    data[at : at + 64] = bytes(64)
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
     result = recover_file(bad, tmp_path / "fixed.mcap")
     assert not result.source_complete and result.stopped
     run = load_mcap(tmp_path / "fixed.mcap")
     n = len(run.samples)
-    assert 0 < n < 5000
+    assert 0 < n < 5000 and "corrupt" in result.stopped
     np.testing.assert_array_equal(run.samples["seq"].to_numpy(), samples["seq"][:n])
 
 
