@@ -144,10 +144,10 @@ class _Piecewise(Profile):
         return bisect_right(self._t, t_s) - 1
 
     def position_at(self, t_s: float) -> float:
-        if t_s <= 0.0 or not self._t:
-            return self.start_m
-        if t_s >= self.duration_s:
+        if t_s >= self.duration_s:  # first: a zero-length move is at its end from t = 0
             return self.final_m
+        if t_s <= 0.0:
+            return self.start_m
         i = bisect_right(self._t, t_s) - 1
         tau = t_s - self._t[i]
         return self._p[i] + tau * (self._v[i] + tau * (self._a[i] / 2.0 + tau * self._j[i] / 6.0))
@@ -167,7 +167,7 @@ class _Piecewise(Profile):
 
     def _positions(self, t_s: np.ndarray) -> np.ndarray:
         if not self._t:
-            return np.full(t_s.shape, self.start_m)
+            return np.where(t_s < 0.0, self.start_m, self.final_m)
         i = np.clip(np.searchsorted(self._t, t_s, side="right") - 1, 0, len(self._t) - 1)
         tau = t_s - np.asarray(self._t)[i]
         p = np.asarray(self._p)[i]

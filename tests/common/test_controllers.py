@@ -12,6 +12,8 @@ import math
 import control
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 from scipy.signal import lfilter
 
@@ -192,3 +194,22 @@ def test_anti_windup_recovers_faster_in_closed_loop():
 
     assert overshoot_aw < 0.5 * overshoot_wind
     assert settle_index(y_aw) < settle_index(y_wind)
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    num=st.lists(st.floats(-100, 100), min_size=1, max_size=5),
+    poles=st.lists(st.floats(-0.95, 0.95), min_size=0, max_size=4),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_stepper_equals_lfilter_property(num, poles, seed):
+    # any proper controller with real poles inside the unit circle: stepper == lfilter
+    den = np.poly(poles) if poles else np.array([1.0])
+    num = num[: len(den)]
+    if not any(num):
+        num = [1.0]
+    tf = DiscreteTF(tuple(num), tuple(den), 1000.0)
+    e = np.random.default_rng(seed).normal(size=300)
+    ref = lfilter(tf.num, tf.den, e)
+    ours = _run(ControllerStepper(tf), e)
+    assert_allclose(ours, ref, rtol=0, atol=1e-12 * max(1.0, float(np.abs(ref).max())))

@@ -260,3 +260,23 @@ def test_fields_a_profile_does_not_use_are_refused(kw, field):
 def test_sample_rate_must_be_positive():
     with pytest.raises(ValidationError, match="sample_rate_hz"):
         Ramp(0.0, 1.0).sample(0.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    start=st.floats(-0.05, 1.45),
+    final=st.floats(-0.05, 1.45),
+    v=st.floats(0.01, 1.25),
+    a=st.floats(0.1, 20.0),
+)
+def test_trapezoid_properties(start, final, v, a):
+    # kinematics: d = v^2/a + v t_c when cruising, else d = a t_a^2 (triangle)
+    p = Trapezoid(start, final, v, a)
+    d = abs(final - start)
+    expected = d / v + v / a if d >= v * v / a else 2 * math.sqrt(d / a)
+    assert p.duration_s == pytest.approx(expected, rel=1e-9, abs=1e-12)
+    assert p.position_at(p.duration_s) == final
+    if d > 0:
+        assert p.position_at(p.duration_s / 2) == pytest.approx((start + final) / 2, abs=1e-9)
+        assert p.peak_velocity_m_s <= v * (1 + 1e-12)
+        assert p.position_at(p.duration_s * (1 - 1e-12)) == pytest.approx(final, abs=1e-9)
