@@ -17,6 +17,7 @@ from common.shapers.design import (
     design_mode,
     design_shaper,
     mode_band_hz,
+    mode_freq_hz,
     shaper_summary,
     validate_shaper,
 )
@@ -74,6 +75,7 @@ __all__ = [
     "insensitivity",
     "mode_band_hz",
     "mode_damped_period_s",
+    "mode_freq_hz",
     "mzv",
     "residual_vibration",
     "sensitivity_curve",

@@ -25,6 +25,7 @@ __all__ = [
     "design_mode",
     "design_shaper",
     "mode_band_hz",
+    "mode_freq_hz",
     "shaper_summary",
     "validate_shaper",
 ]
@@ -33,6 +34,16 @@ __all__ = [
 CUSTOM_SUM_TOL = 1e-9
 #: Longest shaper a target accepts [s] (a delay line of this many seconds).
 MAX_DURATION_S = 30.0
+
+
+def mode_freq_hz(mode: ModeSpec) -> float | None:
+    """Undamped natural frequency a mode targets [Hz]; None for custom impulses without one.
+
+    ``si`` modes report the centre of their band.
+    """
+    if mode.method == "custom" and mode.freq_hz is None and mode.damped_freq_hz is None:
+        return None
+    return mode.natural_freq_hz
 
 
 def mode_band_hz(mode: ModeSpec) -> tuple[float, float]:
@@ -189,19 +200,18 @@ def shaper_summary(shaper: ShaperFile, n_points: int = 301) -> dict:
     out = seq.to_dict()
     modes = []
     for mode in shaper.modes:
-        f = mode.natural_freq_hz
-        modes.append(
-            {
-                "method": mode.method,
-                "freq_hz": f,
-                "damped_freq_hz": f * math.sqrt(1 - mode.zeta**2),
-                "zeta": mode.zeta,
-                "v_at_mode": float(residual_vibration(seq, f, mode.zeta)),
-                "insensitivity_5pct": insensitivity(seq, f, mode.zeta, 0.05),
-            }
-        )
+        f = mode_freq_hz(mode)
+        row = {"method": mode.method, "freq_hz": f, "damped_freq_hz": None, "zeta": mode.zeta}
+        row.update({"v_at_mode": None, "insensitivity_5pct": None})
+        if f is not None:
+            row["damped_freq_hz"] = f * math.sqrt(1 - mode.zeta**2)
+            row["v_at_mode"] = float(residual_vibration(seq, f, mode.zeta))
+            row["insensitivity_5pct"] = insensitivity(seq, f, mode.zeta, 0.05)
+        modes.append(row)
     out["modes"] = modes
-    f_max = 2.5 * max(m["freq_hz"] for m in modes)
+    known = [m["freq_hz"] for m in modes if m["freq_hz"] is not None]
+    # Without a mode frequency (custom impulses only): up to 5 / duration.
+    f_max = 2.5 * max(known) if known else 5.0 / max(seq.duration_s, 1e-3)
     freqs = np.linspace(0.0, f_max, int(n_points))
     zetas = sorted({m["zeta"] for m in modes})
     out["sensitivity"] = {

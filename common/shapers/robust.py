@@ -158,7 +158,11 @@ def _continue(solve_at, x0: np.ndarray, zeta: float) -> np.ndarray:
         if x_next is None:
             halvings += 1
             if halvings > _MAX_HALVINGS:
-                raise ValidationError(f"no shaper solution found at zeta = {zeta!r}", field="zeta")
+                raise ValidationError(
+                    f"zeta = {zeta!r}: the shaper's constraint equations have no solution "
+                    f"this far from zeta = 0 (solved up to {z_done:.3g}); lower zeta or v_tol",
+                    field="zeta",
+                )
             step /= 2
             continue
         x, z_done = x_next, z_next

@@ -35,7 +35,7 @@ def _mode_dict(method, freq, damped_freq, zeta, v_tol, band) -> dict:
 
 
 def _print_table(shaper, seq, sample_rate_hz: float) -> None:
-    from common.shapers import discretize_shaper, insensitivity, residual_vibration
+    from common.shapers import discretize_shaper, insensitivity, mode_freq_hz, residual_vibration
 
     typer.echo(f"shaper {shaper.name}: {' * '.join(m.method for m in shaper.modes)}")
     typer.echo(f"{'#':>3}  {'time_s':>12}  {'amplitude':>12}")
@@ -43,7 +43,10 @@ def _print_table(shaper, seq, sample_rate_hz: float) -> None:
         typer.echo(f"{i:>3}  {t:12.6f}  {a:12.6f}")
     typer.echo(f"duration_s: {seq.duration_s:.6f}")
     for i, mode in enumerate(shaper.modes):
-        f = mode.natural_freq_hz
+        f = mode_freq_hz(mode)
+        if f is None:
+            typer.echo(f"mode {i} ({mode.method}): no frequency given")
+            continue
         v = float(residual_vibration(seq, f, mode.zeta))
         ins = insensitivity(seq, f, mode.zeta, 0.05)
         typer.echo(

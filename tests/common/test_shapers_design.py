@@ -187,3 +187,29 @@ def test_shaper_summary_is_json_ready():
     assert len(summary["sensitivity"]["freq_hz"]) == 51
     assert [c["zeta"] for c in summary["sensitivity"]["curves"]] == [0.0178, 0.0582]
     assert summary["sensitivity"]["curves"][0]["v"][0] == pytest.approx(1.0)  # V(0) = 1
+
+
+def test_summary_and_validation_of_a_custom_shaper_without_frequency():
+    shaper = _file(
+        {
+            "method": "custom",
+            "impulses": [{"time_s": 0.0, "amplitude": 0.5}, {"time_s": 0.25, "amplitude": 0.5}],
+        }
+    )
+    assert validate_shaper(shaper).duration_s == 0.25
+    summary = shaper_summary(shaper, n_points=21)
+    assert summary["modes"][0]["freq_hz"] is None
+    # Two equal impulses 0.25 s apart cancel 2 Hz exactly (ZV at 2 Hz, ζ = 0).
+    freqs = summary["sensitivity"]["freq_hz"]
+    v = summary["sensitivity"]["curves"][0]["v"]
+    assert freqs[-1] == pytest.approx(20.0)
+    assert v[freqs.index(2.0)] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_no_solution_is_a_validation_error_naming_zeta():
+    # 3-hump EI with V_tol 20 % has no solution of its constraints at ζ = 0.25
+    # (the solution branch from ζ = 0 ends near ζ = 0.14).
+    with pytest.raises(ValidationError) as info:
+        validate_shaper(_file({"method": "3hump-ei", "freq_hz": 2.0, "zeta": 0.25, "v_tol": 0.2}))
+    assert info.value.field == "modes.0.zeta"
+    assert "lower zeta or v_tol" in info.value.message

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common.errors import ValidationError
 from common.shapers import insensitive_band, residual_vibration, si, three_hump_ei, two_hump_ei
@@ -71,3 +73,15 @@ def test_si_refuses_bad_inputs(args, field):
     with pytest.raises(ValidationError) as info:
         si(*args)
     assert info.value.field == field
+
+
+@pytest.mark.slow
+@settings(max_examples=12, deadline=None)
+@given(f=st.floats(0.2, 50.0), zeta=st.floats(0.0, 0.3), half_width=st.floats(0.02, 0.4))
+def test_si_property_over_frequency_and_damping(f, zeta, half_width):
+    band = (f * (1 - half_width), f * (1 + half_width))
+    seq = si(band, zeta, 0.05)
+    assert seq.amplitude_sum == pytest.approx(1.0, abs=1e-12)
+    assert seq.times_s[0] == 0.0
+    grid = np.linspace(band[0], band[1], 4001)
+    assert np.max(residual_vibration(seq, grid, zeta)) <= 0.05 * (1 + 1e-9)
