@@ -105,7 +105,7 @@ class TelemetryHub:
         Points per stage kept for a client that connects (the last few seconds).
     """
 
-    def __init__(self, rate_hz: float = 50.0, history: int = 500) -> None:
+    def __init__(self, rate_hz: float = 50.0, history: int = 100) -> None:
         self.period_s = 1.0 / float(rate_hz)
         self._last_t: dict[str, float] = {}  # worker thread only
         self._last_seq: dict[str, int] = {}
