@@ -17,7 +17,8 @@ from scipy.signal import lfilter
 from common.controllers import DiscreteTF
 from common.errors import ValidationError
 from common.models.linear import StateSpaceModel, plant_discrete
-from common.models.params import PlantParams
+from common.models.params import PlantParams, params_from_plant
+from common.schemas import ControllerFile, PlantFile
 
 __all__ = ["ClosedLoopResponse", "closed_loop", "closed_loop_tfs", "simulate_closed_loop"]
 
@@ -141,8 +142,8 @@ class ClosedLoopResponse:
 
 
 def simulate_closed_loop(
-    params: PlantParams,
-    controller: DiscreteTF,
+    params: PlantParams | PlantFile,
+    controller: DiscreteTF | ControllerFile,
     ref_m: np.ndarray,
     sample_rate_hz: float | None = None,
 ) -> ClosedLoopResponse:
@@ -154,8 +155,8 @@ def simulate_closed_loop(
 
     Parameters
     ----------
-    params : FlexibleParams or MassDamperParams
-    controller : DiscreteTF
+    params : FlexibleParams, MassDamperParams or PlantFile
+    controller : DiscreteTF or ControllerFile
     ref_m : array_like
         Reference position [m], one sample per tick (e.g. ``Profile.sample``).
     sample_rate_hz : float, optional
@@ -165,6 +166,10 @@ def simulate_closed_loop(
     -------
     ClosedLoopResponse
     """
+    if isinstance(params, PlantFile):
+        params = params_from_plant(params)
+    if isinstance(controller, ControllerFile):
+        controller = DiscreteTF.from_file(controller)
     rate = controller.sample_rate_hz if sample_rate_hz is None else float(sample_rate_hz)
     ref = np.asarray(ref_m, dtype=float).ravel()
     cl = closed_loop(plant_discrete(params, rate), controller)

@@ -264,6 +264,13 @@ def test_simulated_controller_output_matches_dlsim():
     assert 0.05 < vib0 < 0.2
 
 
+def test_simulation_accepts_the_files():
+    ref = _seed_ramp(500)
+    from_files = simulate_closed_loop(_load("table2.yaml"), _load("seed-pd.yaml"), ref)
+    direct = simulate_closed_loop(FlexibleParams(), SEED_PD, ref)
+    assert_allclose(from_files.tip_m, direct.tip_m, atol=0)
+
+
 def test_mass_damper_simulation_tip_is_base():
     ours = simulate_closed_loop(MassDamperParams(), SEED_PD, _seed_ramp())
     assert ours.tip_m is ours.base_m
