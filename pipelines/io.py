@@ -384,7 +384,7 @@ def _read_json_samples(reader, summary, max_duration_s) -> tuple[pd.DataFrame, l
         end_ns = summary.statistics.message_start_time + round(max_duration_s * 1e9)
     rows: list[dict] = []
     for _schema, _channel, message in reader.iter_messages(
-        topics=[rf.TOPIC_SAMPLES], end_time=end_ns, log_time_order=False
+        topics=[rf.TOPIC_SAMPLES], ending_before=end_ns, log_time_order=False
     ):
         rows.append(json.loads(message.data))
     events = [
