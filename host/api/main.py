@@ -69,15 +69,9 @@ def _request_error(err: RequestValidationError) -> dict:
             text = "field required"
         else:
             text = str(e.get("msg", "invalid")).removeprefix("Value error, ")
-            ctx = e.get("ctx") or {}
-            bound = {
-                k: v
-                for k, v in ctx.items()
-                if k in ("gt", "ge", "lt", "le", "pattern", "max_length", "min_length")
-            }
-            if bound and not any(str(v) in text for v in bound.values()):
-                text += f" ({', '.join(f'{k} {v}' for k, v in bound.items())})"
-        if e.get("type") != "missing" and "input" in e and not isinstance(e["input"], dict):
+        if e.get("type") not in ("missing", "extra_forbidden") and not isinstance(
+            e.get("input"), dict | list | type(None)
+        ):
             text += f", got {e['input']!r}"[:120]
         parts.append(f"{where}: {text}")
     return {"type": "ValidationError", "message": "; ".join(parts), "field": first}

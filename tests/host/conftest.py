@@ -1,0 +1,64 @@
+"""Fixtures of the host tests: a real target process and a real uvicorn host process.
+
+Both run on free loopback ports (``host.stack.LocalStack``: ``python -m target``
+and ``python -m host``); the fixture waits until ``GET /targets`` lists the target
+online and tears down by killing both.
+"""
+
+from __future__ import annotations
+
+import signal
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from host.client import HostClient
+from host.stack import LocalStack, StackConfig
+
+TOKEN = "test-token-0123456789"
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+
+#: A short move: 0.1 m ramp at the seed's 1 m/s, then 0.4 s of recording.
+SHORT_MOVE = {"velocity_m_s": 1.0, "dwell_s": 0.4}
+
+
+def start_stack(data_dir: Path, **kwargs) -> LocalStack:
+    """Start a target and a host under ``data_dir``; the caller kills them."""
+    stack = LocalStack(StackConfig(data_dir=data_dir, token=TOKEN, **kwargs))
+    try:
+        stack.start(timeout_s=60.0)
+    except BaseException:
+        kill_stack(stack)
+        raise
+    return stack
+
+
+def kill_stack(stack: LocalStack) -> None:
+    """SIGKILL both processes, then release the log files."""
+    for name in ("host", "target"):
+        stack.kill(name, signal.SIGKILL)
+    stack.stop()
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LocalStack]:
+    """One target + host shared by the tests of a module."""
+    s = start_stack(tmp_path_factory.mktemp("stack"))
+    yield s
+    kill_stack(s)
+
+
+@pytest.fixture(scope="module")
+def client(stack: LocalStack) -> Iterator[HostClient]:
+    """An authenticated client of the module's host."""
+    with HostClient(stack.base_url, TOKEN, timeout_s=30.0) as c:
+        yield c
+
+
+@pytest.fixture
+def fresh_stack(tmp_path: Path) -> Iterator[LocalStack]:
+    """A target + host of the test's own (it may kill and restart them)."""
+    s = start_stack(tmp_path / "stack")
+    yield s
+    kill_stack(s)
