@@ -4,7 +4,8 @@ Every module ``bench/bench_<name>.py`` with a ``run() -> dict`` function is a
 benchmark. Its result goes to ``bench/results/bench_<name>.json`` (with the run's
 environment and wall time added). A result's ``"summary"`` string, if any, is
 printed; otherwise its top-level numbers are. Modules without ``run()`` are listed
-as skipped. The exit status is 1 when a benchmark raised.
+as skipped. The exit status is 1 when a benchmark raised. BLAS runs single-threaded
+(``OPENBLAS_NUM_THREADS=1`` unless set), as small-matrix code should.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 import time
 import traceback
@@ -19,6 +21,12 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from bench._util import environment
+
+# Small-matrix work is slowed 10x and more by OpenBLAS waking its worker threads on a
+# shared 2-core machine; benchmarks measure single-threaded BLAS unless told otherwise.
+# Set before a benchmark module imports numpy (nothing above does).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 BENCH_DIR = Path(__file__).resolve().parent
 RESULTS_DIR = BENCH_DIR / "results"

@@ -11,7 +11,14 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 
-__all__ = ["environment", "percentile", "ratio", "summarize", "time_repeats"]
+__all__ = [
+    "environment",
+    "percentile",
+    "ratio",
+    "summarize",
+    "time_interleaved",
+    "time_repeats",
+]
 
 
 def percentile(values: Sequence[float], q: float) -> float:
@@ -73,6 +80,33 @@ def time_repeats(
     return out
 
 
+def time_interleaved(
+    fns: dict[str, Callable[[], object]], repeats: int, per_call: int = 1, *, warmup: int = 1
+) -> dict[str, list[float]]:
+    """Like :func:`time_repeats` for several candidates, alternating them each repeat.
+
+    On a shared machine the load changes over seconds; alternating exposes every
+    candidate to the same conditions, so their ratio is fair.
+    """
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    out: dict[str, list[float]] = {name: [] for name in fns}
+    enabled = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        for _ in range(repeats):
+            for name, fn in fns.items():
+                t0 = time.perf_counter()
+                fn()
+                out[name].append((time.perf_counter() - t0) / per_call)
+    finally:
+        if enabled:
+            gc.enable()
+    return out
+
+
 def environment() -> dict[str, object]:
     """Where the numbers were measured."""
     return {
@@ -81,4 +115,5 @@ def environment() -> dict[str, object]:
         "machine": platform.machine(),
         "cpus": os.cpu_count(),
         "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
     }

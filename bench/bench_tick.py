@@ -9,7 +9,8 @@ numpy implementation of the same tick in the same run: a dense 747-sample
 history and ``np.dot`` for the shaper, coefficient vectors and ``np.dot`` for the
 controller, 4×4 matrices (``A @ x + B u``) for the plant. Both run the seed's ramp
 (0 → 1 m in 1 s, then hold) from rest with the garbage collector off; they must
-agree to 1e-9 m. Reported: µs per tick, median over repeats, and the ratio.
+agree to 1e-9 m. The two alternate repeat by repeat (same load for both). Reported:
+µs per tick, median over repeats, and the ratio numpy / ours.
 
 Target (issue 2): ≤ 5 µs per tick for the three together, and faster than numpy.
 """
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench._util import ratio, summarize, time_repeats
+from bench._util import ratio, summarize, time_interleaved, time_repeats
 from common.controllers import ControllerStepper, DiscreteTF
 from common.models import FlexibleParams, PlantStepper, plant_discrete
 from common.profiles import Ramp
@@ -160,8 +161,11 @@ def run() -> dict:
     diff = max(abs(g - w) for g, w in zip(got, want, strict=True))
     if not diff < 1e-9:
         raise AssertionError(f"implementations disagree by {diff} m")
-    ours_us = [t * 1e6 for t in time_repeats(lambda: ours.run(refs), REPEATS, len(refs))]
-    base_us = [t * 1e6 for t in time_repeats(lambda: base.run(refs), REPEATS, len(refs))]
+    timed = time_interleaved(
+        {"ours": lambda: ours.run(refs), "numpy": lambda: base.run(refs)}, REPEATS, len(refs)
+    )
+    ours_us = [t * 1e6 for t in timed["ours"]]
+    base_us = [t * 1e6 for t in timed["numpy"]]
     ours_s, base_s = summarize(ours_us), summarize(base_us)
     speedup = ratio(base_s["median"], ours_s["median"])
     components = _component_times(ours, refs)
