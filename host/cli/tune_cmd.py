@@ -2,8 +2,53 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Annotated
+
 import typer
+
+from host.cli.common_opts import echo_json, run_cli
+
+
+def tune_cmd(
+    out: Annotated[Path, typer.Option("--out", help="Report directory.")] = Path("tune-out"),
+    host: Annotated[
+        str | None, typer.Option("--host", envvar="LSCTL_HOST", help="Host URL.")
+    ] = None,
+    target: Annotated[str | None, typer.Option("--target", help="Target id.")] = None,
+    load: Annotated[
+        list[float] | None,
+        typer.Option(
+            "--load", help="Verification tip mass [kg]; repeat (default 1.481 2.019 2.599)."
+        ),
+    ] = None,
+    method: Annotated[str, typer.Option("--method", help="seed (ZV⊗ZVD) or auto.")] = "seed",
+    table3: Annotated[
+        bool, typer.Option("--table3", help="Skip the free responses; use the seed's Table 3.")
+    ] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """On a live target: measure modes, design and deploy a shaper, verify it per load."""
+    from host.client import HostClient
+    from host.tune import TuneConfig, tune
+
+    cfg = TuneConfig(out_dir=out, target=target, method=method, measure_modes=not table3)
+    if load:
+        cfg.verify_loads_kg = tuple(load)
+
+    def go() -> dict:
+        with HostClient(host) as client:
+            return tune(client, cfg, lambda line: typer.echo(line, err=as_json)).table()
+
+    table = run_cli(go)
+    if as_json:
+        echo_json(table)
+    else:
+        from host.cli.demo_cmd import _print_table
+
+        _print_table(table)
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the ``lsctl`` app."""
+    app.command("tune")(tune_cmd)

@@ -1,0 +1,100 @@
+"""``lsctl demo``: the seed's lab work end to end on the embedded default.
+
+Starts a simulated target and the host on loopback (separate processes), runs
+:func:`host.tune.tune` through the host's REST API (identification moves, mode
+measurement, the ZV⊗ZVD shaper, unshaped and shaped moves per tip load), pulls
+the runs, writes a report directory and returns the table of residual vibration
+per load.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from host.client import HostClient
+from host.stack import LocalStack, StackConfig
+from host.tune import TuneConfig, TuneResult, tune
+
+__all__ = ["run_demo", "write_demo_report"]
+
+
+def run_demo(
+    out_dir: Path, *, fast: bool = False, progress: Callable[[str], None] = print
+) -> dict[str, Any]:
+    """Run the seed scenario; the DESIGN.md demo table.
+
+    Parameters
+    ----------
+    out_dir : Path
+        Report directory (``runs/``, per-load reports, ``index.html``,
+        ``summary.json``; the processes' logs and run stores under ``stack/``).
+    fast : bool
+        Run the target on its virtual clock (as fast as the CPU allows).
+    progress : callable
+        Receives one line of progress text per step.
+
+    Returns
+    -------
+    dict
+        ``{"loads": [{"tip_mass_kg", "unshaped_vibration_m", "shaped_vibration_m",
+        "reduction_pct"}...], "shaper": {...}, "report_dir", ...}``.
+    """
+    out_dir = Path(out_dir).resolve()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    clock = "virtual clock" if fast else "real time"
+    progress(f"starting a simulated target and the host on loopback ({clock})")
+    with LocalStack(StackConfig(data_dir=out_dir / "stack", virtual_clock=fast)) as stack:
+        progress(f"host at {stack.base_url}, target on {stack.zenoh_endpoint}")
+        with HostClient(stack.base_url, stack.token) as client:
+            result = tune(client, TuneConfig(out_dir=out_dir), progress)
+    table = result.table()
+    table["elapsed_s"] = round(time.monotonic() - t0, 1)
+    table["clock"] = clock
+    write_demo_report(result, table, out_dir, progress)
+    return table
+
+
+def write_demo_report(
+    result: TuneResult, table: dict[str, Any], out_dir: Path, progress: Callable[[str], None]
+) -> None:
+    """Per-load vibration reports (shaped vs unshaped baseline), ``summary.json`` and
+    an ``index.html`` linking them."""
+    from pipelines.report import write_report
+
+    runs = Path(out_dir) / "runs"
+    rows = []
+    for load in result.loads:
+        sub = Path(out_dir) / f"m_t-{load.tip_mass_kg:.3f}"
+        progress(f"report for tip mass {load.tip_mass_kg:.3f} kg -> {sub}")
+        write_report(
+            runs / f"{load.shaped_run_id}.mcap",
+            baseline_path=runs / f"{load.unshaped_run_id}.mcap",
+            out_dir=sub,
+        )
+        rows.append(
+            f"<tr><td>{load.tip_mass_kg:.3f}</td><td>{load.unshaped_vibration_m * 1e3:.2f}</td>"
+            f"<td>{load.shaped_vibration_m * 1e3:.2f}</td><td>{load.reduction_pct:.1f}</td>"
+            f'<td><a href="{sub.name}/report.html">report</a></td></tr>'
+        )
+    (Path(out_dir) / "summary.json").write_text(json.dumps(table, indent=2), encoding="utf-8")
+    modes = "".join(
+        f"<li>m_t {m['tip_mass_kg']:.3f} kg: f_d {m['damped_freq_hz']:.3f} Hz, "
+        f"&zeta; {m['zeta']:.4f}</li>"
+        for m in result.modes
+    )
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>lsctl demo</title>
+<style>body{{font-family:sans-serif;margin:2em}}td,th{{padding:4px 12px;text-align:right}}</style>
+</head><body><h1>lsctl demo: input shaping on a flexible-load stage</h1>
+<p>Modes ({html.escape(result.modes_source)}):</p><ul>{modes}</ul>
+<p>Shaper <b>{html.escape(result.shaper["name"])}</b>: {html.escape(result.shaper_explanation)}</p>
+<table><tr><th>tip mass [kg]</th><th>unshaped [mm]</th><th>shaped [mm]</th>
+<th>reduction [%]</th><th></th></tr>{"".join(rows)}</table>
+<p>Clock: {html.escape(str(table.get("clock")))}; elapsed {table.get("elapsed_s")} s.</p>
+</body></html>"""
+    (Path(out_dir) / "index.html").write_text(page, encoding="utf-8")

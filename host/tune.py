@@ -1,0 +1,399 @@
+"""``lsctl tune``: the seed's whole lab procedure, automatically, on a live target.
+
+1. deploy the feedback controller (the seed's PD by default) with no shaper;
+2. free-response identification moves: for each configured tip load, displace
+   the tip and record its free response with the compensator running (the
+   seed's "Closed-Loop Natural Frequency and Damping Ratio"); measure f_d and ζ
+   by log decrement and a damped-sinusoid fit;
+3. design the shaper: the seed's ZV at the first (unloaded) mode convolved with
+   ZVD at the last (loaded) mode, or, with ``method="auto"``, the pipeline's
+   choice by insensitivity and duration;
+4. deploy it; verification moves unshaped and shaped for each verification load;
+5. system ID of the flexible model from the unshaped unloaded ramp (tip mass
+   fixed to the weighed value, as the appendix does);
+6. pull every run and write the report directory.
+
+All traffic goes through the host's REST API (:class:`host.client.HostClient`);
+the analysis is the pipeline's.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from common.errors import LsctlError, StateError, ValidationError
+from common.schemas import ModeSpec, ShaperFile, dump_yaml
+from host.client import HostClient
+
+__all__ = [
+    "SEED_CONTROLLER",
+    "SEED_LOADS_KG",
+    "SEED_TABLE3_MODES",
+    "LoadResult",
+    "TuneConfig",
+    "TuneResult",
+    "tune",
+]
+
+#: The seed's PD compensator, eq. (2): C(z) = 2750 (z - 0.95) / z at 1 kHz.
+SEED_CONTROLLER = {
+    "kind": "controller",
+    "name": "seed-pd",
+    "sample_rate_hz": 1000.0,
+    "form": "tf",
+    "num": [2750.0, -2612.5],
+    "den": [1.0, 0.0],
+    "output_limit_v": 10.0,
+}
+
+#: Tip masses of the seed's "Vibration Sensitivity Routine" [kg]: unloaded 1.481
+#: (weighed), plus loads of 0.289, 0.291 and 0.538 kg.
+SEED_LOADS_KG = {
+    "unloaded": 1.481,
+    "+0.289": 1.481 + 0.289,
+    "+0.538": 1.481 + 0.538,
+    "+0.289+0.538": 1.481 + 0.289 + 0.538,
+    "fully loaded": 1.481 + 0.289 + 0.291 + 0.538,
+}
+
+#: Table 3 of the seed: measured (f_d [Hz], ζ) of the unloaded and fully loaded tip.
+SEED_TABLE3_MODES = ((2.500, 0.0178), (1.829, 0.0582))
+
+
+@dataclass
+class TuneConfig:
+    """What the procedure does.
+
+    Parameters
+    ----------
+    out_dir : Path
+        Report directory (runs are pulled into ``out_dir/runs``).
+    target : str, optional
+        Target id (None: the only online one).
+    mode_loads_kg : sequence of float
+        Tip masses [kg] whose modes are measured by free response (first: unloaded).
+    verify_loads_kg : sequence of float
+        Tip masses [kg] of the shaped vs unshaped verification moves.
+    distance_m, velocity_m_s : float
+        The verification ramp: from the start position by ``distance_m`` at
+        ``velocity_m_s`` (the seed: 1 m in 1 s).
+    pluck_m : float
+        Initial tip displacement of the free responses [m].
+    free_response_s : float
+        Recording length of a free response [s].
+    dwell_s : float
+        Recording after a verification move's reference arrived [s].
+    method : {"seed", "auto"}
+        ``seed``: ZV at the first measured mode ⊗ ZVD at the last; ``auto``: the
+        pipeline chooses by insensitivity and duration.
+    measure_modes : bool
+        False: skip the free responses and use the seed's Table 3 values.
+    sysid : bool
+        Identify the flexible model from the unshaped unloaded run.
+    shaper_name : str
+        Registry name of the designed shaper.
+    """
+
+    out_dir: Path
+    target: str | None = None
+    mode_loads_kg: Sequence[float] = (SEED_LOADS_KG["unloaded"], SEED_LOADS_KG["fully loaded"])
+    verify_loads_kg: Sequence[float] = (
+        SEED_LOADS_KG["unloaded"],
+        SEED_LOADS_KG["+0.538"],
+        SEED_LOADS_KG["fully loaded"],
+    )
+    distance_m: float = 1.0
+    velocity_m_s: float = 1.0
+    pluck_m: float = 0.01
+    free_response_s: float = 8.0
+    dwell_s: float = 3.0
+    method: str = "seed"
+    measure_modes: bool = True
+    sysid: bool = True
+    shaper_name: str = "tuned"
+    controller: dict[str, Any] = field(default_factory=lambda: dict(SEED_CONTROLLER))
+
+
+@dataclass
+class LoadResult:
+    """Unshaped vs shaped residual vibration at one tip mass."""
+
+    tip_mass_kg: float
+    unshaped_vibration_m: float
+    shaped_vibration_m: float
+    reduction_pct: float
+    unshaped_run_id: str
+    shaped_run_id: str
+    source: str  # "ground truth" (tip_m) or "accelerometer"
+
+
+@dataclass
+class TuneResult:
+    """Everything the procedure measured and designed."""
+
+    modes: list[dict[str, Any]]
+    modes_source: str
+    shaper: dict[str, Any]
+    shaper_explanation: str
+    loads: list[LoadResult]
+    sysid: dict[str, Any] | None
+    runs: list[str]
+    report_dir: str
+
+    def table(self) -> dict[str, Any]:
+        """DESIGN.md's demo ``--json`` shape (plus ``modes`` and ``sysid``)."""
+        return {
+            "loads": [
+                {
+                    "tip_mass_kg": r.tip_mass_kg,
+                    "unshaped_vibration_m": r.unshaped_vibration_m,
+                    "shaped_vibration_m": r.shaped_vibration_m,
+                    "reduction_pct": r.reduction_pct,
+                }
+                for r in self.loads
+            ],
+            "shaper": self.shaper,
+            "report_dir": self.report_dir,
+            "modes": self.modes,
+            "modes_source": self.modes_source,
+            "sysid": self.sysid,
+        }
+
+
+Progress = Callable[[str], None]
+
+
+def _vibration(metrics: dict[str, Any] | None) -> tuple[float, str]:
+    """Residual vibration [m] of a move: ground truth when the run has it."""
+    metrics = metrics or {}
+    if metrics.get("residual_vibration_m") is not None:
+        return float(metrics["residual_vibration_m"]), "ground truth"
+    if metrics.get("residual_vibration_accel_m") is not None:
+        return float(metrics["residual_vibration_accel_m"]), "accelerometer"
+    raise LsctlError("the move's run has no residual-vibration metric (no tip_m nor accel_v)")
+
+
+class _Session:
+    """The procedure's state: one client, one target, where the stage is."""
+
+    def __init__(self, client: HostClient, cfg: TuneConfig, progress: Progress) -> None:
+        self.client = client
+        self.cfg = cfg
+        self.say = progress
+        self.runs_dir = Path(cfg.out_dir) / "runs"
+        self.target = client.wait_online(cfg.target, timeout_s=30.0)
+        self.runs: list[str] = []
+
+    def position_m(self) -> float:
+        status = self.client.status(self.target)
+        if status.get("state") == "FAULT":
+            raise StateError(f"target {self.target} is in FAULT: {status.get('fault')}")
+        pos = status.get("position_m")
+        return float(pos) if pos is not None else 0.0
+
+    def move(self, label: str, position_m: float, **fields: Any) -> dict[str, Any]:
+        """One move to its end; its run pulled into ``runs_dir``. Raises if it did not finish."""
+        started = self.client.start_move(position_m, target=self.target, tag=label, **fields)
+        rec = self.client.wait_move(started["id"], timeout_s=300.0)
+        if rec["state"] != "done":
+            raise StateError(f"move {label!r} ended {rec['state']}: {rec.get('reason', '')}")
+        if not rec.get("run_id"):
+            raise StateError(f"move {label!r} has no run")
+        path = self.client.runs_pull(rec["run_id"], self.runs_dir)
+        self.runs.append(rec["run_id"])
+        rec["path"] = str(path)
+        return rec
+
+
+def _measure_modes(s: _Session) -> list[dict[str, Any]]:
+    """Free responses at each ``mode_loads_kg``: f_d, ζ per load."""
+    from pipelines.free_response import analyze_free_response
+    from pipelines.io import load_run
+
+    modes = []
+    for mass in s.cfg.mode_loads_kg:
+        here = s.position_m()
+        s.say(f"free response, tip mass {mass:.3f} kg (pluck {s.cfg.pluck_m * 1e3:.0f} mm)")
+        rec = s.move(
+            f"free-response m_t={mass:.3f}",
+            here,
+            profile="hold",
+            dwell_s=s.cfg.free_response_s,
+            tip_mass_kg=mass,
+            tip_offset_m=s.cfg.pluck_m,
+            shaper=None,
+        )
+        df, _meta, _events = load_run(rec["path"])
+        result = analyze_free_response(df)
+        modes.append(
+            {
+                "tip_mass_kg": mass,
+                "damped_freq_hz": result["damped_freq_hz"],
+                "zeta": result["zeta"],
+                "run_id": rec["run_id"],
+                "regimes": [
+                    {k: r.get(k) for k in ("name", "damped_freq_hz", "zeta")}
+                    for r in result.get("regimes", [])
+                ],
+            }
+        )
+        s.say(f"  f_d {result['damped_freq_hz']:.3f} Hz, zeta {result['zeta']:.4f}")
+    return modes
+
+
+def _design(cfg: TuneConfig, modes: list[dict[str, Any]]) -> tuple[ShaperFile, str]:
+    """The shaper for the measured modes and why."""
+    first, last = modes[0], modes[-1]
+    if cfg.method == "seed":
+        specs = [ModeSpec(method="zv", damped_freq_hz=first["damped_freq_hz"], zeta=first["zeta"])]
+        why = (
+            f"ZV at the unloaded mode ({first['damped_freq_hz']:.3f} Hz, zeta "
+            f"{first['zeta']:.4f}): well known and not expected to change"
+        )
+        if len(modes) > 1:
+            specs.append(
+                ModeSpec(method="zvd", damped_freq_hz=last["damped_freq_hz"], zeta=last["zeta"])
+            )
+            why += (
+                f"; ZVD at the loaded mode ({last['damped_freq_hz']:.3f} Hz, zeta "
+                f"{last['zeta']:.4f}) for robustness to the tip load (the seed's choice)"
+            )
+        return ShaperFile(name=cfg.shaper_name, modes=specs, description=why), why
+    if cfg.method == "auto":
+        from pipelines.design_shaper import design_shaper_from_modes
+
+        design = design_shaper_from_modes(
+            [[{"damped_freq_hz": m["damped_freq_hz"], "zeta": m["zeta"]}] for m in modes],
+            name=cfg.shaper_name,
+            sources=[f"m_t {m['tip_mass_kg']:.3f} kg" for m in modes],
+        )
+        return design.shaper, design.explanation
+    raise ValidationError(f"method {cfg.method!r} is not 'seed' or 'auto'", field="method")
+
+
+def _verify(s: _Session, shaper_name: str) -> list[LoadResult]:
+    """Unshaped, then shaped moves per load; direction alternates (no return moves)."""
+    results = []
+    for mass in s.cfg.verify_loads_kg:
+        vib: dict[bool, tuple[float, str, str]] = {}
+        for shaped in (False, True):
+            here = s.position_m()
+            goal = (
+                here - s.cfg.distance_m
+                if here > 0.5 * s.cfg.distance_m
+                else here + s.cfg.distance_m
+            )
+            label = f"{'shaped' if shaped else 'unshaped'} m_t={mass:.3f}"
+            s.say(f"{label}: ramp {here:.3f} -> {goal:.3f} m")
+            rec = s.move(
+                label,
+                goal,
+                profile="ramp",
+                velocity_m_s=s.cfg.velocity_m_s,
+                dwell_s=s.cfg.dwell_s,
+                tip_mass_kg=mass,
+                shaper=shaper_name if shaped else None,
+            )
+            value, source = _vibration(rec.get("metrics"))
+            vib[shaped] = (value, source, rec["run_id"])
+            s.say(f"  residual vibration {value * 1e3:.2f} mm ({source})")
+        unshaped, shaped_v = vib[False][0], vib[True][0]
+        reduction = 100.0 * (1.0 - shaped_v / unshaped) if unshaped > 0 else math.nan
+        results.append(
+            LoadResult(
+                mass, unshaped, shaped_v, reduction, vib[False][2], vib[True][2], vib[True][1]
+            )
+        )
+    return results
+
+
+def _identify(s: _Session, run_id: str) -> dict[str, Any] | None:
+    """Flexible-model system ID on one unshaped ramp run, tip mass fixed (appendix)."""
+    from pipelines.sysid_run import identify_run
+
+    s.say("system ID of the flexible model (m_t fixed to 1.481 kg, as the appendix)")
+    try:
+        result = identify_run(s.runs_dir / f"{run_id}.mcap", "flexible", fix={"m_t": 1.481})
+    except LsctlError as err:
+        s.say(f"  system ID failed: {err.message}")
+        return {"error": err.message}
+    out = result.to_dict() if hasattr(result, "to_dict") else dict(result)
+    params = out.get("params", {})
+    s.say("  " + ", ".join(f"{k} {v:.4g}" for k, v in params.items()))
+    return out
+
+
+def tune(client: HostClient, cfg: TuneConfig, progress: Progress = print) -> TuneResult:
+    """Run the whole procedure on a live target through the host.
+
+    Parameters
+    ----------
+    client : HostClient
+        Client of the host (token set for mutating calls).
+    cfg : TuneConfig
+        What to do.
+    progress : callable
+        Receives one line of progress text per step.
+
+    Returns
+    -------
+    TuneResult
+        Measured modes, the deployed shaper, per-load vibration, system ID, run ids.
+
+    Raises
+    ------
+    StateError
+        A move failed or the target faulted (the message says which move and why).
+    """
+    out_dir = Path(cfg.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    s = _Session(client, cfg, progress)
+    progress(f"target {s.target}: deploying controller {cfg.controller['name']}, no shaper")
+    client.upload("controller", cfg.controller)
+    client.deploy(s.target, controller=cfg.controller["name"], clear_shaper=True)
+
+    if cfg.measure_modes:
+        modes, modes_source = _measure_modes(s), "measured by free response"
+    else:
+        modes = [
+            {"tip_mass_kg": m, "damped_freq_hz": fd, "zeta": z}
+            for m, (fd, z) in zip(
+                (cfg.mode_loads_kg[0], cfg.mode_loads_kg[-1]), SEED_TABLE3_MODES, strict=True
+            )
+        ]
+        modes_source = "the seed's Table 3 (not measured)"
+        progress(f"modes: {modes_source}")
+
+    shaper, why = _design(cfg, modes)
+    progress(f"shaper {shaper.name}: {why}")
+    client.upload("shaper", dump_yaml(shaper))
+    (out_dir / f"{shaper.name}.yaml").write_text(dump_yaml(shaper), encoding="utf-8")
+    shaper_info = client.get_item("shaper", shaper.name)
+
+    loads = _verify(s, shaper.name)
+    sysid = _identify(s, loads[0].unshaped_run_id) if cfg.sysid else None
+    result = TuneResult(
+        modes=modes,
+        modes_source=modes_source,
+        shaper={
+            "name": shaper.name,
+            "modes": [m.model_dump(mode="json", exclude_none=True) for m in shaper.modes],
+            "impulses": shaper_info.get("impulses"),
+            "duration_s": shaper_info.get("duration_s"),
+        },
+        shaper_explanation=why,
+        loads=loads,
+        sysid=sysid,
+        runs=list(s.runs),
+        report_dir=str(out_dir),
+    )
+    (out_dir / "tune.json").write_text(
+        json.dumps({**result.table(), "loads_detail": [asdict(r) for r in loads]}, indent=2),
+        encoding="utf-8",
+    )
+    return result
