@@ -8,6 +8,7 @@ from __future__ import annotations
 from common.models.closed_loop import (
     ClosedLoopResponse,
     closed_loop,
+    closed_loop_modes,
     closed_loop_tfs,
     simulate_closed_loop,
 )
@@ -29,6 +30,7 @@ __all__ = [
     "StateSpaceModel",
     "check_stability",
     "closed_loop",
+    "closed_loop_modes",
     "closed_loop_tfs",
     "continuous_ss",
     "discretize",

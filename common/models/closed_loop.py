@@ -17,10 +17,17 @@ from scipy.signal import lfilter
 from common.controllers import DiscreteTF
 from common.errors import ValidationError
 from common.models.linear import StateSpaceModel, plant_discrete
+from common.models.modal import ModalAnalysis, modes
 from common.models.params import PlantParams, params_from_plant
 from common.schemas import ControllerFile, PlantFile
 
-__all__ = ["ClosedLoopResponse", "closed_loop", "closed_loop_tfs", "simulate_closed_loop"]
+__all__ = [
+    "ClosedLoopResponse",
+    "closed_loop",
+    "closed_loop_modes",
+    "closed_loop_tfs",
+    "simulate_closed_loop",
+]
 
 
 def _check_same_rate(model: StateSpaceModel, controller: DiscreteTF) -> None:
@@ -89,6 +96,21 @@ def closed_loop(plant_d: StateSpaceModel, controller: DiscreteTF) -> StateSpaceM
         inputs=("ref_m",),
         outputs=(*plant_d.outputs, "u_v"),
     )
+
+
+def closed_loop_modes(
+    params: PlantParams | PlantFile, controller: DiscreteTF | ControllerFile
+) -> ModalAnalysis:
+    """Modes of the plant closed with ``controller`` at the controller's sample rate.
+
+    The appendix's ``eig(d2c(feedback(Cz*Gz,1,1,1)))``: for Table 2 with eq. (2), two
+    oscillatory modes (1.72 Hz ζ 0.205 and 2.60 Hz ζ 0.124) and a real pole near z = 0.
+    """
+    if isinstance(params, PlantFile):
+        params = params_from_plant(params)
+    if isinstance(controller, ControllerFile):
+        controller = DiscreteTF.from_file(controller)
+    return modes(closed_loop(plant_discrete(params, controller.sample_rate_hz), controller))
 
 
 def closed_loop_tfs(

@@ -26,6 +26,7 @@ from common.models import (
     StateSpaceModel,
     check_stability,
     closed_loop,
+    closed_loop_modes,
     continuous_ss,
     discretize,
     from_control,
@@ -162,6 +163,7 @@ def test_seed_closed_loop_is_fifth_order_with_two_modes_as_python_control():
     assert len(analysis.real_poles_s) == 1
     near_origin = [p for p in analysis.poles if abs(p) < 0.01]
     assert len(near_origin) == 1
+    assert closed_loop_modes(_load("table2.yaml"), _load("seed-pd.yaml")) == analysis
 
 
 def test_closed_loop_poles_equal_python_control_poles():
