@@ -315,7 +315,14 @@ class ZenohClient:
             if len(online) == 1:
                 return online[0]
             if not online:
-                raise StateError("no target is online; start one (lsctl target)", field="target")
+                known = "; ".join(
+                    f"{s} offline: {t.reason}" for s, t in sorted(self.targets.items())
+                )
+                raise StateError(
+                    "no target is online"
+                    + (f" ({known})" if known else "; start one (lsctl target)"),
+                    field="target",
+                )
             raise ValidationError(
                 f"field 'target' is required: {len(online)} targets are online "
                 f"({', '.join(online)})",
