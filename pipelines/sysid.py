@@ -21,22 +21,25 @@ constraints; SLSQP would, but it sees only the scalar cost, so it loses the
 Gauss–Newton structure of the problem and needs many more simulations;
 eliminating k_t by solving f_d(k_t) = f_target inside the objective would be
 exact but needs a root search per evaluation and has no solution for some
-points inside the bounds. With the default weight the constraint is met to a
-few µHz; the result reports the achieved violation.
+points inside the bounds. With the default weight (100) the constraint is met
+to about 0.01 µHz; the result reports the achieved violation.
 
 Identifiability: a base-position response fixes these models only up to a
 common scale — multiplying all masses, dampings, the stiffness and the gain by
 one factor leaves the response unchanged (the plant's transfer function is
-K_m/(M s² + b s) divided through by K_m). The fit therefore always runs on one
-parameter held fixed: the one the user fixes (``fix={"m_t": 1.481}``, as the
-appendix pins the tip mass it weighed), else K_m = 1, i.e. on the ratios
-p/K_m, which are what the data determine. The result always reports those
-ratios (``identifiable``) with confidence intervals, and physical parameters
-when one was fixed; without a fix it gives physical values only at a scale
-taken from the bounds and says so (``scale_source``).
+K_m/(M s² + b s) divided through by K_m). The data determine the ratios
+p/K_m; the result always reports them (``identifiable``) with confidence
+intervals. With a parameter fixed (``fix={"m_t": 1.481}``, as the appendix pins
+the tip mass it weighed) the other physical values follow, with intervals.
+Without one the fit runs, like the appendix's, on all six parameters inside
+the bounds; the scale is then whatever point of the flat direction the bounds
+and the optimiser leave (``scale_source = "bounds"``, with the k_m range the
+bounds allow), and the physical values get no intervals.
 
 Confidence intervals are 95 % normal intervals from the Jacobian at the
-optimum, cov = s² (JᵀJ)⁻¹ with s² = SSE/(n − p). They assume white residuals;
+optimum, cov = s² (JᵀJ)⁻¹ with s² = SSE/(n − p), p the number of identifiable
+parameters (for the ratios, J is taken along the ratios with k_m held: the
+flat scale direction is left out). They assume white residuals;
 on hardware the residuals are correlated (unmodelled friction), so the
 intervals are then optimistic.
 """
@@ -50,6 +53,7 @@ from typing import Literal
 
 import numpy as np
 from scipy.optimize import least_squares
+from threadpoolctl import threadpool_limits
 
 from common.controllers import DiscreteTF
 from common.errors import ValidationError
@@ -124,13 +128,13 @@ class SysIdResult:
     ----------
     model : str
         ``"flexible-two-mass"`` or ``"mass-damper"`` (as in a plant file).
-    params : dict or None
-        Physical parameters (SI, plant-file keys); ``None`` when the scale is
-        neither fixed nor bounded consistently.
+    params : dict
+        Physical parameters (SI, plant-file keys); without a fixed parameter
+        their common scale is not identified (see ``scale_source``).
     scale_source : str
         ``"fixed m_t"`` (etc.) when a parameter was fixed, ``"bounds"`` when the
-        physical values are one point of the unidentified scale picked from the
-        bounds, ``"none"`` otherwise.
+        physical values are the optimiser's point on the unidentified scale,
+        inside the bounds.
     fixed : dict
         Parameters held fixed by the user.
     identifiable : dict
@@ -151,7 +155,7 @@ class SysIdResult:
     """
 
     model: str
-    params: dict[str, float] | None
+    params: dict[str, float]
     scale_source: str
     fixed: dict[str, float]
     identifiable: dict[str, float]
@@ -181,16 +185,9 @@ class SysIdResult:
     def plant_file(self, name: str = "identified", description: str = "") -> PlantFile:
         """The identified model as a ``kind: plant`` document.
 
-        Raises
-        ------
-        ValidationError
-            When no physical parameters are available (scale unknown).
+        Without a fixed parameter the file's scale is the optimiser's point: it
+        simulates the same closed loop, but its masses are not measured ones.
         """
-        if self.params is None:
-            raise ValidationError(
-                "no physical parameters: fix one (e.g. --fix m_t=1.481) to write a plant file",
-                field="fix",
-            )
         text = description or f"identified by lsctl sysid (scale: {self.scale_source})"
         return PlantFile(name=name, model=self.model, params=self.params, description=text)
 
@@ -310,27 +307,26 @@ class _Problem:
     bounds: dict[str, tuple[float, float]]
     x0: dict[str, float]
     penalty: Callable[[PlantParams], float] | None = None  # relative violation
+    penalty_weight: float = 100.0
 
 
-def _solve(prob: _Problem, max_nfev: int) -> tuple[dict, dict, np.ndarray, object, bool]:
-    """Least squares on the free parameters; returns (full, fit, cov, result, scale_known)."""
-    scale_known = bool(prob.fix)
-    held = dict(prob.fix) if scale_known else {"k_m": 1.0}
+def _solve(prob: _Problem, max_nfev: int) -> tuple[dict, dict, list[str], np.ndarray, float]:
+    """Bounded least squares on the non-fixed parameters.
+
+    Returns (full parameter dict, fit dict, free names, Jacobian, residual variance).
+    Without a fixed parameter the problem has one flat direction (the common
+    scale); the trust-region solver (SVD-based steps) copes with it, and the
+    bounds pick the point on it, exactly as in the appendix's ``fmincon`` call.
+    """
+    held = dict(prob.fix)
     free = [k for k in prob.keys if k not in held]
     if not free:
         raise ValidationError("every parameter is fixed; nothing to identify", field="fix")
-    if scale_known:
-        lo = np.array([prob.bounds[k][0] for k in free])
-        hi = np.array([prob.bounds[k][1] for k in free])
-        x0 = np.array([prob.x0[k] for k in free])
-    else:  # ratios p/k_m: bounds implied by the physical ones
-        km_lo, km_hi = prob.bounds["k_m"]
-        lo = np.array([prob.bounds[k][0] / km_hi for k in free])
-        hi = np.array([prob.bounds[k][1] / km_lo for k in free])
-        x0 = np.array([prob.x0[k] / prob.x0["k_m"] for k in free])
+    lo = np.array([prob.bounds[k][0] for k in free])
+    hi = np.array([prob.bounds[k][1] for k in free])
+    x0 = np.array([prob.x0[k] for k in free])
     if np.any(lo > hi):
         raise ValidationError(f"bounds are empty for {free}", field="bounds")
-    x0 = np.clip(x0, lo, hi)
     # keep the start strictly inside so the trust region can move both ways
     span = hi - lo
     x0 = np.where(np.isfinite(span), np.clip(x0, lo + 1e-6 * span, hi - 1e-6 * span), x0)
@@ -343,124 +339,138 @@ def _solve(prob: _Problem, max_nfev: int) -> tuple[dict, dict, np.ndarray, objec
         d.update(zip(free, (float(v) for v in x), strict=True))
         return d
 
+    weight = [0.0]
+
     def residual(x: np.ndarray) -> np.ndarray:
         p = _make_params(prob.model, full_of(x))
         r = prob.simulate(p) - y
         if prob.penalty is None:
             return r
-        return np.append(r, math.sqrt(ss_tot) * prob.penalty(p))
+        return np.append(r, weight[0] * math.sqrt(ss_tot) * prob.penalty(p))
 
-    res = least_squares(
-        residual, x0, bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=max_nfev,
-        ftol=1e-12, xtol=1e-12, gtol=1e-12,
-    )  # fmt: skip
+    # a stiff penalty from the start costs ~2.5x the simulations: continue from w = 1
+    schedule = [0.0]
+    if prob.penalty is not None:
+        schedule = [min(1.0, prob.penalty_weight)]
+        if prob.penalty_weight > 1.0:
+            schedule.append(prob.penalty_weight)
+    nfev = 0
+    # thousands of 5x5 products: OpenBLAS threads only add wake-up latency (ms on a busy box)
+    with threadpool_limits(1, user_api="blas"):
+        for w in schedule:
+            weight[0] = w
+            res = least_squares(
+                residual, x0, bounds=(lo, hi), method="trf", x_scale="jac",
+                max_nfev=max_nfev, ftol=1e-12, xtol=1e-12, gtol=1e-12,
+            )  # fmt: skip
+            x0 = res.x
+            nfev += res.nfev
     full = full_of(res.x)
     r_data = res.fun[: y.size]
     sse = float(r_data @ r_data)
-    n, p = y.size, len(free)
-    s2 = sse / max(n - p, 1)
-    J = res.jac
-    cov = s2 * np.linalg.pinv(J.T @ J)
+    n = y.size
+    n_identifiable = len(free) if held else len(free) - 1
+    s2 = sse / max(n - n_identifiable, 1)
     nrmse = math.sqrt(sse / ss_tot)
-    fit = {
-        "cost": sse,
-        "nrmse": nrmse,
-        "r2": 1.0 - nrmse**2,
-        "rmse_m": math.sqrt(sse / n),
-        "n_samples": int(n),
-        "nfev": int(res.nfev),
-        "success": bool(res.success),
-        "message": str(res.message),
-    }
     tol = 1e-9 * np.where(np.isfinite(span), span, 1.0)
     at_bound = [
         k
         for k, v, a, b, e in zip(free, res.x, lo, hi, tol, strict=True)
         if v <= a + e or v >= b - e
     ]
-    fit["at_bounds"] = at_bound
-    return full, fit, (free, cov, held), res, scale_known
+    fit = {
+        "cost": sse,
+        "nrmse": nrmse,
+        "r2": 1.0 - nrmse**2,
+        "rmse_m": math.sqrt(sse / n),
+        "n_samples": int(n),
+        "nfev": int(nfev),
+        "success": bool(res.success),
+        "message": str(res.message),
+        "at_bounds": at_bound,
+    }
+    return full, fit, free, np.asarray(res.jac), s2
 
 
 def _finish(
     prob: _Problem,
     full: dict[str, float],
     fit: dict,
-    cov_info,
-    scale_known: bool,
+    free: list[str],
+    J: np.ndarray,
+    s2: float,
     modes_fn: Callable[[PlantParams], list[dict]],
 ) -> SysIdResult:
-    free, cov, held = cov_info
     combo_keys = [k for k in prob.keys if k != "k_m"]
     identifiable = {f"{k}/k_m": full[k] / full["k_m"] for k in combo_keys}
-
-    def combos_of(x: np.ndarray) -> np.ndarray:
-        d = dict(held)
-        d.update(zip(free, x, strict=True))
-        return np.array([d[k] / d["k_m"] for k in combo_keys])
-
-    x = np.array([full[k] for k in free])
-    G = np.empty((len(combo_keys), len(free)))
-    for j in range(len(free)):
-        h = 1e-6 * max(abs(x[j]), 1e-9)
-        xp, xm = x.copy(), x.copy()
-        xp[j] += h
-        xm[j] -= h
-        G[:, j] = (combos_of(xp) - combos_of(xm)) / (2 * h)
-    cov_c = G @ cov @ G.T
     conf: dict[str, list[float]] = {}
-    for i, k in enumerate(combo_keys):
-        half = _Z95 * math.sqrt(max(cov_c[i, i], 0.0))
-        name = f"{k}/k_m"
-        conf[name] = [identifiable[name] - half, identifiable[name] + half]
     notes: list[str] = []
     scale_interval = None
-    if scale_known:
-        params: dict[str, float] | None = {k: float(full[k]) for k in prob.keys}
+
+    def interval(value: float, var: float) -> list[float]:
+        half = _Z95 * math.sqrt(max(var, 0.0))
+        return [value - half, value + half]
+
+    if prob.fix:
+        cov = s2 * np.linalg.pinv(J.T @ J)
+        held = dict(prob.fix)
+
+        def combos_of(x: np.ndarray) -> np.ndarray:
+            d = dict(held)
+            d.update(zip(free, x, strict=True))
+            return np.array([d[k] / d["k_m"] for k in combo_keys])
+
+        x = np.array([full[k] for k in free])
+        G = np.empty((len(combo_keys), len(free)))
+        for j in range(len(free)):
+            h = 1e-6 * max(abs(x[j]), 1e-9)
+            xp, xm = x.copy(), x.copy()
+            xp[j] += h
+            xm[j] -= h
+            G[:, j] = (combos_of(xp) - combos_of(xm)) / (2 * h)
+        cov_c = G @ cov @ G.T
         for j, k in enumerate(free):
-            half = _Z95 * math.sqrt(max(cov[j, j], 0.0))
-            conf[k] = [full[k] - half, full[k] + half]
+            conf[k] = interval(full[k], cov[j, j])
         names = ", ".join(f"{k}={v:g}" for k, v in prob.fix.items())
         scale_source = "fixed " + ", ".join(prob.fix)
         notes.append(f"physical parameters from the identified ratios with {names} fixed")
     else:
+        # the response depends on the ratios only: with k_m held, dp = k_m dr
+        idx = [free.index(k) for k in combo_keys]
+        Jr = J[:, idx] * full["k_m"]
+        cov_c = s2 * np.linalg.pinv(Jr.T @ Jr)
         lo_s, hi_s = 0.0, math.inf
         for k in prob.keys:
             ratio = full[k] / full["k_m"]
             if ratio > 0:
                 lo_s = max(lo_s, prob.bounds[k][0] / ratio)
                 hi_s = min(hi_s, prob.bounds[k][1] / ratio)
+        scale_source = "bounds"
+        scale_interval = (lo_s, hi_s)
         notes.append(
             "no parameter fixed: the data determine only the ratios "
             + ", ".join(identifiable)
             + " (a common scale of all masses, dampings, the stiffness and k_m is "
             f"unobservable); fix one (e.g. --fix {_FIX_EXAMPLE[prob.model]}) for physical values"
         )
-        if lo_s <= hi_s and math.isfinite(hi_s) and lo_s > 0:
-            k_m = math.sqrt(lo_s * hi_s)
-            params = {k: float(full[k] / full["k_m"] * k_m) for k in prob.keys}
-            scale_source = "bounds"
-            scale_interval = (lo_s, hi_s)
-            notes.append(
-                f"params shown at k_m = {k_m:.6g} N/V, the middle of the scale range "
-                f"[{lo_s:.6g}, {hi_s:.6g}] the bounds allow; not identified"
-            )
-        else:
-            params = None
-            scale_source = "none"
-            notes.append("the bounds admit no common scale for the identified ratios")
+        notes.append(
+            f"params are the optimiser's point on that scale, k_m = {full['k_m']:.6g} N/V, "
+            f"one of k_m in [{lo_s:.6g}, {hi_s:.6g}] the bounds allow; not identified"
+        )
+    for i, k in enumerate(combo_keys):
+        name = f"{k}/k_m"
+        conf[name] = interval(identifiable[name], cov_c[i, i])
     if fit["at_bounds"]:
         notes.append(f"at a bound: {fit['at_bounds']} (confidence intervals there are rough)")
-    scaled = _make_params(prob.model, params if params is not None else full)
     return SysIdResult(
         model=prob.model,
-        params=params,
+        params={k: float(full[k]) for k in prob.keys},
         scale_source=scale_source,
         fixed=dict(prob.fix),
         identifiable=identifiable,
         confidence_95=conf,
         fit=fit,
-        modes=modes_fn(scaled),
+        modes=modes_fn(_make_params(prob.model, full)),
         notes=notes,
         scale_interval_k_m=scale_interval,
     )
@@ -504,7 +514,8 @@ def identify_flexible(
         Reference the controller followed [m] (the shaped one, ``ref_m``).
     base_m : numpy.ndarray
         Measured base position [m] (encoder). Both are taken relative to
-        ``base_m[0]`` (the model is invariant to a position offset).
+        ``ref_m[0]``: the model starts at rest on the reference (it is
+        invariant to a position offset; the first encoder sample is noisy).
     controller : DiscreteTF, optional
         The controller in the loop; default the seed's PD, eq. (2).
     fix : dict, optional
@@ -543,7 +554,7 @@ def identify_flexible(
     if x0:
         _check_keys(FLEXIBLE_KEYS, x0, "x0")
         start.update({k: float(v) for k, v in x0.items()})
-    y0 = s["base_m"][0]
+    y0 = s["ref_m"][0]
     ref = s["ref_m"] - y0
     y = s["base_m"] - y0
 
@@ -558,14 +569,14 @@ def identify_flexible(
         if constraint_on == "plant":
 
             def penalty(p: PlantParams) -> float:
-                return constraint_weight * (_plant_damped_freq_hz(p) - target) / target
+                return (_plant_damped_freq_hz(p) - target) / target
 
         elif constraint_on == "closed-loop":
 
             def penalty(p: PlantParams) -> float:
                 fds = [m.damped_freq_hz for m in _closed_loop_modes(p, ctrl, rate)]
                 fd = min(fds, key=lambda f: abs(f - target)) if fds else 0.0
-                return constraint_weight * (fd - target) / target
+                return (fd - target) / target
 
         else:
             raise ValidationError(
@@ -582,8 +593,9 @@ def identify_flexible(
         bounds=merged,
         x0=start,
         penalty=penalty,
+        penalty_weight=float(constraint_weight),
     )
-    full, fit, cov_info, _, known = _solve(prob, max_nfev)
+    full, fit, free, J, s2 = _solve(prob, max_nfev)
     if freq_constraint_hz is not None:
         p = _make_params(prob.model, full)
         if constraint_on == "plant":
@@ -597,7 +609,7 @@ def identify_flexible(
     def modes_fn(p: PlantParams) -> list[dict]:
         return [m.as_dict() for m in _closed_loop_modes(p, ctrl, rate)]
 
-    return _finish(prob, full, fit, cov_info, known, modes_fn)
+    return _finish(prob, full, fit, free, J, s2, modes_fn)
 
 
 def identify_mass_damper(
@@ -661,12 +673,12 @@ def identify_mass_damper(
         bounds=merged,
         x0=start,
     )
-    full, fit, cov_info, _, known = _solve(prob, max_nfev)
+    full, fit, free, J, s2 = _solve(prob, max_nfev)
 
     def modes_fn(p: PlantParams) -> list[dict]:
         return [m.as_dict() for m in _closed_loop_modes(p, ctrl, rate)]
 
-    return _finish(prob, full, fit, cov_info, known, modes_fn)
+    return _finish(prob, full, fit, free, J, s2, modes_fn)
 
 
 def _mass_damper_start(u, y, rate, fix) -> dict[str, float]:

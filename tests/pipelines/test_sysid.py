@@ -117,6 +117,13 @@ def test_confidence_intervals_cover_the_truth_about_95_percent(ramp_run):
             lo, hi = res.confidence_95[k]
             hits.append(lo <= TABLE2[k] <= hi)
             widths.append((hi - lo) / TABLE2[k])
+        # without a fix: intervals on the ratios, along the ratios only
+        res = identify_flexible(t, ref, _encoder(y, seed), bounds={"b_b": (0.0, 100.0)})
+        for k in ("m_b", "m_t", "b_b", "b_t", "k_t"):
+            lo, hi = res.confidence_95[f"{k}/k_m"]
+            truth = TABLE2[k] / TABLE2["k_m"]
+            hits.append(lo <= truth <= hi)
+            widths.append((hi - lo) / truth)
     assert 0.85 <= np.mean(hits) <= 1.0
     assert max(widths) < 0.01  # and they are informative (< 1 % wide)
 
