@@ -1,0 +1,111 @@
+"""One call for a free-response run: filter, log decrement with regimes, per-regime fits.
+
+What ``lsctl analyze decrement`` prints and what shaper design reads from a run.
+The signal is the accelerometer (``accel_v``) unless asked otherwise, else the
+ground-truth tip position (``tip_m``); the base position, when recorded, splits
+the two decay regimes (base moving / stopped).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+
+from common.errors import ValidationError
+from pipelines.decrement import log_decrement
+from pipelines.design_shaper import MeasuredMode
+from pipelines.filters import DEFAULT_CUTOFF_HZ, lowpass, sample_rate_from_time
+from pipelines.fit import fit_regimes
+
+__all__ = ["FREE_RESPONSE_COLUMNS", "analyze_free_response", "measured_mode"]
+
+#: Columns a free response may be read from, in order of preference.
+FREE_RESPONSE_COLUMNS = ("accel_v", "tip_m")
+
+
+def _finite(df: pd.DataFrame, name: str) -> np.ndarray | None:
+    if name not in df.columns:
+        return None
+    x = df[name].to_numpy(dtype=float)
+    return x if np.all(np.isfinite(x)) and np.ptp(x) > 0 else None
+
+
+def analyze_free_response(
+    df: pd.DataFrame,
+    *,
+    column: str | None = None,
+    cutoff_hz: float | None = DEFAULT_CUTOFF_HZ,
+    t_start_s: float | None = None,
+) -> dict:
+    """Log decrement and damped-sinusoid fits of a free response, as one JSON-ready dict.
+
+    Parameters
+    ----------
+    df : pandas.DataFrame
+        Samples with ``t_s`` [s] and ``accel_v`` [V] or ``tip_m`` [m]; ``base_m`` [m]
+        optional (splits the regimes where the base stops).
+    column : {"accel_v", "tip_m"}, optional
+        Signal to analyse; default the first of :data:`FREE_RESPONSE_COLUMNS` present.
+    cutoff_hz : float or None
+        Zero-phase low-pass [Hz] (20 Hz as in the seed); None: none.
+    t_start_s : float, optional
+        Start of the free response [s]; default its largest excursion.
+
+    Returns
+    -------
+    dict
+        DESIGN.md's decrement shape ``{"damped_freq_hz", "zeta", "log_decrement",
+        "cycles": [...]}`` plus ``"regimes"`` (each with its ``"fit"``), ``"fit"``
+        (the first regime's fit, or None), ``"column"``, ``"detected_by"``.
+
+    Raises
+    ------
+    ValidationError
+        No usable column, or too few cycles.
+    """
+    if column is not None and column not in FREE_RESPONSE_COLUMNS:
+        raise ValidationError(
+            f"column {column!r} is not one of {', '.join(FREE_RESPONSE_COLUMNS)}", field="column"
+        )
+    candidates = (column,) if column else FREE_RESPONSE_COLUMNS
+    name = next((c for c in candidates if _finite(df, c) is not None), None)
+    if name is None or "t_s" not in df.columns:
+        raise ValidationError(
+            f"run has no usable free-response column ({', '.join(candidates)}) with t_s",
+            field="column",
+        )
+    t = df["t_s"].to_numpy(dtype=float)
+    x = _finite(df, name)
+    base = _finite(df, "base_m")
+    dec = log_decrement(t, x, cutoff_hz=cutoff_hz, base_m=base, t_start_s=t_start_s)
+    if dec.detected_by == "none" and base is not None:
+        # the base never settled within the record, or barely moved: try the envelope
+        alt = log_decrement(t, x, cutoff_hz=cutoff_hz, t_start_s=t_start_s)
+        dec = alt if alt.detected_by != "none" else dec
+    xf = lowpass(x, sample_rate_from_time(t), cutoff_hz) if cutoff_hz is not None else x
+    fits = fit_regimes(t, xf, dec, filtered_cutoff_hz=cutoff_hz)
+    out = dec.to_dict()
+    for regime, fit in zip(out["regimes"], fits, strict=True):
+        regime["fit"] = fit.to_dict() if fit is not None else None
+    out["fit"] = out["regimes"][0]["fit"]
+    out["column"] = name
+    return out
+
+
+def measured_mode(result: dict, source: str = "", min_freq_tol: float = 0.02) -> MeasuredMode:
+    """The mode shaper design takes from :func:`analyze_free_response`'s result.
+
+    f_d and ζ of the first regime (the decrement's); the frequency uncertainty is
+    three times the fit's 1-σ, or the spread of the cycle periods, at least
+    ``min_freq_tol``.
+    """
+    fd, zeta = result["damped_freq_hz"], result["zeta"]
+    if fd is None or zeta is None or not math.isfinite(fd):
+        raise ValidationError("the free response gave no frequency", field="damped_freq_hz")
+    tol = min_freq_tol
+    fit = result.get("fit")
+    if fit and fit.get("damped_freq_hz_std"):
+        tol = max(tol, 3 * fit["damped_freq_hz_std"] / fd)
+    return MeasuredMode(float(fd), float(max(zeta, 0.0)), float(min(tol, 0.4)), source)

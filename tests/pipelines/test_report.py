@@ -1,0 +1,148 @@
+"""Vibration report and the seed's Figure 15 experiment on the model.
+
+References:
+- Figure 15 / the appendix's "Vibration Sensitivity Routine": Table 2 model with
+  the seed's PD (eq. 2), desired position 0 → 1 m in 1 s (``yt(1001:end)-1``),
+  the ZV⊗ZVD shaper of examples/pickplace.yaml (Table 3 modes); the seed reports
+  "the shaper removed at least 94 % of vibration for all loading conditions",
+  tip masses 1.481–2.599 kg (its weighed loads) → ≤ 6 % of the unshaped baseline.
+  The unshaped baseline, 10.1 cm in the seed's hardware data, is ~11 cm on the model.
+- The report's runs are simulated here on the same linear model (with encoder
+  quantisation and accelerometer noise) and recorded as real MCAP files by the
+  target's recorder.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from common.models import FlexibleParams, simulate_closed_loop
+from common.schemas import load_document
+from common.wire import SAMPLE_DTYPE
+from pipelines.report import REPORT_FILES, write_report
+from pipelines.sensitivity import SEED_PD, shape_reference, tip_mass_sensitivity
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+PICKPLACE = load_document((EXAMPLES / "pickplace.yaml").read_text(), expected_kind="shaper")
+TABLE2_YAML = (EXAMPLES / "table2.yaml").read_text()
+SEED_PD_YAML = (EXAMPLES / "seed-pd.yaml").read_text()
+SEED_LOADS_KG = 1.481 + np.array([0.0, 0.289, 0.538, 0.289 + 0.538, 0.289 + 0.291 + 0.538])
+
+
+def _ramp(duration_s: float = 5.0, start_s: float = 0.0) -> np.ndarray:
+    t = np.arange(0, duration_s, 1e-3)
+    return np.clip(t - start_s, 0.0, 1.0)
+
+
+def test_figure15_shaper_keeps_vibration_below_6pct():
+    params = FlexibleParams(m_t=1.481)  # the appendix's weighed unloaded tip
+    masses = np.concatenate([np.linspace(1.48, 2.6, 15), SEED_LOADS_KG])
+    sens = tip_mass_sensitivity(params, SEED_PD, _ramp(6.0), PICKPLACE, tip_masses_kg=masses)
+    assert 0.08 < sens["baseline_vibration_m"] < 0.13
+    assert max(sens["vibration_pct"]) <= 6.0
+    # unshaped at the same masses: the shaper is what makes the difference
+    unshaped = tip_mass_sensitivity(params, SEED_PD, _ramp(6.0), None, tip_masses_kg=masses)
+    assert min(unshaped["vibration_pct"]) > 50.0
+
+
+def _simulated_run(shaper, seed: int) -> np.ndarray:
+    ref_raw = _ramp(5.0, start_s=0.5)
+    ref = shape_reference(ref_raw, shaper, 1000.0)
+    sim = simulate_closed_loop(FlexibleParams(m_t=1.481), SEED_PD, ref)
+    rng = np.random.default_rng(seed)
+    out = np.zeros(ref.size, SAMPLE_DTYPE)
+    out["seq"] = np.arange(ref.size)
+    out["t_s"] = sim.t_s
+    out["ref_raw_m"] = ref_raw
+    out["ref_m"] = ref
+    out["base_m"] = np.round(sim.base_m / 1e-6) * 1e-6
+    out["base_true_m"] = sim.base_m
+    out["tip_m"] = sim.tip_m
+    accel = np.gradient(np.gradient(sim.tip_m, sim.t_s), sim.t_s)
+    out["accel_v"] = accel / 9.81 + 0.002 + 0.01 * rng.standard_normal(ref.size)
+    out["u_v"] = sim.u_v
+    out["err_m"] = ref - out["base_m"]
+    return out
+
+
+def _record(run_dir: Path, run_id: str, samples: np.ndarray, shaper_yaml: str) -> Path:
+    from target.recorder import Recorder
+
+    meta = {
+        "stage_id": "stage1",
+        "move_id": run_id.rsplit("-", 1)[-1],
+        "tag": "report-test",
+        "sample_rate_hz": "1000.0",
+        "software_version": "0.1.0",
+        "tip_mass_kg": "1.481",
+        "plant": TABLE2_YAML,
+        "controller": SEED_PD_YAML,
+        "shaper": shaper_yaml,
+        "move": '{"position_m": 1.0, "profile": "ramp"}',
+    }
+    with Recorder(run_dir, fsync=False) as rec:
+        rec.start_run(run_id, meta, time_origin_ns=1_700_000_000_000_000_000)
+        for i in range(0, samples.size, 50):
+            rec.write(samples[i : i + 50])
+        rec.finish_run()
+    return run_dir / f"{run_id}.mcap"
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("runs")
+    shaped = _record(
+        run_dir,
+        "stage1-20261213T000000-shaped",
+        _simulated_run(PICKPLACE, 1),
+        (EXAMPLES / "pickplace.yaml").read_text(),
+    )
+    unshaped = _record(run_dir, "stage1-20261213T000001-unshaped", _simulated_run(None, 2), "")
+    return shaped, unshaped
+
+
+@pytest.mark.slow
+def test_report_writes_png_html_json(runs, tmp_path):
+    shaped, unshaped = runs
+    summary = write_report(shaped, unshaped, tmp_path / "report", n_mass_points=25)
+    for name in REPORT_FILES:
+        path = tmp_path / "report" / name
+        assert path.exists() and path.stat().st_size > 1000, name
+    for png in summary["files"]["png"]:
+        assert Path(png).read_bytes()[:4] == b"\x89PNG"
+    page = (tmp_path / "report" / "report.html").read_text()
+    # self-contained: every PNG embedded, no external references
+    assert (
+        len(re.findall(r'src="data:image/png;base64,', page)) == len(summary["files"]["png"]) == 4
+    )
+    assert "http" not in page
+    data = json.loads((tmp_path / "report" / "report.json").read_text())
+    run_m, base_m = data["run"]["metrics"], data["baseline"]["metrics"]
+    # the seed's result on the model: ≥ 94 % removed (ground truth and accelerometer)
+    assert data["reduction_pct"]["residual_vibration"] >= 94.0
+    assert data["reduction_pct"]["residual_vibration_accel"] >= 85.0
+    assert 0.08 < base_m["residual_vibration_m"] < 0.13
+    # accelerometer estimate of the unshaped vibration within 20 % of ground truth
+    assert abs(base_m["residual_vibration_accel_m"] / base_m["residual_vibration_m"] - 1) < 0.2
+    # the cost of shaping: slower rise (seed: "an increase in rise time")
+    assert run_m["rise_time_s"] > base_m["rise_time_s"]
+    assert data["run"]["shaper"] == "pickplace" and data["sensitivity"]["frequency"] is not None
+    assert len(data["sensitivity"]["tip_mass"]["tip_mass_kg"]) == 25
+
+
+def test_report_of_a_csv_run_without_baseline(runs, tmp_path):
+    from pipelines.io import load_any
+
+    df = load_any(runs[0]).samples
+    csv = tmp_path / "shaped.csv"
+    df.to_csv(csv, index=False)
+    summary = write_report(csv, None, tmp_path / "out", shaper=PICKPLACE, n_mass_points=5)
+    assert summary["baseline"] is None and summary["reduction_pct"]["residual_vibration"] is None
+    assert summary["run"]["metrics"]["residual_vibration_m"] < 0.01
+    assert isinstance(pd.read_json(tmp_path / "out" / "report.json", typ="series"), pd.Series)
