@@ -238,3 +238,97 @@ def decode_reply(payload: bytes | bytearray | memoryview) -> dict:
         result = data.get("result", {})
         return result if isinstance(result, dict) else {"value": result}
     raise error_from_dict(data.get("error") or {})
+
+
+# --------------------------------------------------------------------------- remote I/O
+# A remote I/O node (an EtherCAT-style slave, a microcontroller running zenoh-pico,
+# or ``python -m target.io_node``) holds the encoder, accelerometer and amplifier.
+# The target's ``zenoh-io`` driver publishes one command per tick on
+# ``lsctl-io/<node>/cmd``; the node applies it for one period and answers on
+# ``lsctl-io/<node>/sensors`` with the sensors of the next tick (seq + 1), so the
+# target clocks the node. Fixed little-endian layouts (a C struct on a device):
+#   command: magic "LSIC" | version u16 | seq u64 | u_v f64 | flags u8 | rate_hz f64
+#   sensors: magic "LSIS" | version u16 | seq u64 | base_m, accel_v, tip_m,
+#            base_true_m f64 | ok u8 | reason length u8 | reason UTF-8
+
+IO_WIRE_VERSION = 1
+#: Command flags: step one period and answer seq + 1; answer the current sensors
+#: with seq (no step); the amplifier is enabled.
+IO_STEP = 1
+IO_SYNC = 2
+IO_ENABLE = 4
+_IO_CMD = struct.Struct("<4sHQdBd")
+_IO_SENS = struct.Struct("<4sHQddddBB")
+_IO_CMD_MAGIC = b"LSIC"
+_IO_SENS_MAGIC = b"LSIS"
+
+
+def io_command_key(node_id: str) -> str:
+    """Key expression of the amplifier commands sent to one remote I/O node."""
+    return f"lsctl-io/{validate_stage_id(node_id)}/cmd"
+
+
+def io_sensors_key(node_id: str) -> str:
+    """Key expression of the sensor samples one remote I/O node publishes."""
+    return f"lsctl-io/{validate_stage_id(node_id)}/sensors"
+
+
+def encode_io_command(seq: int, u_v: float, flags: int, sample_rate_hz: float) -> bytes:
+    """One command: sequence number, amplifier voltage [V], flags, loop rate [Hz]."""
+    return _IO_CMD.pack(_IO_CMD_MAGIC, IO_WIRE_VERSION, seq, u_v, flags, sample_rate_hz)
+
+
+def decode_io_command(payload: bytes | bytearray | memoryview) -> tuple[int, float, int, float]:
+    """``(seq, u_v, flags, sample_rate_hz)`` of a command; malformed: ValidationError."""
+    buf = bytes(payload)
+    if len(buf) != _IO_CMD.size:
+        raise ValidationError(f"io command must be {_IO_CMD.size} bytes, got {len(buf)}")
+    magic, version, seq, u_v, flags, rate = _IO_CMD.unpack(buf)
+    if magic != _IO_CMD_MAGIC or version > IO_WIRE_VERSION:
+        raise ValidationError(f"io command has magic {magic!r} version {version}")
+    return seq, u_v, flags, rate
+
+
+def encode_io_sensors(
+    seq: int,
+    base_m: float,
+    accel_v: float,
+    tip_m: float,
+    base_true_m: float,
+    ok: bool,
+    reason: str = "",
+) -> bytes:
+    """One sensor sample (positions [m], accelerometer [V], health and its reason)."""
+    text = reason.encode("utf-8")[:255]
+    head = _IO_SENS.pack(
+        _IO_SENS_MAGIC, IO_WIRE_VERSION, seq, base_m, accel_v, tip_m, base_true_m, ok, len(text)
+    )
+    return head + text
+
+
+def decode_io_sensors(
+    payload: bytes | bytearray | memoryview,
+) -> tuple[int, float, float, float, float, bool, str]:
+    """``(seq, base_m, accel_v, tip_m, base_true_m, ok, reason)``; malformed: ValidationError."""
+    buf = bytes(payload)
+    if len(buf) < _IO_SENS.size:
+        raise ValidationError(f"io sensors of {len(buf)} bytes is shorter than its header")
+    magic, version, seq, base_m, accel_v, tip_m, base_true_m, ok, n = _IO_SENS.unpack_from(buf)
+    if magic != _IO_SENS_MAGIC or version > IO_WIRE_VERSION or len(buf) != _IO_SENS.size + n:
+        raise ValidationError(f"io sensors malformed: magic {magic!r} version {version}")
+    reason = buf[_IO_SENS.size :].decode("utf-8", errors="replace")
+    return seq, base_m, accel_v, tip_m, base_true_m, bool(ok), reason
+
+
+__all__ += [
+    "IO_ENABLE",
+    "IO_STEP",
+    "IO_SYNC",
+    "IO_WIRE_VERSION",
+    "decode_io_command",
+    "decode_io_sensors",
+    "encode_io_command",
+    "encode_io_sensors",
+    "io_command_key",
+    "io_sensors_key",
+]

@@ -150,8 +150,8 @@ class SimPlant:
     u_applied_v : float
         The amplifier command after saturation [V] of the last step.
     ok, reason : bool, str
-        Sensor health (``"encoder over-speed"`` latches until :meth:`reset` or
-        ``inject_fault("clear")``).
+        Sensor health: ``"encoder over-speed"`` while the base is faster than the
+        card's limit (the counts it missed stay missed until :meth:`reset`).
     t_s : float
         Simulated time since :meth:`reset` [s].
     """
@@ -261,6 +261,7 @@ class SimPlant:
         self._glitch_counts = 0
         self._nan = False
         self._accel_stuck = False
+        self._force_overspeed = False
         self._hp_in = 0.0
         self._hp_out = 0.0
         self.ok = True
@@ -287,8 +288,8 @@ class SimPlant:
             ``nan``: the encoder reads NaN; ``over-speed``: the card latches its
             over-speed fault as if the limit had been exceeded (the default
             stage's friction caps the open-loop speed at 10 V near 1.15 m/s,
-            so a real over-speed needs a lighter-friction plant); ``clear``: all faults and the
-            over-speed latch cleared (lost counts stay lost).
+            so a real over-speed needs a lighter-friction plant); ``clear``:
+            all injected faults cleared (counts lost to over-speed stay lost).
         counts : int
             Size of the ``encoder-glitch`` jump [counts of ``resolution_m``].
 
@@ -304,9 +305,11 @@ class SimPlant:
         elif kind == "nan":
             self._nan = True
         elif kind == "over-speed":
+            self._force_overspeed = True
             self.ok = False
             self.reason = "encoder over-speed"
         elif kind == "clear":
+            self._force_overspeed = False
             self._glitch_counts = 0
             self._nan = False
             self._accel_stuck = False
@@ -399,9 +402,13 @@ class SimPlant:
             lim = self._max_counts
             if delta > lim or delta < -lim:
                 self._lost_counts += delta - (lim if delta > 0 else -lim)
-            if vr > self._v_enc or vr < -self._v_enc:
+            # the card's status bit: set while the limit is exceeded (or injected)
+            if vr > self._v_enc or vr < -self._v_enc or self._force_overspeed:
                 self.ok = False
                 self.reason = "encoder over-speed"
+            elif not self.ok:
+                self.ok = True
+                self.reason = ""
         self._last_counts = counts
         reading = (counts - self._lost_counts + self._glitch_counts) * self._res
         self.base_m = math.nan if self._nan else reading

@@ -186,7 +186,7 @@ def test_encoder_over_speed_fault_above_1_25_m_s():
     for _ in range(300):  # keeps running too fast: the card misses counts
         plant.step(10.0)
     assert plant.base_true_m - plant.base_m > 1e-3
-    assert not plant.ok  # latched
+    assert not plant.ok  # still too fast
     plant.inject_fault("clear")
     assert plant.ok
 

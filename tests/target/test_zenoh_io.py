@@ -1,0 +1,191 @@
+"""The zenoh-io driver against a real I/O-node process on loopback (two processes, real Zenoh).
+
+References: the Driver contract (tests/target/test_drivers.py), and the
+simulated stage itself: the node runs :class:`target.sim_plant.SimPlant`, so
+the samples that cross the wire must equal a local SimPlant fed the same
+commands, bit for bit.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from common.errors import LsctlTimeoutError, ValidationError
+from common.wire import (
+    IO_ENABLE,
+    IO_STEP,
+    IO_SYNC,
+    decode_io_command,
+    decode_io_sensors,
+    encode_io_command,
+    encode_io_sensors,
+    io_command_key,
+    io_sensors_key,
+)
+from target.drivers import get_driver
+from target.drivers.zenoh_io import ZenohIODriver
+from target.io_node import IONode
+from target.sim_plant import SimPlant, default_plant
+from tests.target.test_drivers import DriverContract
+
+ROOT = Path(__file__).parents[2]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start_node(node_id: str) -> tuple[subprocess.Popen, str]:
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "target.io_node", "--node-id", node_id, "--listen", endpoint],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+    line = proc.stdout.readline()  # blocks until "ready" (or the process dies)
+    if "ready" not in line:
+        proc.kill()
+        raise RuntimeError(f"io node did not start: {line!r} {proc.stderr.read()}")
+    return proc, endpoint
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture(scope="module")
+def node():
+    proc, endpoint = _start_node("io-contract")
+    yield endpoint
+    _stop(proc)
+
+
+class TestZenohIODriver(DriverContract):
+    simulated = False  # configure_run is for the in-process simulator only
+
+    @pytest.fixture(autouse=True)
+    def _endpoint(self, node):
+        self.endpoint = node
+
+    def make(self):
+        return get_driver(
+            "zenoh-io", node_id="io-contract", connect=[self.endpoint], deadline_s=0.05
+        )
+
+
+# --------------------------------------------------------------------------- codec
+
+
+def test_io_codec_round_trip_and_keys():
+    assert decode_io_command(encode_io_command(7, -2.5, IO_STEP | IO_ENABLE, 1000.0)) == (
+        7,
+        -2.5,
+        IO_STEP | IO_ENABLE,
+        1000.0,
+    )
+    msg = (9, 0.1, 0.2, 0.3, 0.4, False, "encoder over-speed")
+    assert decode_io_sensors(encode_io_sensors(*msg)) == msg
+    assert io_command_key("n1") == "lsctl-io/n1/cmd"
+    assert io_sensors_key("n1") == "lsctl-io/n1/sensors"
+    with pytest.raises(ValidationError):
+        decode_io_sensors(b"LSIS" + bytes(10))
+    with pytest.raises(ValidationError):
+        decode_io_command(encode_io_command(1, 0.0, 0, 1.0)[:-1])
+    with pytest.raises(ValidationError):
+        io_command_key("a/b")
+
+
+def test_node_state_machine_without_transport():
+    node = IONode(default_plant())
+    assert decode_io_sensors(node.handle(encode_io_command(1, 0.0, IO_SYNC, 1000.0)))[0] == 1
+    assert node.steps == 0
+    reply = node.handle(encode_io_command(2, 10.0, IO_STEP, 1000.0))  # disabled: 0 V
+    assert decode_io_sensors(reply)[0] == 3 and node.sim.u_applied_v == 0.0
+    node.handle(encode_io_command(3, 10.0, IO_STEP | IO_ENABLE, 1000.0))
+    assert node.sim.u_applied_v == 10.0 and node.steps == 2
+    assert node.handle(encode_io_command(3, 10.0, IO_STEP | IO_ENABLE, 1000.0)) is None  # dup
+    assert node.handle(encode_io_command(4, 0.0, 0, 1000.0)) is None and not node.enabled
+
+
+# --------------------------------------------------------------------------- two processes
+
+
+def test_closed_loop_at_1_khz_matches_local_sim_and_kill_times_out():
+    proc, endpoint = _start_node("io-loop")
+    try:
+        drv = ZenohIODriver("io-loop", connect=[endpoint], deadline_s=0.02)
+        drv.open(1000.0)
+        drv.enable()
+        local = SimPlant(default_plant(), 1000.0)
+        period = 1e-3
+        n = 400
+        e_prev = 0.0
+        late = 0
+        t_next = time.monotonic()
+        for k in range(n):
+            s = drv.read()
+            assert s.ok, f"tick {k}: {s.reason}"
+            # the node runs the same stage: bit-identical to a local one fed the same u
+            assert (s.base_m, s.accel_v, s.tip_m) == (local.base_m, local.accel_v, local.tip_m)
+            e = min(k * period, 0.1) - s.base_m  # PD of the seed on a 0.1 m ramp
+            u = max(-10.0, min(10.0, 2750.0 * e - 2612.5 * e_prev))
+            e_prev = e
+            drv.write(u)
+            local.step(u)
+            t_next += period
+            dt = t_next - time.monotonic()
+            if dt > 0:
+                time.sleep(dt)
+            else:
+                late += 1
+        assert drv.timeouts == 0
+        assert drv.read().base_m > 0.05  # the remote stage really moved
+        # kill the node: the very next read reports "io timeout" within the deadline
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(5)
+        drv.write(0.0)
+        t0 = time.monotonic()
+        s = drv.read()
+        elapsed = time.monotonic() - t0
+        assert not s.ok and s.reason == "io timeout"
+        assert elapsed < period + drv.deadline_s + 0.005  # + scheduler slack on a shared VM
+        assert drv.timeouts == 1
+        drv.close()
+        drv.close()
+    finally:
+        _stop(proc)
+
+
+def test_open_without_node_times_out():
+    drv = ZenohIODriver("nobody", connect=[f"tcp/127.0.0.1:{_free_port()}"], connect_timeout_s=0.5)
+    with pytest.raises(LsctlTimeoutError, match="nobody"):
+        drv.open(1000.0)
+    drv.close()
+    assert not drv.is_open
+
+
+def test_bad_options_are_refused():
+    with pytest.raises(ValidationError, match="deadline_s"):
+        ZenohIODriver("io1", deadline_s=0.0)
+    with pytest.raises(ValidationError, match="lists of endpoints"):
+        ZenohIODriver("io1", connect="tcp/127.0.0.1:1")
