@@ -12,7 +12,6 @@ The public API, re-exported from the modules that own each job:
 """
 
 from common.shapers.design import (
-    CUSTOM_SUM_TOL,
     MAX_DURATION_S,
     design_mode,
     design_shaper,
@@ -31,10 +30,12 @@ from common.shapers.discrete import (
 )
 from common.shapers.impulses import ImpulseSequence, convolve
 from common.shapers.methods import (
+    CUSTOM_SUM_TOL,
     DEFAULT_V_TOL,
     METHODS,
     MethodInfo,
     check_mode_inputs,
+    custom,
     ei,
     mzv,
     three_hump_ei,
@@ -66,6 +67,7 @@ __all__ = [
     "Taps",
     "check_mode_inputs",
     "convolve",
+    "custom",
     "design_mode",
     "design_shaper",
     "discretize",

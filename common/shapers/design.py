@@ -15,7 +15,13 @@ import numpy as np
 from common.errors import ValidationError
 from common.schemas import ModeSpec, ShaperFile
 from common.shapers.impulses import ImpulseSequence, convolve
-from common.shapers.methods import DEFAULT_V_TOL, METHODS, check_mode_inputs
+from common.shapers.methods import (
+    CUSTOM_SUM_TOL,
+    DEFAULT_V_TOL,
+    METHODS,
+    check_mode_inputs,
+    custom,
+)
 from common.shapers.sensitivity import insensitivity, residual_vibration
 from common.shapers.si import SI_DEFAULT_HALF_WIDTH, si
 
@@ -30,8 +36,6 @@ __all__ = [
     "validate_shaper",
 ]
 
-#: A custom shaper's amplitudes must sum to 1 within this [-].
-CUSTOM_SUM_TOL = 1e-9
 #: Longest shaper a target accepts [s] (a delay line of this many seconds).
 MAX_DURATION_S = 30.0
 
@@ -54,25 +58,11 @@ def mode_band_hz(mode: ModeSpec) -> tuple[float, float]:
     return f * (1 - SI_DEFAULT_HALF_WIDTH), f * (1 + SI_DEFAULT_HALF_WIDTH)
 
 
-def _custom(mode: ModeSpec, field: str) -> ImpulseSequence:
-    impulses = mode.impulses or []
+def _custom(mode: ModeSpec) -> ImpulseSequence:
     if mode.v_tol is not None:
-        raise ValidationError(
-            f"{field}.v_tol: v_tol does not apply to method 'custom'", field=f"{field}.v_tol"
-        )
-    seq = ImpulseSequence([i.time_s for i in impulses], [i.amplitude for i in impulses])
-    total = seq.amplitude_sum
-    if abs(total - 1.0) > CUSTOM_SUM_TOL:
-        raise ValidationError(
-            f"{field}.impulses: amplitudes sum to {total!r}; must be 1 within {CUSTOM_SUM_TOL}",
-            field=f"{field}.impulses",
-        )
-    if min(i.time_s for i in impulses) != 0.0:
-        raise ValidationError(
-            f"{field}.impulses: the first impulse must be at time_s = 0",
-            field=f"{field}.impulses",
-        )
-    return seq
+        raise ValidationError("v_tol does not apply to method 'custom'", field="v_tol")
+    impulses = mode.impulses or []
+    return custom([i.time_s for i in impulses], [i.amplitude for i in impulses])
 
 
 def design_mode(mode: ModeSpec, field: str = "mode") -> ImpulseSequence:
@@ -96,9 +86,9 @@ def design_mode(mode: ModeSpec, field: str = "mode") -> ImpulseSequence:
     ValidationError
         An input out of its method's range (the field and bound named).
     """
-    if mode.method == "custom":
-        return _custom(mode, field)
     try:
+        if mode.method == "custom":
+            return _custom(mode)
         if mode.method == "si":
             return si(mode_band_hz(mode), mode.zeta, mode.v_tol)
         info = METHODS[mode.method]
@@ -128,19 +118,22 @@ def design_shaper(shaper: ShaperFile) -> ImpulseSequence:
     return convolve(*(design_mode(m, f"modes.{i}") for i, m in enumerate(shaper.modes)))
 
 
-def validate_shaper(shaper: ShaperFile) -> ImpulseSequence:
+def validate_shaper(shaper: ShaperFile, sample_rate_hz: float | None = None) -> ImpulseSequence:
     """Design and check a shaper the way a target does before accepting it.
 
     Refused: any mode out of its method's range, a custom shaper whose amplitudes
     do not sum to 1 within :data:`CUSTOM_SUM_TOL` or that does not start at 0, a
-    shaper longer than :data:`MAX_DURATION_S`, and (for every non-negative
-    method) residual vibration at a mode above its bound (0 within 1e-6, or
-    ``v_tol`` for the EI family and SI).
+    shaper longer than :data:`MAX_DURATION_S`, residual vibration of the
+    convolved shaper at a designed mode above that mode's bound (1e-6, or
+    ``v_tol`` for the EI family), and, given the loop rate, a mode at or above
+    its Nyquist frequency.
 
     Parameters
     ----------
     shaper : ShaperFile
         The file to deploy.
+    sample_rate_hz : float, optional
+        Loop rate the shaper will run at [Hz].
 
     Returns
     -------
@@ -164,12 +157,22 @@ def validate_shaper(shaper: ShaperFile) -> ImpulseSequence:
             f"shaper duration {seq.duration_s:.3f} s exceeds {MAX_DURATION_S} s",
             field="modes",
         )
+    nyquist_hz = None if sample_rate_hz is None else 0.5 * float(sample_rate_hz)
     for i, mode in enumerate(shaper.modes):
+        f = mode_freq_hz(mode)
+        if nyquist_hz is not None and f is not None:
+            top = mode_band_hz(mode)[1] if mode.method == "si" else f
+            if top >= nyquist_hz:
+                raise ValidationError(
+                    f"modes.{i}: frequency {top:g} Hz is at or above the Nyquist "
+                    f"frequency {nyquist_hz:g} Hz of a {sample_rate_hz:g} Hz loop",
+                    field=f"modes.{i}.freq_hz",
+                )
         if mode.method in ("custom", "si"):
             continue
         takes_v_tol = METHODS[mode.method].takes_v_tol
         bound = (mode.v_tol or DEFAULT_V_TOL) * (1 + 1e-6) if takes_v_tol else 1e-6
-        v = float(residual_vibration(seq, mode.natural_freq_hz, mode.zeta))
+        v = float(residual_vibration(seq, f, mode.zeta))
         if v > bound:  # another mode's (negative) shaper amplifies this frequency
             raise ValidationError(
                 f"the convolved shaper leaves residual vibration {v:.3g} at modes.{i}, "

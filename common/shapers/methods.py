@@ -23,10 +23,12 @@ from common.shapers.impulses import ImpulseSequence
 from common.shapers.robust import ei_normalized, um_normalized
 
 __all__ = [
+    "CUSTOM_SUM_TOL",
     "DEFAULT_V_TOL",
     "METHODS",
     "MethodInfo",
     "check_mode_inputs",
+    "custom",
     "ei",
     "mzv",
     "three_hump_ei",
@@ -40,6 +42,8 @@ __all__ = [
 
 #: Tolerable vibration of the EI family and SI when a file does not say [-].
 DEFAULT_V_TOL = 0.05
+#: A custom shaper's amplitudes must sum to 1 within this [-].
+CUSTOM_SUM_TOL = 1e-9
 
 
 @dataclass(frozen=True)
@@ -85,6 +89,9 @@ class MethodInfo:
 # verified (tests) on 0 <= ζ <= 0.3, the range the literature's fits cover.
 _ZETA_MAX_CLOSED = 0.99
 _ZETA_MAX_NUMERIC = 0.3
+# Above ζ ≈ 0.27 the 3-hump EI's highest zero escapes to several times the mode
+# frequency and the solution branch from ζ = 0 is no longer continuous.
+_ZETA_MAX_3HUMP = 0.25
 _V_TOL_RANGE = (0.001, 0.2)
 
 
@@ -247,6 +254,38 @@ def mzv(freq_hz: float, zeta: float = 0.0) -> ImpulseSequence:
     return ImpulseSequence([0.0, 0.375 * td, 0.75 * td], [x / s for x in a])
 
 
+def custom(times_s, amplitudes) -> ImpulseSequence:
+    """A shaper from given impulses, checked like any shaper a target would run.
+
+    Parameters
+    ----------
+    times_s : array_like of float
+        Impulse times [s], >= 0, the first at 0.
+    amplitudes : array_like of float
+        Amplitudes [-], summing to 1 within :data:`CUSTOM_SUM_TOL`.
+
+    Returns
+    -------
+    ImpulseSequence
+        The impulses (sorted, coincident ones merged).
+
+    Raises
+    ------
+    ValidationError
+        Negative or non-finite values, a first impulse after 0, or a sum not 1.
+    """
+    seq = ImpulseSequence(times_s, amplitudes)
+    if float(min(times_s)) != 0.0:
+        raise ValidationError("impulses: the first impulse must be at time_s = 0", field="impulses")
+    total = seq.amplitude_sum
+    if abs(total - 1.0) > CUSTOM_SUM_TOL:
+        raise ValidationError(
+            f"impulses: amplitudes sum to {total!r}; must be 1 within {CUSTOM_SUM_TOL}",
+            field="impulses",
+        )
+    return seq
+
+
 # --------------------------------------------------------------------------- numerical
 
 
@@ -381,7 +420,7 @@ METHODS: dict[str, MethodInfo] = {
         _row("mzv", mzv, 0.75, False, _ZETA_MAX_CLOSED, 3, False, "closed form"),
         _row("ei", ei, 1.0, True, _ZETA_MAX_NUMERIC, 3, False, "numerical for ζ > 0"),
         _row("2hump-ei", two_hump_ei, 1.5, True, _ZETA_MAX_NUMERIC, 4, False, "numerical"),
-        _row("3hump-ei", three_hump_ei, 2.0, True, _ZETA_MAX_NUMERIC, 5, False, "numerical"),
+        _row("3hump-ei", three_hump_ei, 2.0, True, _ZETA_MAX_3HUMP, 5, False, "numerical"),
         _row("um-zv", um_zv, 1 / 3, False, _ZETA_MAX_NUMERIC, 3, True, "numerical for ζ > 0"),
         _row("um-zvd", um_zvd, 0.7325, False, _ZETA_MAX_NUMERIC, 5, True, "numerical"),
         _row("si", None, None, True, _ZETA_MAX_NUMERIC, None, False, "optimisation"),

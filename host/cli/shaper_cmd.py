@@ -92,7 +92,7 @@ def design(
     damped_freq: float | None = typer.Option(
         None, "--damped-freq", help="Damped natural frequency [Hz] (a period measurement)."
     ),
-    zeta: float = typer.Option(0.0, "--zeta", help="Damping ratio [-]."),
+    zeta: float = typer.Option(..., "--zeta", help="Damping ratio [-]."),
     v_tol: float | None = typer.Option(
         None, "--v-tol", help="Tolerable vibration (EI family, si) [-]."
     ),
@@ -116,7 +116,7 @@ def design(
             "modes": [_mode_dict(method, freq, damped_freq, zeta, v_tol, band)],
         }
         shaper = parse_document(doc, "shaper")
-        seq = validate_shaper(shaper)
+        seq = validate_shaper(shaper, sample_rate)
         if out is not None:
             out.write_text(dump_yaml(shaper))
         if as_json:
@@ -143,7 +143,7 @@ def show(
         from common.shapers import validate_shaper
 
         shaper = load_document(file.read_text(), "shaper")
-        seq = validate_shaper(shaper)
+        seq = validate_shaper(shaper, sample_rate)
         if plot is not None:
             _plot(shaper, plot)
         if as_json:

@@ -213,3 +213,14 @@ def test_no_solution_is_a_validation_error_naming_zeta():
         validate_shaper(_file({"method": "3hump-ei", "freq_hz": 2.0, "zeta": 0.25, "v_tol": 0.2}))
     assert info.value.field == "modes.0.zeta"
     assert "lower zeta or v_tol" in info.value.message
+
+
+def test_modes_above_nyquist_are_refused_given_the_loop_rate():
+    shaper = _file({"method": "zv", "freq_hz": 600.0, "zeta": 0.0})
+    validate_shaper(shaper)  # fine as math
+    with pytest.raises(ValidationError, match="Nyquist") as info:
+        validate_shaper(shaper, sample_rate_hz=1000.0)
+    assert info.value.field == "modes.0.freq_hz"
+    band = _file({"method": "si", "band_hz": [300.0, 520.0], "zeta": 0.0})
+    with pytest.raises(ValidationError, match="520 Hz"):
+        validate_shaper(band, sample_rate_hz=1000.0)

@@ -140,6 +140,7 @@ def test_undamped_um_zv_is_exact():
     zeta=st.floats(0.0, 0.3),
 )
 def test_every_method_keeps_the_final_value_and_cancels_the_mode(method, f, zeta):
+    zeta = min(zeta, METHODS[method].zeta_max)  # 3-hump EI: 0.25 (see methods.py)
     seq = _design(method, f, zeta)
     assert seq.amplitude_sum == pytest.approx(1.0, abs=1e-12)
     assert seq.times_s[0] == 0.0 and np.all(np.diff(seq.times_s) > 0)
@@ -156,10 +157,11 @@ def test_every_method_keeps_the_final_value_and_cancels_the_mode(method, f, zeta
 
 
 @pytest.mark.parametrize("method", ["ei", "2hump-ei", "3hump-ei"])
-@pytest.mark.parametrize("zeta", [0.02, 0.1, 0.25])
+@pytest.mark.parametrize("zeta", [0.02, 0.1, 0.25, 0.3])
 def test_damped_ei_family_keeps_its_shape(method, zeta):
     # The constraints the numerical solution meets: V <= V_tol around the mode with
     # humps of exactly V_tol and zeros between them (Singhose et al. 1997).
+    zeta = min(zeta, METHODS[method].zeta_max)
     seq = _design(method, 1.0, zeta)
     r = np.linspace(0.1, 3.0, 58001)
     v = residual_vibration(seq, r, zeta)
@@ -188,6 +190,7 @@ def test_ei_respects_v_tol(v_tol):
     ("call", "field"),
     [
         (lambda: ei(1.0, 0.31), "zeta"),
+        (lambda: three_hump_ei(1.0, 0.26), "zeta"),
         (lambda: zv(1.0, 1.0), "zeta"),
         (lambda: zv(1.0, -0.1), "zeta"),
         (lambda: ei(1.0, 0.0, 0.5), "v_tol"),

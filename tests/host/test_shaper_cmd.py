@@ -117,10 +117,12 @@ def test_show_seed_example_and_plot(runner, tmp_path):
     [
         (["--method", "zv", "--freq", "2", "--zeta", "1.5"], "zeta"),
         (["--method", "ei", "--freq", "2", "--zeta", "0.05", "--v-tol", "0.5"], "v_tol"),
-        (["--method", "zvd", "--freq", "2", "--v-tol", "0.05"], "v_tol"),
-        (["--method", "zv", "--freq", "2", "--damped-freq", "2"], "freq_hz"),
-        (["--method", "zv", "--freq", "-2"], "freq_hz"),
-        (["--method", "nope", "--freq", "2"], "method"),
+        (["--method", "zvd", "--freq", "2", "--zeta", "0", "--v-tol", "0.05"], "v_tol"),
+        (["--method", "zv", "--freq", "2", "--damped-freq", "2", "--zeta", "0"], "freq_hz"),
+        (["--method", "zv", "--freq", "-2", "--zeta", "0"], "freq_hz"),
+        (["--method", "nope", "--freq", "2", "--zeta", "0"], "method"),
+        (["--method", "zv", "--freq", "700", "--zeta", "0"], "Nyquist"),
+        (["--method", "zv", "--freq", "2"], "--zeta"),  # required, as DESIGN.md writes it
     ],
 )
 def test_bad_input_exits_2_naming_the_field(runner, args, field):
