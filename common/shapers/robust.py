@@ -39,12 +39,11 @@ _MAX_STEP = 0.05  # largest ζ step of the continuation
 def _sum_and_derivative(
     amps: np.ndarray, times: np.ndarray, r: float, zeta: float
 ) -> tuple[complex, complex]:
-    """S(r) = Σ A_i exp(r p (t_i - t_N)) with p = ζ + i sqrt(1-ζ²), and dS/dr.
+    """S(r) = Σ A_i exp(r p (t_N - t_i)) with p = -ζ + i sqrt(1-ζ²), and dS/dr.
 
-    |S(r)| is V(r) (the factored form cannot overflow).
+    |S(r)| is V(r): V = |Σ A_i exp(-r (ζ + i sqrt(1-ζ²)) (t_N - t_i))| and S is its
+    conjugate (same modulus, same zeros); with lags t_N - t_i >= 0 nothing overflows.
     """
-    # V = |Σ A_i exp(-r (ζ + i sqrt(1-ζ²)) (t_N - t_i))|; the conjugate has the same
-    # modulus and zeros, and with lags >= 0 every exponent decays.
     p = complex(-zeta, math.sqrt(1.0 - zeta * zeta))
     lag = times[-1] - times
     e = amps * np.exp(r * p * lag)
@@ -135,13 +134,6 @@ class _EiProblem:
             set(ext)
         ) == len(ext)
         return bool(np.all(amps > 0) and np.all(np.diff(times) > 0) and interleaved and ext[0] > 0)
-
-
-def _damp_guess(amps: np.ndarray, times: np.ndarray, zeta: float):
-    """Stretch undamped impulse times by 1/sqrt(1-ζ²) and weight amplitudes by exp(-ζt)."""
-    t = times / math.sqrt(1.0 - zeta * zeta)
-    a = amps * np.exp(-zeta * t)
-    return a / a.sum(), t
 
 
 def _continue(solve_at, x0: np.ndarray, zeta: float) -> np.ndarray:
