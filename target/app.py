@@ -1,0 +1,146 @@
+"""``python -m target``: run one stage (argument parsing kept apart from a typed ``main``).
+
+::
+
+    python -m target [--driver sim] [--config target.yaml] [--stage-id ID]
+                     [--zenoh tcp/127.0.0.1:7447] [--connect ENDPOINT]
+                     [--data-dir DIR] [--rate-hz 1000] [--virtual-clock] [--plant F]
+
+Start-up: open the driver (INACTIVE), recover runs a crash left incomplete,
+open the Zenoh service, close the loop (ACTIVE) with the default deployment,
+then tick until SIGINT/SIGTERM. One line ``lsctl-target ready {json}`` on
+stdout tells a parent process the target is serving.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from common.errors import LsctlError
+from target.config import TargetConfig, load_config
+
+__all__ = ["main", "parse_args", "run"]
+
+
+def parse_args(argv: list[str] | None = None) -> TargetConfig:
+    """Command-line flags → :class:`TargetConfig` (flags override the config file)."""
+    p = argparse.ArgumentParser(prog="python -m target", description="Run one lsctl stage.")
+    p.add_argument("--driver", help="driver name (default sim)")
+    p.add_argument("--config", type=Path, help="target YAML file (kind: target)")
+    p.add_argument("--stage-id", dest="stage_id", help="stage id (default stage1)")
+    p.add_argument("--zenoh", dest="listen", help="listen endpoint (default tcp/127.0.0.1:7447)")
+    p.add_argument("--connect", action="append", help="endpoint to connect to (repeatable)")
+    p.add_argument("--data-dir", dest="data_dir", type=Path, help="where runs are written")
+    p.add_argument("--rate-hz", dest="rate_hz", type=float, help="loop rate [Hz] (default 1000)")
+    p.add_argument(
+        "--virtual-clock",
+        dest="virtual_clock",
+        action="store_const",
+        const=True,
+        help="tick as fast as the CPU allows during moves (simulation)",
+    )
+    p.add_argument("--plant", type=Path, help="plant YAML for the simulated stage and the model")
+    args = p.parse_args(argv)
+    overrides = {k: v for k, v in vars(args).items() if k != "config"}
+    return load_config(args.config, overrides)
+
+
+def _load_plant(path: Path | None):
+    if path is None:
+        return None
+    from common.schemas import load_document
+
+    return load_document(Path(path).read_text(), "plant")
+
+
+def _recording(run_dir: Path) -> tuple[Any, Any, list[str]]:
+    """Recorder, run index and the runs recovered at start-up (None if not installed)."""
+    try:
+        from target.recorder import Recorder
+        from target.runstore import RunIndex
+    except ImportError:
+        return None, None, []
+    index = RunIndex(run_dir)
+    recovered = index.recover_incomplete()
+    return Recorder(run_dir), index, recovered
+
+
+def run(cfg: TargetConfig, stop: threading.Event | None = None) -> int:
+    """Run a target until ``stop`` is set (or SIGINT/SIGTERM on the main thread).
+
+    Returns
+    -------
+    int
+        Process exit code: 0 after a clean shutdown.
+    """
+    from target.clock import RealTimeClock, VirtualClock, apply_rt_policy, freeze_gc
+    from target.deployment import default_active
+    from target.drivers import get_driver
+    from target.loop import Loop
+    from target.service import TargetService
+
+    stop = stop or threading.Event()
+    plant = _load_plant(cfg.plant)
+    kwargs = dict(cfg.driver_options)
+    if cfg.driver == "sim" and plant is not None:
+        kwargs.setdefault("plant", plant)
+    driver = get_driver(cfg.driver, **kwargs)
+    period_s = 1.0 / cfg.rate_hz
+    if cfg.virtual_clock:
+        clock: Any = VirtualClock(period_s)
+    else:
+        clock = RealTimeClock(period_s, cfg.spin_us * 1e-6)
+    run_dir = Path(cfg.data_dir) / "runs"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    driver.open(cfg.rate_hz)
+    loop = Loop(
+        driver,
+        clock,
+        default_active(cfg.rate_hz, plant),
+        stage_id=cfg.stage_id,
+        rate_hz=cfg.rate_hz,
+        encoder_max_speed_m_s=cfg.encoder_max_speed_m_s,
+        post_fault_record_s=cfg.post_fault_record_s,
+    )
+    recorder, index, recovered = _recording(run_dir)
+    rt = {"sched_fifo": False, "notes": ["virtual clock"]}
+    if not cfg.virtual_clock:
+        rt = apply_rt_policy(cfg.rt_priority, cfg.cpus)
+    info = {"rt": rt, "recovered_runs": recovered, "driver": cfg.driver}
+    service = TargetService(loop, cfg, recorder, index, info)
+    try:
+        loop.configure()
+        loop.activate()
+        service.open()
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: stop.set())
+        freeze_gc()
+        ready = {"stage_id": cfg.stage_id, "listen": cfg.listen, "virtual_clock": cfg.virtual_clock}
+        print("lsctl-target ready " + json.dumps(ready), flush=True)
+        loop.run(stop)
+    finally:
+        loop.shutdown()
+        service.close()
+        if recorder is not None:
+            recorder.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``python -m target``: parse, run, map errors to exit codes."""
+    try:
+        cfg = parse_args(argv)
+        return run(cfg)
+    except LsctlError as err:
+        print(f"error: {err.message}", file=sys.stderr)
+        return 2 if isinstance(err, ValueError) else 1
+    except OSError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1

@@ -1,0 +1,89 @@
+"""Configuration of one target process: a YAML file, overridden by command-line flags.
+
+Example ``target.yaml`` (every key optional; unknown keys are errors)::
+
+    kind: target
+    stage_id: stage1
+    driver: sim
+    driver_options: {}
+    listen: tcp/127.0.0.1:7447
+    connect: []
+    data_dir: ./target-data
+    rate_hz: 1000
+    virtual_clock: false
+    plant: examples/table2.yaml
+    rt_priority: 80          # SCHED_FIFO when permitted; reported when not
+    cpus: [1]
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+from pydantic import ValidationError as PydanticValidationError
+
+from common.errors import ValidationError
+from common.wire import validate_stage_id
+
+__all__ = ["TargetConfig", "load_config"]
+
+
+class TargetConfig(BaseModel):
+    """Everything a target process needs to start."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["target"] = "target"
+    schema_version: Annotated[int, Field(ge=1, le=1)] = 1
+    stage_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,62}$")] = "stage1"
+    driver: str = "sim"
+    driver_options: dict[str, Any] = Field(default_factory=dict)
+    listen: str = "tcp/127.0.0.1:7447"
+    connect: list[str] = Field(default_factory=list)
+    data_dir: Path = Path("target-data")
+    rate_hz: Annotated[float, Field(gt=0, le=20000, allow_inf_nan=False)] = 1000.0
+    virtual_clock: bool = False
+    plant: Path | None = None  # plant YAML for the simulated stage and the deployed model
+    spin_us: Annotated[float, Field(ge=0, le=5000)] = 200.0
+    rt_priority: Annotated[int, Field(ge=1, le=99)] | None = None
+    cpus: list[int] | None = None
+    encoder_max_speed_m_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1.25
+    telemetry_batch: Annotated[int, Field(ge=1, le=1000)] = 50
+    telemetry_period_s: Annotated[float, Field(gt=0, le=1)] = 0.02
+    status_period_s: Annotated[float, Field(gt=0, le=10)] = 0.1
+    post_fault_record_s: Annotated[float, Field(ge=0, le=10)] = 0.5
+    lease_ms: Annotated[int, Field(ge=100, le=60000)] = 1000
+
+
+def load_config(path: Path | None, overrides: dict[str, Any]) -> TargetConfig:
+    """Read ``path`` (YAML) if given, apply ``overrides`` (flags given on the command line).
+
+    Raises
+    ------
+    ValidationError
+        The file is not valid YAML, has unknown keys, or a value is out of range.
+    """
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            loaded = yaml.safe_load(Path(path).read_text())
+        except (OSError, yaml.YAMLError) as err:
+            raise ValidationError(f"target config {path}: {err}", field="config") from err
+        if loaded is not None and not isinstance(loaded, dict):
+            raise ValidationError(f"target config {path} must be a mapping", field="config")
+        data.update(loaded or {})
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    try:
+        cfg = TargetConfig.model_validate(data)
+    except PydanticValidationError as err:
+        parts = []
+        for e in err.errors():
+            where = ".".join(str(p) for p in e.get("loc", ()))
+            text = "unknown key" if e.get("type") == "extra_forbidden" else e.get("msg", "")
+            parts.append(f"{where}: {text}")
+        raise ValidationError("target config: " + "; ".join(parts)) from err
+    validate_stage_id(cfg.stage_id)
+    return cfg

@@ -1,0 +1,603 @@
+"""The tick of the target: read → update → write, once per period, on one thread.
+
+Reference path per tick: move profile → input shaper → controller →
+saturation → driver. Other threads never touch the loop's state directly:
+
+- commands come in through :meth:`Loop.call`, a mailbox (``SimpleQueue``) the
+  loop drains after each tick and answers through a per-call ``SimpleQueue``;
+  validated objects are swapped in whole, between moves;
+- samples go out through a preallocated ring of :data:`SAMPLE_DTYPE` records
+  (one writer: the loop; one reader: the service's publisher thread, which
+  follows :attr:`Loop.written`) and events (run start/end, faults) through a
+  ``SimpleQueue`` tagged with the sample sequence number they precede.
+
+Nothing in the tick blocks on a lock, and no exception leaves it: a failure
+becomes FAULT with a reason.
+
+In virtual-clock mode the loop ticks as fast as the CPU allows while a move
+or a recording is in progress and stands still while idle (it waits for the
+next command instead), so a given sequence of commands always produces the
+same samples: ``tet_us`` and ``late_us`` are recorded as 0 there, since they
+measure the host computer, not the simulated stage.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from common import __version__
+from common.errors import LsctlError, LsctlTimeoutError, StateError, ValidationError
+from common.schemas import MoveCommand
+from common.wire import FLAG_BITS, SAMPLE_DTYPE
+from target.lifecycle import Lifecycle, State
+from target.safety import Safety
+from target.stats import TimingStats
+
+__all__ = ["Active", "Loop", "MoveStart"]
+
+_F_MOVING = FLAG_BITS["moving"]
+_F_SHAPED = FLAG_BITS["shaped"]
+_F_SAT = FLAG_BITS["saturated"]
+_F_FAULT = FLAG_BITS["fault"]
+_F_AMP = FLAG_BITS["amp_enabled"]
+_F_OVERRUN = FLAG_BITS["overrun"]
+_F_REC = FLAG_BITS["recording"]
+
+
+@dataclass
+class Active:
+    """What the target runs with: files (for status and run metadata) and their steppers.
+
+    Built and validated off the loop's thread (``target.deployment``), then
+    handed to the loop whole.
+    """
+
+    controller_file: Any
+    plant_file: Any
+    limits_file: Any
+    shaper_file: Any | None
+    controller: Any  # ControllerStepper: step(err_m) -> u_v, reset()
+    shaper: Any | None  # ShaperStepper: step(x) -> x_shaped, reset(x0)
+    shaper_duration_s: float = 0.0
+
+    def names(self) -> dict[str, str | None]:
+        """Names of the active files, as in status ``active``."""
+        return {
+            "controller": self.controller_file.name,
+            "shaper": self.shaper_file.name if self.shaper_file is not None else None,
+            "plant": self.plant_file.name,
+            "limits": self.limits_file.name,
+        }
+
+
+@dataclass
+class MoveStart:
+    """A validated move, ready for the loop (profile built off the loop's thread)."""
+
+    cmd: MoveCommand
+    run_id: str
+    profile: Any  # Profile: position_at(t_s) -> m, duration_s
+    start_m: float
+    metadata: dict[str, str]
+    hold_generation: int
+
+
+@dataclass
+class _Move:
+    start: MoveStart
+    start_tick: int
+    shaped: bool
+    arrive_s: float  # profile + shaper: the reference has arrived
+    end_s: float  # arrive + dwell
+    prev_raw_m: float
+    stopping: bool = False
+    stop_reason: str = ""
+    stop_code: str = ""  # a trip to raise once the controlled stop is complete
+    stop_v_m_s: float = 0.0
+    stop_done_s: float = math.inf
+    host_deadline_s: float = math.inf
+
+
+class Loop:
+    """The 1 kHz loop of one stage.
+
+    Parameters
+    ----------
+    driver : target.drivers.base.Driver
+        An opened driver.
+    clock : RealTimeClock or VirtualClock
+        Sleep policy (``target.clock``).
+    active : Active
+        The controller, shaper, plant and limits to start with.
+    stage_id : str
+        Stage id (run ids, status).
+    rate_hz : float
+        Loop rate [Hz].
+    encoder_max_speed_m_s : float
+        Encoder card speed limit [m/s] (safety).
+    ring_size : int
+        Samples the ring holds (power of two).
+    post_fault_record_s : float
+        How long a run keeps recording after a fault [s] (shows the stop).
+    """
+
+    def __init__(
+        self,
+        driver: Any,
+        clock: Any,
+        active: Active,
+        *,
+        stage_id: str,
+        rate_hz: float,
+        encoder_max_speed_m_s: float = 1.25,
+        ring_size: int = 1 << 17,
+        post_fault_record_s: float = 0.5,
+    ) -> None:
+        if ring_size & (ring_size - 1):
+            raise ValidationError(f"ring_size {ring_size} must be a power of two")
+        self.driver = driver
+        self.clock = clock
+        self.virtual = bool(clock.virtual)
+        self.stage_id = stage_id
+        self.rate_hz = float(rate_hz)
+        self.period_s = 1.0 / self.rate_hz
+        self.active = active
+        self.lifecycle = Lifecycle()
+        self.safety = Safety(active.limits_file, self.period_s, encoder_max_speed_m_s)
+        self.stats = TimingStats()
+        self.mailbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.events: queue.SimpleQueue = queue.SimpleQueue()
+        self.ring = np.zeros(ring_size, dtype=SAMPLE_DTYPE)
+        self._mask = ring_size - 1
+        self.written = 0  # samples written so far; the next sample's seq
+        self.consumed = 0  # advanced by the reader (virtual-clock back-pressure)
+        self.move: _Move | None = None
+        self.last_move: dict | None = None
+        self.hold_m = 0.0
+        self.hold_generation = 0
+        self.recording_until_s = -1.0  # record while t_s < this (post-fault tail)
+        self.recording = False
+        self.t_s = 0.0
+        self.base_m = math.nan
+        self.u_v = 0.0
+        self.amp_enabled = False
+        self._post_fault_s = float(post_fault_record_s)
+        self._overrun_flag = 0
+        self.running = False
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def configure(self) -> None:
+        """UNCONFIGURED → INACTIVE: the driver is open; take the first reading."""
+        self.lifecycle.configure()
+        s = self.driver.read()
+        self.base_m = s.base_m
+        self.safety.rebase(s.base_m)
+
+    def activate(self) -> None:
+        """INACTIVE → ACTIVE: hold the current position, enable the amplifier."""
+        self.lifecycle.activate()
+        self._close_loop_here()
+
+    def _close_loop_here(self) -> None:
+        s = self.driver.read()
+        base = s.base_m if math.isfinite(s.base_m) else 0.0
+        self.hold_m = base
+        self.hold_generation += 1
+        self.safety.rebase(base)
+        self.active.controller.reset()
+        if self.active.shaper is not None:
+            self.active.shaper.reset(base)
+        self.driver.enable()
+        self.amp_enabled = True
+
+    # ------------------------------------------------------------------ cross-thread API
+
+    def call(self, fn: Any, timeout_s: float = 5.0) -> Any:
+        """Run ``fn()`` on the loop's thread between ticks and return its result.
+
+        Called from other threads (Zenoh callbacks). An :class:`LsctlError`
+        raised by ``fn`` is raised here.
+
+        Raises
+        ------
+        LsctlTimeoutError
+            The loop did not run the call within ``timeout_s`` [s].
+        """
+        reply: queue.SimpleQueue = queue.SimpleQueue()
+        self.mailbox.put((fn, reply))
+        try:
+            ok, value = reply.get(timeout=timeout_s)
+        except queue.Empty:
+            raise LsctlTimeoutError(
+                f"the loop did not answer within {timeout_s} s", field="loop"
+            ) from None
+        if ok:
+            return value
+        raise value
+
+    def _drain_mailbox(self) -> None:
+        mb = self.mailbox
+        while not mb.empty():
+            fn, reply = mb.get_nowait()
+            self._run_call(fn, reply)
+
+    def _run_call(self, fn: Any, reply: queue.SimpleQueue) -> None:
+        try:
+            reply.put((True, fn()))
+        except LsctlError as err:
+            reply.put((False, err))
+        except Exception as err:  # a bug in a command must not stop the loop
+            reply.put((False, LsctlError(f"internal error: {type(err).__name__}: {err}")))
+
+    def _event(self, kind: str, payload: Any) -> None:
+        self.events.put((self.written, kind, payload))
+
+    # ------------------------------------------------------------------ commands (loop thread)
+
+    def apply_active(self, new: Active) -> dict:
+        """Swap in a validated deployment (between moves only)."""
+        if self.move is not None:
+            raise StateError("deploy refused: a move is in progress", field="state")
+        self.active = new
+        self.safety.set_limits(new.limits_file)
+        new.controller.reset()
+        if new.shaper is not None:
+            new.shaper.reset(self.hold_m)
+        names = new.names()
+        self._event("event", {"t_s": self.t_s, "type": "deploy", "active": names})
+        return {"active": names}
+
+    def start_move(self, ms: MoveStart) -> dict:
+        """Start a validated move on the next tick; opens its run."""
+        state = self.lifecycle.state
+        if state is not State.ACTIVE:
+            raise StateError(f"move refused in state {state.value}", field="state")
+        if self.move is not None:
+            raise StateError(
+                f"move refused: move {self.move.start.cmd.move_id!r} is in progress",
+                field="state",
+            )
+        if ms.hold_generation != self.hold_generation:
+            raise StateError("move refused: the stage moved since it was planned; retry")
+        cmd = ms.cmd
+        if cmd.tip_mass_kg is not None or cmd.tip_offset_m is not None:
+            self.driver.configure_run(tip_mass_kg=cmd.tip_mass_kg, tip_offset_m=cmd.tip_offset_m)
+        shaped = cmd.shaper is not None and self.active.shaper is not None
+        if shaped:
+            self.active.shaper.reset(self.hold_m)
+        arrive = float(ms.profile.duration_s) + (self.active.shaper_duration_s if shaped else 0.0)
+        start_tick = self.written
+        self.move = _Move(
+            start=ms,
+            start_tick=start_tick,
+            shaped=shaped,
+            arrive_s=arrive,
+            end_s=arrive + cmd.dwell_s,
+            prev_raw_m=ms.start_m,
+        )
+        self.recording = True
+        self.recording_until_s = math.inf
+        self._event("run_start", (ms.run_id, ms.metadata))
+        self._event(
+            "event",
+            {
+                "t_s": self.t_s,
+                "type": "move_start",
+                "move_id": cmd.move_id,
+                "run_id": ms.run_id,
+                "shaped": shaped,
+            },
+        )
+        return {"move_id": cmd.move_id, "run_id": ms.run_id, "start_tick": start_tick}
+
+    def stop_move(self, reason: str = "stop requested", code: str = "") -> dict:
+        """Controlled stop of the move in progress: decelerate the reference at
+        ``accel_max_m_s2`` and let the shaper settle; the move ends ``aborted``."""
+        mv = self.move
+        if mv is None:
+            return {"stopped": False}
+        if not mv.stopping:
+            mv.stopping = True
+            mv.stop_reason = reason
+            mv.stop_code = code
+            rel_s = (self.written - 1 - mv.start_tick) * self.period_s
+            mv.stop_v_m_s = float(mv.start.profile.velocity_at(rel_s))
+            self._event("event", {"t_s": self.t_s, "type": "stop", "reason": reason})
+        return {"stopped": True, "move_id": mv.start.cmd.move_id}
+
+    def estop(self) -> dict:
+        """E-stop: FAULT(``estop``), output 0 and amplifier disabled now."""
+        self._trip("estop", "E-stop requested")
+        return {"state": self.lifecycle.state.value}
+
+    def reset(self) -> dict:
+        """FAULT → the state before the fault; ACTIVE holds the current position."""
+        back = self.lifecycle.reset()
+        self.driver.sensors.ok = True
+        self.driver.sensors.reason = ""
+        if back is State.ACTIVE:
+            self._close_loop_here()
+        self._event("event", {"t_s": self.t_s, "type": "reset", "state": back.value})
+        return {"state": back.value}
+
+    def host_presence(self, host_id: str, alive: bool) -> None:
+        """The service saw a host's liveliness token appear or disappear."""
+        mv = self.move
+        if mv is None or mv.start.cmd.host_id != host_id:
+            return
+        if alive:
+            mv.host_deadline_s = math.inf
+            return
+        wd = self.active.limits_file.watchdog
+        mv.host_deadline_s = self.t_s + wd.timeout_s
+        self._event(
+            "event",
+            {"t_s": self.t_s, "type": "host_gone", "host_id": host_id, "action": wd.action},
+        )
+
+    # ------------------------------------------------------------------ the tick
+
+    def _trip(self, code: str, message: str) -> None:
+        """Fault now: output 0, amplifier disabled, the move failed, the reason kept."""
+        self.driver.disable()
+        self.amp_enabled = False
+        self.u_v = 0.0
+        if not self.lifecycle.trip(code, message, self.t_s):
+            return
+        self.lifecycle.fault["seq"] = self.written
+        self._event("event", {"t_s": self.t_s, "type": "fault", "code": code, "message": message})
+        if self.move is not None:
+            self._end_move("failed", f"{code}: {message}")
+        if self.recording:
+            self.recording_until_s = self.t_s + self._post_fault_s
+
+    def _end_move(self, state: str, reason: str) -> None:
+        mv = self.move
+        self.move = None
+        cmd = mv.start.cmd
+        self.last_move = {
+            "move_id": cmd.move_id,
+            "run_id": mv.start.run_id,
+            "state": state,
+            "reason": reason,
+            "t_end_s": self.t_s,
+        }
+        self._event("event", {"t_s": self.t_s, "type": "move_end", **self.last_move})
+        self.recording_until_s = self.t_s  # the dwell is part of the move
+
+    def _reference(self, mv: _Move, rel_s: float) -> tuple[float, int]:
+        """Raw reference [m] of a move at ``rel_s`` after its start, and its flags."""
+        if not mv.stopping:
+            raw = mv.start.profile.position_at(rel_s)
+            mv.prev_raw_m = raw
+            return raw, (_F_MOVING if rel_s < mv.arrive_s else 0)
+        v = mv.stop_v_m_s
+        if v != 0.0:
+            dv = self.active.limits_file.accel_max_m_s2 * self.period_s
+            v = max(0.0, v - dv) if v > 0.0 else min(0.0, v + dv)
+            mv.stop_v_m_s = v
+            mv.prev_raw_m += v * self.period_s
+            if v == 0.0:
+                mv.stop_done_s = rel_s + (self.active.shaper_duration_s if mv.shaped else 0.0)
+        elif mv.stop_done_s == math.inf:
+            mv.stop_done_s = rel_s + (self.active.shaper_duration_s if mv.shaped else 0.0)
+        return mv.prev_raw_m, _F_MOVING
+
+    def tick(self, late_s: float) -> None:
+        """One period: read → update → write, then answer pending commands.
+
+        Never raises; an exception becomes FAULT(``internal``).
+        """
+        t_start = time.perf_counter()
+        try:
+            self._tick_body(late_s, t_start)
+        except Exception as err:
+            self._trip("internal", f"{type(err).__name__}: {err}")
+            self.driver.write(0.0)
+        self._drain_mailbox()
+
+    def _tick_body(self, late_s: float, t_start: float) -> None:
+        driver = self.driver
+        lc = self.lifecycle
+        seq = self.written
+        t_s = self.clock.tick * self.period_s
+        self.t_s = t_s
+        s = driver.read()
+        base = s.base_m
+        self.base_m = base
+        safety = self.safety
+        code = safety.check_sensors(base, s.accel_v, s.ok, s.reason)
+        ref_raw = ref = self.hold_m
+        u = 0.0
+        flags = self._overrun_flag
+        self._overrun_flag = 0
+        state = lc.state
+        mv = self.move
+        if state is State.ACTIVE:
+            if mv is not None:
+                rel = (seq - mv.start_tick) * self.period_s
+                ref_raw, f = self._reference(mv, rel)
+                flags |= f
+                if mv.shaped:
+                    ref = self.active.shaper.step(ref_raw)
+                    flags |= _F_SHAPED
+                else:
+                    ref = ref_raw
+            err = ref - base
+            u_c = self.active.controller.step(err)
+            u = safety.clamp(u_c)
+            if u != u_c or self.active.controller.saturated:
+                flags |= _F_SAT
+            if not code:
+                code = safety.check_following(err)
+            if not code and u != u:
+                code, safety.message = "internal", f"controller output {u_c} is not finite"
+            if code:
+                self._trip(code, safety.message)
+                u = 0.0
+            elif mv is not None:
+                self._advance_move(mv, rel, ref)
+        else:
+            err = ref - base
+            if code and state is not State.FAULT:
+                self._trip(code, safety.message)
+        if lc.state is State.FAULT:
+            flags |= _F_FAULT
+            u = 0.0
+        if self.amp_enabled:
+            flags |= _F_AMP
+        driver.write(u)
+        self.u_v = u
+        rec = self.recording
+        if rec:
+            if t_s < self.recording_until_s or self.move is not None:
+                flags |= _F_REC
+            else:
+                self.recording = False
+                self._event("run_end", {"complete": True, "reason": ""})
+        if self.virtual:
+            tet_us = late_us = 0.0
+        else:
+            late_us = late_s * 1e6
+            tet_us = (time.perf_counter() - t_start) * 1e6
+        self.ring[seq & self._mask] = (
+            seq,
+            t_s,
+            ref_raw,
+            ref,
+            base,
+            s.accel_v,
+            u,
+            err,
+            tet_us,
+            late_us,
+            flags,
+            s.tip_m,
+            s.base_true_m,
+        )
+        self.written = seq + 1
+        self.stats.add((time.perf_counter() - t_start) * 1e6, late_s * 1e6)
+
+    def _advance_move(self, mv: _Move, rel_s: float, ref_m: float) -> None:
+        """Move bookkeeping after a healthy tick: watchdog, end of stop, end of move."""
+        if self.t_s >= mv.host_deadline_s:
+            mv.host_deadline_s = math.inf
+            action = self.active.limits_file.watchdog.action
+            host = mv.start.cmd.host_id
+            if action == "stop":
+                self.stop_move(f"host {host!r} lost", code="host_lost")
+            else:
+                self._event("event", {"t_s": self.t_s, "type": "watchdog", "action": "finish"})
+        if mv.stopping:
+            if rel_s >= mv.stop_done_s:
+                self.hold_m = ref_m
+                self.hold_generation += 1
+                self._end_move("aborted", mv.stop_reason)
+                if mv.stop_code:
+                    self._trip(mv.stop_code, mv.stop_reason)
+        elif rel_s >= mv.end_s:
+            self.hold_m = ref_m
+            self.hold_generation += 1
+            self._end_move("done", "")
+
+    # ------------------------------------------------------------------ running
+
+    def busy(self) -> bool:
+        """True while a move or a recording is in progress (virtual clock: tick)."""
+        return self.move is not None or self.recording
+
+    def run(self, stop: Any) -> None:
+        """Tick until ``stop`` (a ``threading.Event``) is set.
+
+        With a real-time clock it ticks at every deadline; with a virtual clock
+        it ticks flat out while :meth:`busy` and otherwise waits for commands.
+        """
+        clock = self.clock
+        stats = self.stats
+        self.running = True
+        clock.start()
+        try:
+            if self.virtual:
+                self._run_virtual(stop)
+                return
+            while not stop.is_set():
+                late_s, skipped = clock.wait_next()
+                if skipped:
+                    stats.add_overruns(skipped)
+                    self._overrun_flag = _F_OVERRUN
+                self.tick(late_s)
+        finally:
+            self.running = False
+            self._drain_mailbox()
+
+    def _run_virtual(self, stop: Any) -> None:
+        clock = self.clock
+        half = len(self.ring) // 2
+        while not stop.is_set():
+            if not self.busy():
+                try:
+                    fn, reply = self.mailbox.get(timeout=0.05)
+                except queue.Empty:
+                    continue
+                self._run_call(fn, reply)
+                continue
+            if self.written - self.consumed > half:
+                time.sleep(0.001)  # let the publisher catch up; virtual time waits
+                continue
+            clock.wait_next()
+            self.tick(0.0)
+
+    def shutdown(self) -> None:
+        """End a move and its run, disable the amplifier, close the driver: FINALIZED."""
+        if self.move is not None:
+            self._end_move("aborted", "target shut down")
+        if self.recording:
+            self.recording = False
+            self._event("run_end", {"complete": True, "reason": "target shut down"})
+        self.driver.disable()
+        self.amp_enabled = False
+        self.driver.close()
+        self.lifecycle.shutdown()
+
+    def status(self) -> dict:
+        """A status snapshot (read from other threads; values may be one tick apart)."""
+        lc = self.lifecycle
+        mv = self.move
+        move = None
+        if mv is not None:
+            cmd = mv.start.cmd
+            move = {
+                "move_id": cmd.move_id,
+                "run_id": mv.start.run_id,
+                "t_s": (self.written - mv.start_tick) * self.period_s,
+                "arrive_s": mv.arrive_s,
+                "end_s": mv.end_s,
+                "stopping": mv.stopping,
+                "shaped": mv.shaped,
+            }
+        base = self.base_m
+        return {
+            "stage_id": self.stage_id,
+            "state": lc.state.value,
+            "t_s": self.t_s,
+            "position_m": base if math.isfinite(base) else None,
+            "hold_m": self.hold_m,
+            "u_v": self.u_v,
+            "amp_enabled": self.amp_enabled,
+            "fault": dict(lc.fault) if lc.fault else None,
+            "move": move,
+            "last_move": dict(self.last_move) if self.last_move else None,
+            "active": self.active.names(),
+            "timing": self.stats.summary(),
+            "rate_hz": self.rate_hz,
+            "virtual_clock": self.virtual,
+            "samples": self.written,
+            "software_version": __version__,
+        }

@@ -1,0 +1,460 @@
+"""The target's Zenoh face: command queryables, telemetry and status, runs, liveliness.
+
+Threads:
+
+- Zenoh's callback threads answer queries. They do the heavy work (JSON and
+  schema validation, the stability check, building steppers and profiles) and
+  hand the finished objects to the loop through :meth:`Loop.call`, which runs
+  them between two ticks; nothing is half-applied.
+- One publisher thread follows the loop's sample ring: it publishes telemetry
+  batches (``≤ telemetry_batch`` samples, sequence-numbered by the samples'
+  ``seq``, target time ``t_s`` in each), feeds the recorder with the samples of
+  the open run and the loop's events in sequence order, and publishes status
+  every ``status_period_s``.
+
+Key expressions and codecs come from :mod:`common.wire`; the verbs and their
+payloads are the table in docs/ARCHITECTURE.md.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import json
+import math
+import queue
+import threading
+import time
+from datetime import UTC, datetime
+from typing import Any
+
+from pydantic import ValidationError as PydanticValidationError
+
+from common import __version__
+from common.errors import LsctlError, NotFoundError, StateError, ValidationError
+from common.schemas import DeployCommand, MoveCommand, dump_yaml
+from common.wire import (
+    FLAG_BITS,
+    alive_key,
+    cmd_key,
+    decode_json,
+    encode_batch,
+    encode_json,
+    encode_reply_error,
+    encode_reply_ok,
+    host_alive_key,
+    runs_prefix,
+    status_key,
+    telemetry_key,
+    validate_run_id,
+)
+from target.config import TargetConfig
+from target.deployment import build_active
+from target.lifecycle import State
+from target.loop import Loop, MoveStart
+
+__all__ = ["MAX_CHUNK_BYTES", "TargetService", "make_run_id", "zenoh_config"]
+
+#: Largest run-file chunk served per query [bytes].
+MAX_CHUNK_BYTES = 1 << 20
+
+_REC = FLAG_BITS["recording"]
+
+
+def zenoh_config(listen: str | None, connect: list[str], lease_ms: int = 1000):
+    """A peer-mode Zenoh config with multicast scouting off and explicit endpoints.
+
+    Parameters
+    ----------
+    listen : str or None
+        Endpoint to listen on (``tcp/127.0.0.1:7447``).
+    connect : list of str
+        Endpoints to connect to (a router or other peers).
+    lease_ms : int
+        Transport lease [ms]: how soon a hung peer's liveliness token disappears.
+    """
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([listen] if listen else []))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    return conf
+
+
+def make_run_id(stage_id: str, move_id: str, now: datetime | None = None) -> str:
+    """``<stage>-<UTC yyyymmddThhmmss>-<move_id>``."""
+    now = now or datetime.now(UTC)
+    return validate_run_id(f"{stage_id}-{now:%Y%m%dT%H%M%S}-{move_id}")
+
+
+def _pydantic_error(err: PydanticValidationError, what: str) -> ValidationError:
+    parts, first = [], None
+    for e in err.errors():
+        where = ".".join(str(p) for p in e.get("loc", ()))
+        first = first or where
+        text = "unknown key" if e.get("type") == "extra_forbidden" else e.get("msg", "invalid")
+        parts.append(f"{where}: {text.removeprefix('Value error, ')}")
+    return ValidationError(f"{what}: " + "; ".join(parts), field=first or None)
+
+
+def _json_safe(obj: Any) -> Any:
+    """Replace non-finite floats by None (status must be valid JSON)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
+class TargetService:
+    """Zenoh queryables, publishers and the liveliness token of one target.
+
+    Parameters
+    ----------
+    loop : Loop
+        The running loop.
+    cfg : TargetConfig
+        Endpoints, stage id, telemetry and status periods.
+    recorder : target.recorder.Recorder or None
+        Where the samples of each move's run go (None: no recording).
+    run_index : target.runstore.RunIndex or None
+        The runs on disk, served in chunks.
+    info : dict, optional
+        Extra start-up facts reported in status (real-time policy, recovered runs).
+    """
+
+    def __init__(
+        self,
+        loop: Loop,
+        cfg: TargetConfig,
+        recorder: Any = None,
+        run_index: Any = None,
+        info: dict | None = None,
+    ) -> None:
+        self.loop = loop
+        self.cfg = cfg
+        self.recorder = recorder
+        self.run_index = run_index
+        self.info = dict(info or {})
+        self.stage_id = cfg.stage_id
+        self._session: Any = None
+        self._decls: list[Any] = []
+        self._token: Any = None
+        self._telemetry_pub: Any = None
+        self._status_pub: Any = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._read = 0
+        self._pending: collections.deque = collections.deque()
+        self._run_open = False
+        self._recent_events: collections.deque = collections.deque(maxlen=20)
+        self.published = 0
+        self.lost = 0
+        self.batches = 0
+        self._verbs = {
+            "status": self._cmd_status,
+            "deploy": self._cmd_deploy,
+            "move": self._cmd_move,
+            "stop": self._cmd_stop,
+            "estop": self._cmd_estop,
+            "reset": self._cmd_reset,
+            "runs": self._cmd_runs,
+            "ack": self._cmd_ack,
+        }
+
+    # ------------------------------------------------------------------ open / close
+
+    def open(self) -> None:
+        """Open the session, declare everything, start the publisher thread."""
+        import zenoh
+
+        cfg = self.cfg
+        self._session = zenoh.open(zenoh_config(cfg.listen, cfg.connect, cfg.lease_ms))
+        s = self._session
+        self._telemetry_pub = s.declare_publisher(
+            telemetry_key(self.stage_id), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self._status_pub = s.declare_publisher(status_key(self.stage_id))
+        for verb in self._verbs:
+            self._decls.append(
+                s.declare_queryable(cmd_key(self.stage_id, verb), self._handler(verb))
+            )
+        self._decls.append(s.declare_queryable(runs_prefix(self.stage_id), self._on_run_chunk))
+        self._decls.append(
+            s.liveliness().declare_subscriber(host_alive_key("*"), self._on_host, history=True)
+        )
+        self._thread = threading.Thread(
+            target=self._publish_loop, name="lsctl-publisher", daemon=True
+        )
+        self._thread.start()
+        self._token = s.liveliness().declare_token(alive_key(self.stage_id))
+
+    def close(self) -> None:
+        """Drain the last samples and events, undeclare, close the session. Idempotent."""
+        if self._session is None:
+            return
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10.0)
+        for decl in self._decls:
+            with contextlib.suppress(Exception):  # closing goes on whatever one says
+                decl.undeclare()
+        self._decls.clear()
+        self._session.close()
+        self._session = None
+
+    # ------------------------------------------------------------------ queries
+
+    def _handler(self, verb: str):
+        fn = self._verbs[verb]
+
+        def on_query(query: Any) -> None:
+            try:
+                raw = query.payload.to_bytes() if query.payload is not None else b""
+                data = decode_json(raw) if raw.strip() else {}
+                if not isinstance(data, dict):
+                    raise ValidationError(f"{verb} payload must be a JSON object")
+                reply = encode_reply_ok(fn(data))
+            except LsctlError as err:
+                reply = encode_reply_error(err)
+            except Exception as err:  # a bug answers as an error, never as silence
+                reply = encode_reply_error(
+                    LsctlError(f"internal error in {verb}: {type(err).__name__}: {err}")
+                )
+            query.reply(query.key_expr, reply)
+
+        return on_query
+
+    def status(self) -> dict:
+        """The status object: the loop's snapshot plus recorder, telemetry and start-up facts."""
+        st = self.loop.status()
+        st["recorder"] = self.recorder.status() if self.recorder is not None else {}
+        st["telemetry"] = {
+            "published": self.published,
+            "lost": self.lost,
+            "batches": self.batches,
+        }
+        st["events"] = list(self._recent_events)
+        st["clock"] = {"t0_monotonic_s": getattr(self.loop.clock, "t0_monotonic_s", None)}
+        st.update(self.info)
+        return _json_safe(st)
+
+    def _cmd_status(self, data: dict) -> dict:
+        return self.status()
+
+    def _cmd_deploy(self, data: dict) -> dict:
+        try:
+            cmd = DeployCommand.model_validate(data)
+        except PydanticValidationError as err:
+            raise _pydantic_error(err, "deploy") from err
+        loop = self.loop
+        if loop.move is not None:
+            raise StateError("deploy refused: a move is in progress", field="state")
+        active = build_active(loop.active, cmd, loop.rate_hz)
+        return loop.call(lambda: loop.apply_active(active))
+
+    def _cmd_move(self, data: dict) -> dict:
+        from common.profiles import make_profile
+
+        try:
+            cmd = MoveCommand.model_validate(data)
+        except PydanticValidationError as err:
+            raise _pydantic_error(err, "move") from err
+        loop = self.loop
+        state = loop.lifecycle.state
+        if state is not State.ACTIVE:
+            reason = loop.lifecycle.fault or {}
+            raise StateError(
+                f"move refused in state {state.value}"
+                + (
+                    f" ({reason.get('code')}: {reason.get('message')}); reset first"
+                    if reason
+                    else ""
+                ),
+                field="state",
+            )
+        if loop.move is not None:
+            raise StateError("move refused: a move is in progress", field="state")
+        active = loop.active
+        deployed = active.shaper_file.name if active.shaper_file is not None else None
+        if cmd.shaper is not None and cmd.shaper != deployed:
+            raise NotFoundError(
+                f"shaper {cmd.shaper!r} is not deployed on {self.stage_id} "
+                f"(deployed: {deployed!r}); deploy it first or send shaper null",
+                field="shaper",
+            )
+        generation = loop.hold_generation
+        start_m = loop.hold_m
+        profile = make_profile(cmd, start_m, active.limits_file)
+        run_id = make_run_id(self.stage_id, cmd.move_id)
+        tip = (
+            cmd.tip_mass_kg
+            if cmd.tip_mass_kg is not None
+            else getattr(loop.driver, "tip_mass_kg", None)
+        )
+        metadata = {
+            "run_id": run_id,
+            "stage_id": self.stage_id,
+            "move_id": cmd.move_id,
+            "tag": cmd.tag,
+            "sample_rate_hz": repr(loop.rate_hz),
+            "software_version": __version__,
+            "tip_mass_kg": "" if tip is None else repr(float(tip)),
+            "plant": dump_yaml(active.plant_file),
+            "controller": dump_yaml(active.controller_file),
+            "shaper": dump_yaml(active.shaper_file) if cmd.shaper is not None else "",
+            "limits": dump_yaml(active.limits_file),
+            "move": cmd.model_dump_json(),
+            "driver": self.cfg.driver,
+            "virtual_clock": "true" if loop.virtual else "false",
+        }
+        ms = MoveStart(
+            cmd=cmd,
+            run_id=run_id,
+            profile=profile,
+            start_m=start_m,
+            metadata=metadata,
+            hold_generation=generation,
+        )
+        return loop.call(lambda: loop.start_move(ms))
+
+    def _cmd_stop(self, data: dict) -> dict:
+        return self.loop.call(self.loop.stop_move)
+
+    def _cmd_estop(self, data: dict) -> dict:
+        try:
+            return self.loop.call(self.loop.estop, timeout_s=0.5)
+        except LsctlError:
+            # The loop did not answer: cut the amplifier from here, then report.
+            self.loop.driver.disable()
+            raise
+
+    def _cmd_reset(self, data: dict) -> dict:
+        return self.loop.call(self.loop.reset)
+
+    def _cmd_runs(self, data: dict) -> dict:
+        if self.run_index is None:
+            return {"runs": []}
+        return {"runs": self.run_index.list()}
+
+    def _cmd_ack(self, data: dict) -> dict:
+        run_id = validate_run_id(str(data.get("run_id", "")))
+        if self.run_index is None:
+            raise NotFoundError(f"run {run_id!r} not found: this target records nothing")
+        self.run_index.ack(run_id)
+        return {"run_id": run_id, "deleted": True}
+
+    def _on_run_chunk(self, query: Any) -> None:
+        try:
+            run_id = validate_run_id(str(query.key_expr).rsplit("/", 1)[-1])
+            raw = query.payload.to_bytes() if query.payload is not None else b""
+            req = decode_json(raw) if raw.strip() else {}
+            offset = int(req.get("offset", 0))
+            length = int(req.get("length", MAX_CHUNK_BYTES))
+            if offset < 0 or not 0 < length <= MAX_CHUNK_BYTES:
+                raise ValidationError(
+                    f"offset {offset} must be >= 0 and length {length} in 1..{MAX_CHUNK_BYTES}",
+                    field="length",
+                )
+            if self.run_index is None:
+                raise NotFoundError(f"run {run_id!r} not found", field="run_id")
+            query.reply(query.key_expr, self.run_index.read_chunk(run_id, offset, length))
+        except LsctlError as err:
+            query.reply_err(encode_reply_error(err))
+        except (TypeError, ValueError, OSError) as err:
+            query.reply_err(encode_reply_error(ValidationError(f"run chunk: {err}")))
+
+    def _on_host(self, sample: Any) -> None:
+        import zenoh
+
+        parts = str(sample.key_expr).split("/")
+        if len(parts) < 3:
+            return
+        host_id = parts[1]
+        alive = sample.kind == zenoh.SampleKind.PUT
+        self.loop.mailbox.put(
+            (lambda: self.loop.host_presence(host_id, alive), queue.SimpleQueue())
+        )
+
+    # ------------------------------------------------------------------ publisher thread
+
+    def _publish_loop(self) -> None:
+        next_status = 0.0
+        period = self.cfg.telemetry_period_s
+        while not self._stop.wait(period):
+            try:
+                self._drain()
+                now = time.monotonic()
+                if now >= next_status:
+                    next_status = now + self.cfg.status_period_s
+                    self._status_pub.put(encode_json(self.status()))
+            except Exception as err:  # keep publishing; report in status
+                self.info["publisher_error"] = f"{type(err).__name__}: {err}"
+        # Final drain after the loop stopped: the last samples and the run's end.
+        try:
+            self._drain()
+            self._status_pub.put(encode_json(self.status()))
+        except Exception as err:
+            self.info["publisher_error"] = f"{type(err).__name__}: {err}"
+
+    def _drain(self) -> None:
+        loop = self.loop
+        ring = loop.ring
+        n = len(ring)
+        mask = n - 1
+        w = loop.written
+        r = self._read
+        if w - r > n - 1024:  # the ring was overwritten under us (real time only)
+            skip = w - r - (n - 1024)
+            self.lost += skip
+            r += skip
+        pending = self._pending
+        events = loop.events
+        while not events.empty():
+            pending.append(events.get_nowait())
+        batch = self.cfg.telemetry_batch
+        while r < w or (pending and pending[0][0] <= w):
+            if pending and pending[0][0] <= r:
+                self._apply_event(pending.popleft())
+                continue
+            end = min(w, r + batch, r - (r & mask) + n)
+            if pending:
+                end = min(end, pending[0][0])
+            i = r & mask
+            chunk = ring[i : i + (end - r)].copy()
+            self._telemetry_pub.put(encode_batch(chunk))
+            self.published += len(chunk)
+            self.batches += 1
+            if self._run_open and self.recorder is not None:
+                rec = chunk[(chunk["flags"] & _REC) != 0]
+                if len(rec):
+                    self.recorder.write(rec)
+            r = end
+            loop.consumed = r
+        self._read = r
+        loop.consumed = r
+
+    def _apply_event(self, item: tuple) -> None:
+        _seq, kind, payload = item
+        rec = self.recorder
+        if kind == "run_start":
+            run_id, metadata = payload
+            if rec is not None:
+                rec.start_run(run_id, metadata)
+            self._run_open = True
+        elif kind == "run_end":
+            if rec is not None and self._run_open:
+                rec.finish_run(complete=payload["complete"], reason=payload["reason"])
+            self._run_open = False
+        else:
+            self._recent_events.append(payload)
+            if rec is not None and self._run_open:
+                rec.event(payload)

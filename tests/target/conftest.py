@@ -1,0 +1,263 @@
+"""Fixtures of the target tests: a real target process on a free loopback port and a
+Zenoh client session in the pytest process (multicast scouting off)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.wire import (
+    alive_key,
+    cmd_key,
+    decode_batch,
+    decode_json,
+    decode_reply,
+    encode_json,
+    host_alive_key,
+    status_key,
+    telemetry_key,
+)
+
+REPO = Path(__file__).resolve().parents[2]
+EXAMPLES = REPO / "examples"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 nobody listens on right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def client_config(connect: str):
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("connect/endpoints", json.dumps([connect]))
+    return conf
+
+
+@dataclass
+class Telemetry:
+    """Every telemetry sample a subscriber received, in arrival order."""
+
+    batches: list[np.ndarray] = field(default_factory=list)
+    arrival_s: list[float] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def on_sample(self, sample) -> None:
+        arr = decode_batch(sample.payload.to_bytes()).copy()
+        with self.lock:
+            self.batches.append(arr)
+            self.arrival_s.append(time.monotonic())
+
+    def samples(self) -> np.ndarray:
+        with self.lock:
+            if not self.batches:
+                from common.wire import SAMPLE_DTYPE
+
+                return np.zeros(0, dtype=SAMPLE_DTYPE)
+            return np.concatenate(self.batches)
+
+
+class TargetClient:
+    """Commands, status and telemetry of one target over a Zenoh session."""
+
+    def __init__(self, session, stage_id: str) -> None:
+        self.session = session
+        self.stage_id = stage_id
+        self._decls: list = []
+
+    def call(self, verb: str, payload: dict | bytes | None = None, timeout_s: float = 20.0):
+        """Send one command; return its result or raise the lsctl error it answered."""
+        body = payload if isinstance(payload, bytes) else encode_json(payload or {})
+        replies = self.session.get(cmd_key(self.stage_id, verb), payload=body, timeout=timeout_s)
+        for reply in replies:
+            if reply.ok is not None:
+                return decode_reply(reply.ok.payload.to_bytes())
+            raise AssertionError(f"error reply: {reply.err.payload.to_bytes()!r}")
+        raise TimeoutError(f"no reply to {verb} within {timeout_s} s")
+
+    def status(self) -> dict:
+        return self.call("status")
+
+    def wait_status(self, predicate, timeout_s: float = 30.0, poll_s: float = 0.05) -> dict:
+        """Poll status until ``predicate(status)`` holds; return that status."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            st = self.status()
+            if predicate(st):
+                return st
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"status never satisfied the condition; last: {st}")
+            time.sleep(poll_s)
+
+    def wait_move(self, move_id: str, timeout_s: float = 60.0) -> dict:
+        """Wait until ``move_id`` has ended; return ``last_move``."""
+        st = self.wait_status(
+            lambda s: (
+                (s.get("last_move") or {}).get("move_id") == move_id
+                and s.get("move") is None
+                and not s.get("recorder", {}).get("writing", False)
+            ),
+            timeout_s,
+        )
+        return st["last_move"]
+
+    def subscribe_telemetry(self) -> Telemetry:
+        tel = Telemetry()
+        self._decls.append(
+            self.session.declare_subscriber(telemetry_key(self.stage_id), tel.on_sample)
+        )
+        return tel
+
+    def subscribe_status(self) -> list[dict]:
+        got: list[dict] = []
+        self._decls.append(
+            self.session.declare_subscriber(
+                status_key(self.stage_id),
+                lambda s: got.append(decode_json(s.payload.to_bytes())),
+            )
+        )
+        return got
+
+    def declare_host(self, host_id: str):
+        """A host liveliness token; undeclare it to make the host disappear."""
+        return self.session.liveliness().declare_token(host_alive_key(host_id))
+
+    def close(self) -> None:
+        for d in self._decls:
+            d.undeclare()
+        self._decls.clear()
+
+
+@dataclass
+class TargetProcess:
+    proc: subprocess.Popen
+    endpoint: str
+    stage_id: str
+    data_dir: Path
+    log_path: Path
+
+    @property
+    def run_dir(self) -> Path:
+        return self.data_dir / "runs"
+
+    def kill(self, sig: int = signal.SIGKILL) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+
+    def log(self) -> str:
+        return self.log_path.read_text() if self.log_path.exists() else ""
+
+
+def start_target_process(
+    data_dir: Path,
+    *,
+    virtual: bool = True,
+    stage_id: str = "t1",
+    extra: list[str] | None = None,
+    timeout_s: float = 30.0,
+) -> TargetProcess:
+    """Start ``python -m target`` on a free loopback port; wait for its ready line."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    args = [
+        sys.executable,
+        "-m",
+        "target",
+        "--stage-id",
+        stage_id,
+        "--zenoh",
+        endpoint,
+        "--data-dir",
+        str(data_dir),
+        *(["--virtual-clock"] if virtual else []),
+        *(extra or []),
+    ]
+    data_dir.mkdir(parents=True, exist_ok=True)
+    log_path = data_dir / "target.log"
+    log = open(log_path, "w")  # noqa: SIM115 - closed by the child's exit
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=log, text=True, env=env)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        line = proc.stdout.readline()
+        if line.startswith("lsctl-target ready"):
+            break
+        if not line and proc.poll() is not None:
+            raise RuntimeError(f"target exited ({proc.returncode}): {log_path.read_text()}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            raise RuntimeError(f"target not ready within {timeout_s} s: {log_path.read_text()}")
+    return TargetProcess(proc, endpoint, stage_id, data_dir, log_path)
+
+
+def wait_alive(session, stage_id: str, timeout_s: float = 10.0) -> None:
+    """Block until the target's liveliness token is visible to ``session``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for reply in session.liveliness().get(alive_key(stage_id), timeout=1.0):
+            if reply.ok is not None:
+                return
+        time.sleep(0.05)
+    raise TimeoutError(f"liveliness token of {stage_id!r} not seen within {timeout_s} s")
+
+
+@pytest.fixture
+def target_factory(tmp_path) -> Iterator:
+    """``factory(virtual=True, extra=[...]) -> (TargetProcess, TargetClient)``; killed after."""
+    import zenoh
+
+    started: list[tuple[TargetProcess, object, TargetClient]] = []
+
+    def factory(virtual: bool = True, extra: list[str] | None = None, name: str = "t1"):
+        tp = start_target_process(tmp_path / name, virtual=virtual, stage_id=name, extra=extra)
+        session = zenoh.open(client_config(tp.endpoint))
+        client = TargetClient(session, tp.stage_id)
+        started.append((tp, session, client))
+        wait_alive(session, tp.stage_id)
+        return tp, client
+
+    yield factory
+    for tp, session, client in started:
+        client.close()
+        session.close()
+        tp.kill(signal.SIGTERM)
+
+
+@pytest.fixture
+def target(target_factory):
+    """A virtual-clock sim target and a client."""
+    return target_factory()
+
+
+def example_docs(*names: str) -> dict:
+    """The ``DeployCommand`` fields of example files: ``{"controller": {...}, ...}``."""
+    import yaml
+
+    out = {}
+    for name in names:
+        doc = yaml.safe_load((EXAMPLES / name).read_text())
+        out[doc["kind"]] = doc
+    return out
