@@ -122,9 +122,9 @@ def test_step_cost_is_a_few_taps_not_the_delay_line():
     seq = convolve(zv(2.5, 0.0178), zvd(1.83, 0.0582))
     stepper = ShaperStepper(seq.times_s, seq.amplitudes, 1000.0)
     step = stepper.step
-    n = 20000
+    n = 2000
     best = math.inf
-    for _ in range(5):
+    for _ in range(30):  # best of many short batches: robust to a busy shared core
         t0 = time.perf_counter()
         for _ in range(n):
             step(0.5)
