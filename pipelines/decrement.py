@@ -87,9 +87,10 @@ class Regime:
 class DecrementResult:
     """Outcome of :func:`log_decrement`.
 
-    ``damped_freq_hz``, ``log_decrement`` and ``zeta`` are those of the first
-    regime (the base-moving one when two were found: the large-amplitude part of
-    the response, which a move excites); every regime is in ``regimes``.
+    ``damped_freq_hz``, ``log_decrement`` and ``zeta`` are those of the regime
+    with the most cycles (``primary_regime`` indexes it): the best-determined one,
+    in the seed's case the long structural decay once the base has stopped, which
+    is what its Table 3 reports; every regime is in ``regimes``.
     ``detected_by`` says how the regimes were split: ``"base"``, ``"change_point"``
     or ``"none"``.
     """
@@ -100,6 +101,7 @@ class DecrementResult:
     cycles: list[Cycle]
     regimes: list[Regime]
     detected_by: str
+    primary_regime: int
     sample_rate_hz: float
     cutoff_hz: float | None
     extra: dict = field(default_factory=dict)
@@ -113,6 +115,7 @@ class DecrementResult:
             "cycles": [_clean(asdict(c)) for c in self.cycles],
             "regimes": [_clean({**asdict(r), "n_cycles": r.n_cycles}) for r in self.regimes],
             "detected_by": self.detected_by,
+            "primary_regime": self.primary_regime,
             "sample_rate_hz": self.sample_rate_hz,
             "cutoff_hz": self.cutoff_hz,
         }
@@ -359,7 +362,8 @@ def log_decrement(
             _regime("base_moving", cycles, 0, split - 1),
             _regime("base_stopped", cycles, split, len(cycles) - 1),
         ]
-    top = regimes[0]
+    primary = max(range(len(regimes)), key=lambda i: (regimes[i].n_cycles, i))
+    top = regimes[primary]
     return DecrementResult(
         damped_freq_hz=top.damped_freq_hz,
         zeta=top.zeta,
@@ -367,6 +371,7 @@ def log_decrement(
         cycles=cycles,
         regimes=regimes,
         detected_by=detected_by,
+        primary_regime=primary,
         sample_rate_hz=fs,
         cutoff_hz=cutoff_hz,
         extra={"noise_rms": noise, "start_s": float(t[i0])},

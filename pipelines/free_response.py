@@ -57,8 +57,9 @@ def analyze_free_response(
     -------
     dict
         DESIGN.md's decrement shape ``{"damped_freq_hz", "zeta", "log_decrement",
-        "cycles": [...]}`` plus ``"regimes"`` (each with its ``"fit"``), ``"fit"``
-        (the first regime's fit, or None), ``"column"``, ``"detected_by"``.
+        "cycles": [...]}`` (of the primary regime, the one with the most cycles)
+        plus ``"regimes"`` (each with its ``"fit"``), ``"fit"`` (the primary
+        regime's fit, or None), ``"primary_regime"``, ``"column"``, ``"detected_by"``.
 
     Raises
     ------
@@ -89,7 +90,7 @@ def analyze_free_response(
     out = dec.to_dict()
     for regime, fit in zip(out["regimes"], fits, strict=True):
         regime["fit"] = fit.to_dict() if fit is not None else None
-    out["fit"] = out["regimes"][0]["fit"]
+    out["fit"] = out["regimes"][dec.primary_regime]["fit"]
     out["column"] = name
     return out
 
@@ -97,7 +98,7 @@ def analyze_free_response(
 def measured_mode(result: dict, source: str = "", min_freq_tol: float = 0.02) -> MeasuredMode:
     """The mode shaper design takes from :func:`analyze_free_response`'s result.
 
-    f_d and ζ of the first regime (the decrement's); the frequency uncertainty is
+    f_d and ζ of the primary regime (the decrement's); the frequency uncertainty is
     three times the fit's 1-σ, or the spread of the cycle periods, at least
     ``min_freq_tol``.
     """

@@ -51,7 +51,8 @@ def test_two_regimes_reported_separately(use_base):
     assert_allclose(moving.zeta, 0.06, rtol=0.10)
     assert_allclose(stopped.zeta, 0.0178, rtol=0.10)
     assert 1.0 < stopped.t_start_s < 2.3  # the switch is at 1.6 s
-    assert res.zeta == moving.zeta  # top-level values are the first regime's
+    # top-level values are the longest regime's (here the structural one, as Table 3)
+    assert stopped.n_cycles > moving.n_cycles and res.zeta == stopped.zeta
     d = res.to_dict()
     assert set(d) >= {"damped_freq_hz", "zeta", "log_decrement", "cycles", "regimes"}
 
@@ -78,3 +79,29 @@ def test_no_oscillation_is_refused():
     t = np.arange(0, 2, 0.001)
     with pytest.raises(ValidationError):
         log_decrement(t, np.random.default_rng(0).standard_normal(t.size) * 1e-3 + 1.0)
+
+
+def test_simulated_stage_free_response_shows_both_regimes():
+    # The simulated stage (target.sim_plant: stiction, Coulomb and viscous track friction,
+    # 1 µm encoder, noisy accelerometer) with the seed's PD holding the base: a 5 cm tip
+    # release moves the base at first (fast decay), then stiction holds it and only the
+    # spring damps the tip. Reference: Table 3's unloaded mode, 2.500 Hz and ζ 0.0178,
+    # which the simulator is built to reproduce once the base has stopped.
+    from common.controllers import ControllerStepper, DiscreteTF
+    from target.sim_plant import SimPlant
+
+    plant = SimPlant()
+    plant.set_tip_mass(1.481)
+    plant.reset(base_m=0.5, tip_offset_m=0.05)
+    pd_ctrl = ControllerStepper(DiscreteTF((2750.0, -2612.5), (1.0, 0.0), 1000.0))
+    n = 8000
+    t, base, accel = np.arange(n) / 1000.0, np.empty(n), np.empty(n)
+    for k in range(n):
+        base[k], accel[k] = plant.base_m, plant.accel_v
+        plant.step(pd_ctrl.step(0.5 - plant.base_m))
+    res = log_decrement(t, accel, base_m=base)
+    assert res.detected_by == "base"
+    moving, stopped = res.regimes
+    assert moving.zeta > 2 * stopped.zeta
+    assert_allclose(stopped.damped_freq_hz, 2.5, rtol=0.01)
+    assert_allclose(stopped.zeta, 0.0178, rtol=0.10)
