@@ -5,6 +5,10 @@ const WINDOW_S = 10;          // seconds of history on screen
 const MAX_POINTS = 5000;      // per series, bounded memory
 const params = new URLSearchParams(location.search);
 const wanted = params.get("target");
+// ?events=N: close the stream after N events (a still picture, e.g. for a screenshot).
+const maxEvents = params.has("events") ? Number(params.get("events")) : Infinity;
+let events = 0;
+let source = null;
 const series = { t: [], ref: [], pos: [], defl: [] };
 let received = 0;
 let currentTarget = null;
@@ -27,7 +31,13 @@ function onTelemetry(ev) {
   }
   for (const p of msg.points) push(p);
   received += msg.points.length;
+  events += 1;
   document.body.dataset.points = String(received);
+  document.body.dataset.events = String(events);
+  if (events >= maxEvents && source !== null) {
+    source.close();
+    document.getElementById("state").textContent = "paused";
+  }
   document.getElementById("count").textContent = String(received);
   document.getElementById("target").textContent = msg.target;
   const last = series.t[series.t.length - 1];
@@ -59,13 +69,13 @@ function draw() {
     const t1 = series.t[n - 1], t0 = t1 - WINDOW_S;
     let from = 0;
     while (from < n - 1 && series.t[from] < t0) from++;
-    const [yl0, yl1] = range(series.ref.concat(series.pos), 0);
+    const [yl0, yl1] = range(series.ref.slice(from).concat(series.pos.slice(from)), 0);
     const [yr0, yr1] = range(series.defl, from);
     const x = (t) => L + (t - t0) / WINDOW_S * (W - L - R);
     const yl = (v) => T + (1 - (v - yl0) / (yl1 - yl0)) * (H - T - B);
     const yr = (v) => T + (1 - (v - yr0) / (yr1 - yr0)) * (H - T - B);
-    const line = (vals, y, color) => {
-      g.strokeStyle = color; g.lineWidth = 1.5; g.beginPath();
+    const line = (vals, y, color, dash) => {
+      g.strokeStyle = color; g.lineWidth = 2; g.setLineDash(dash || []); g.beginPath();
       let pen = false;
       for (let i = from; i < n; i++) {
         const v = vals[i];
@@ -75,12 +85,13 @@ function draw() {
       }
       g.stroke();
     };
-    line(series.ref, yl, "#d62728");
     line(series.pos, yl, "#1f77b4");
+    line(series.ref, yl, "#d62728", [6, 6]);  // dashed on top: both show where they agree
     line(series.defl, yr, "#2ca02c");
+    g.setLineDash([]);
     g.fillStyle = "#222"; g.font = "12px sans-serif";
-    g.fillText(yl1.toFixed(3) + " m", 2, T + 10);
-    g.fillText(yl0.toFixed(3) + " m", 2, H - B);
+    g.fillText(yl1.toFixed(4) + " m", 2, T + 10);
+    g.fillText(yl0.toFixed(4) + " m", 2, H - B);
     g.fillText(yr1.toFixed(2) + " mm", W - R + 4, T + 10);
     g.fillText(yr0.toFixed(2) + " mm", W - R + 4, H - B);
     g.fillText((t0).toFixed(1) + " s", L, H - 10);
@@ -92,6 +103,7 @@ function draw() {
 function connect() {
   const url = "/telemetry/stream" + (wanted ? "?target=" + encodeURIComponent(wanted) : "");
   const es = new EventSource(url);
+  source = es;
   es.addEventListener("telemetry", onTelemetry);
   es.onopen = () => { document.getElementById("state").textContent = "live"; };
   es.onerror = () => { document.getElementById("state").textContent = "reconnecting"; };
