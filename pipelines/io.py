@@ -19,6 +19,7 @@ naming the file and what is wrong.
 from __future__ import annotations
 
 import json
+import os
 import struct
 import zlib
 from collections.abc import Iterable
@@ -50,6 +51,7 @@ _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, len
 _U64 = struct.Struct("<Q")
 _U16 = struct.Struct("<H")
 _MESSAGE_HEAD = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
+_GROUP = 16  # chunks read and decompressed per pool task (~1.3 MB of /batch samples)
 _OP_CHUNK = 0x06
 _OP_MESSAGE = 0x05
 _BATCH_HEADER = struct.Struct("<4sHI")  # as common.wire.encode_batch
@@ -246,10 +248,11 @@ def _read_batches(f, summary) -> tuple[pd.DataFrame, list[dict]]:
     """Samples of every ``/batch`` message, read chunk by chunk.
 
     Only the chunks whose message index names ``/batch`` or ``/events`` are read;
-    they are decompressed on a small thread pool (zstd and crc32 release the GIL).
-    The payload bodies of a chunk are joined and decoded by one ``np.frombuffer``
-    while still in cache and split into contiguous columns, which are concatenated
-    at the end.
+    groups of chunks are read (``os.pread``) and decompressed on a small thread
+    pool (zstd and crc32 release the GIL). The payload bodies of a group are
+    joined, decoded by one ``np.frombuffer`` and written, while still in cache,
+    straight into the final column arrays (sized from the chunks' uncompressed
+    sizes, an upper bound, and trimmed at the end).
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -262,59 +265,85 @@ def _read_batches(f, summary) -> tuple[pd.DataFrame, list[dict]]:
         for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
         if not index.message_index_offsets or wanted & set(index.message_index_offsets)
     ]
-    columns: dict[str, list[np.ndarray]] = {name: [] for name in SAMPLE_FIELDS}
+    capacity = sum(c.uncompressed_size for c in chunks) // SAMPLE_DTYPE.itemsize
+    out = _Columns(capacity)
     events: list[dict] = []
-    count = 0
+    bodies: list[memoryview] = []
+    pending_bytes = 0
+    groups = [chunks[i : i + _GROUP] for i in range(0, len(chunks), _GROUP)]
     with ThreadPoolExecutor(max_workers=2) as pool:
-        for data in _prefetched(pool, f, chunks):
-            bodies = []
-            for channel_id, body in _messages(data, wanted):
-                if channel_id == batch_id:
-                    count += _check_batch(body, count)
-                    bodies.append(body[_BATCH_HEADER.size :])
-                else:
-                    events.append(json.loads(bytes(body)))
-            if bodies:
-                block = np.frombuffer(b"".join(bodies), dtype=SAMPLE_DTYPE)
-                for name in SAMPLE_FIELDS:
-                    columns[name].append(block[name].copy())
-    if count == 0:
+        for datas in _prefetched(pool, f.fileno(), groups):
+            for data in datas:
+                for channel_id, body in _messages(data, wanted):
+                    if channel_id == batch_id:
+                        _check_batch(body, out.count + pending_bytes // SAMPLE_DTYPE.itemsize)
+                        bodies.append(body[_BATCH_HEADER.size :])
+                        pending_bytes += len(body) - _BATCH_HEADER.size
+                    else:
+                        events.append(json.loads(bytes(body)))
+            out.extend(bodies)
+            bodies, pending_bytes = [], 0
+    if out.count == 0:
         return pd.DataFrame(_empty_columns()), events
-    return _frame_from_columns(columns, count), events
+    return out.frame(), events
 
 
-def _frame_from_columns(columns: dict[str, list[np.ndarray]], count: int) -> pd.DataFrame:
-    """One DataFrame with a single float64 block (no consolidation copy)."""
-    floats = [n for n in SAMPLE_FIELDS if SAMPLE_DTYPE.fields[n][0] == np.float64]
-    block = np.empty((len(floats), count), dtype=np.float64)
-    for row, name in enumerate(floats):
-        np.concatenate(columns[name], out=block[row])
-    frame = pd.DataFrame(block.T, columns=floats, copy=False)
-    for loc, name in enumerate(SAMPLE_FIELDS):
-        if name not in floats:
-            frame.insert(loc, name, np.concatenate(columns[name]))
-    return frame
+class _Columns:
+    """Final column arrays, filled block by block: one float64 2-D block plus the rest."""
+
+    def __init__(self, capacity: int) -> None:
+        self.floats = [n for n in SAMPLE_FIELDS if SAMPLE_DTYPE.fields[n][0] == np.float64]
+        self.block = np.empty((len(self.floats), capacity), dtype=np.float64)
+        self.others = {
+            n: np.empty(capacity, dtype=SAMPLE_DTYPE.fields[n][0])
+            for n in SAMPLE_FIELDS
+            if n not in self.floats
+        }
+        self.count = 0
+
+    def extend(self, bodies: list[memoryview]) -> None:
+        if not bodies:
+            return
+        samples = np.frombuffer(b"".join(bodies), dtype=SAMPLE_DTYPE)
+        start, stop = self.count, self.count + len(samples)
+        if stop > self.block.shape[1]:
+            raise ValidationError("more samples than the chunks' sizes allow (corrupt index)")
+        for row, name in enumerate(self.floats):
+            self.block[row, start:stop] = samples[name]
+        for name, column in self.others.items():
+            column[start:stop] = samples[name]
+        self.count = stop
+
+    def frame(self) -> pd.DataFrame:
+        n = self.count
+        frame = pd.DataFrame(self.block[:, :n].T, columns=self.floats, copy=False)
+        for loc, name in enumerate(SAMPLE_FIELDS):
+            if name in self.others:
+                frame.insert(loc, name, self.others[name][:n])
+        return frame
 
 
-def _prefetched(pool, f, chunks, depth: int = 8):
-    """Decompressed chunks in file order, at most ``depth`` in flight."""
+def _prefetched(pool, fd: int, groups, depth: int = 4):
+    """Decompressed chunk groups in file order, at most ``depth`` groups in flight."""
     from collections import deque
 
     pending: deque = deque()
-    for index in chunks:
-        pending.append(pool.submit(_decompress, _read_chunk(f, index)))
+    for group in groups:
+        pending.append(pool.submit(_read_group, fd, group))
         if len(pending) >= depth:
             yield pending.popleft().result()
     while pending:
         yield pending.popleft().result()
 
 
-def _read_chunk(f, index) -> tuple[int, bytes]:
-    f.seek(index.chunk_start_offset)
-    raw = f.read(index.chunk_length)
-    if len(raw) != index.chunk_length:
-        raise ValidationError(f"chunk at byte {index.chunk_start_offset} is truncated")
-    return index.chunk_start_offset, raw
+def _read_group(fd: int, group) -> list[memoryview]:
+    out = []
+    for index in group:
+        raw = os.pread(fd, index.chunk_length, index.chunk_start_offset)
+        if len(raw) != index.chunk_length:
+            raise ValidationError(f"chunk at byte {index.chunk_start_offset} is truncated")
+        out.append(_decompress((index.chunk_start_offset, raw)))
+    return out
 
 
 def _decompress(item: tuple[int, bytes]) -> memoryview:
@@ -380,8 +409,15 @@ def _check_batch(body: memoryview, before: int) -> int:
 
 def _read_json_samples(reader, summary, max_duration_s) -> tuple[pd.DataFrame, list[dict]]:
     end_ns = None
-    if max_duration_s is not None and summary.statistics is not None:
-        end_ns = summary.statistics.message_start_time + round(max_duration_s * 1e9)
+    if max_duration_s is not None:
+        sample_ids = {c.id for c in summary.channels.values() if c.topic == rf.TOPIC_SAMPLES}
+        starts = [
+            c.message_start_time
+            for c in summary.chunk_indexes
+            if sample_ids & set(c.message_index_offsets)
+        ]
+        if starts:
+            end_ns = min(starts) + round(max_duration_s * 1e9)
     rows: list[dict] = []
     for _schema, _channel, message in reader.iter_messages(
         topics=[rf.TOPIC_SAMPLES], ending_before=end_ns, log_time_order=False

@@ -495,7 +495,7 @@ def _open_writer(run: _Run) -> Writer:
         message_encoding = rf.BATCH_MESSAGE_ENCODING if topic == rf.TOPIC_BATCH else "json"
         run.channels[topic] = writer.register_channel(topic, message_encoding, schema_id)
     info = {**run.metadata, "sample_fields": list(SAMPLE_FIELDS)}
-    log_ns = run.origin_ns or 0
+    log_ns = run.origin_ns if run.origin_ns is not None else time.time_ns()
     writer.add_message(
         run.channels[rf.TOPIC_RUN],
         log_time=log_ns,
