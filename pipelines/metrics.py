@@ -36,6 +36,22 @@ __all__ = ["DEFAULT_K_A_M_S2_PER_V", "accel_calibration_from_meta", "move_metric
 DEFAULT_K_A_M_S2_PER_V = 9.81
 
 _ARRIVE_TOL = 1e-9  # reference "has arrived": within this fraction of the step
+_KEYS = (
+    "step_m",
+    "final_m",
+    "move_start_s",
+    "ref_arrival_s",
+    "residual_vibration_m",
+    "residual_vibration_accel_m",
+    "accel_damped_freq_hz",
+    "rise_time_s",
+    "settling_time_s",
+    "tip_settling_time_s",
+    "settling_band_m",
+    "peak_following_error_m",
+    "overshoot_m",
+    "overshoot_pct",
+)
 
 
 def _column(df: pd.DataFrame, name: str) -> np.ndarray | None:
@@ -125,12 +141,16 @@ def move_metrics(
         ``residual_vibration_accel_m`` (None without an accelerometer),
         ``rise_time_s``, ``settling_time_s``, ``tip_settling_time_s``,
         ``settling_band_m``, ``peak_following_error_m``, ``overshoot_m``,
-        ``overshoot_pct``, ``accel_damped_freq_hz``. Times in s, lengths in m.
+        ``overshoot_pct``, ``accel_damped_freq_hz``. Times in s, lengths in m. Every
+        key is always present; a move without a net step (a chirp, a hold) gets None
+        for all but ``step_m``, ``final_m`` and ``peak_following_error_m``, and a run
+        whose shaped reference had not arrived gets None residual vibrations; both
+        add a ``note``.
 
     Raises
     ------
     ValidationError
-        Missing columns, or the reference does not move.
+        Missing or non-finite ``t_s``, ``base_m`` or reference columns.
     """
     meta = meta or {}
     t = _column(df, "t_s")
@@ -145,8 +165,13 @@ def move_metrics(
         )
     start, final = float(ref_raw[0]), float(ref_raw[-1])
     step = final - start
+    err = _column(df, "err_m")
+    err = ref - base if err is None else err
+    out = dict.fromkeys(_KEYS)
+    out.update(step_m=step, final_m=final, peak_following_error_m=float(np.max(np.abs(err))))
     if not abs(step) > 0:
-        raise ValidationError(f"the reference does not move (step {step} m)", field="ref_raw_m")
+        out["note"] = "no net move (the profile ends where it started): no step metrics"
+        return out
     sign = math.copysign(1.0, step)
     tol = _ARRIVE_TOL * abs(step)
     moved = np.nonzero(np.abs(ref_raw - start) > tol)[0]
@@ -154,8 +179,9 @@ def move_metrics(
     t_start = float(t[i_start])
     not_arrived = np.nonzero(np.abs(ref - final) > tol)[0]
     i_arrive = int(not_arrived[-1]) + 1 if not_arrived.size else 0
-    if i_arrive >= t.size:
-        raise ValidationError("the reference never reaches its final value", field="ref_m")
+    arrived = i_arrive < t.size - 1
+    if not arrived:
+        out["note"] = "the shaped reference had not arrived when the record ended"
 
     rel = sign * (base - start)  # progress in the direction of the move [m]
     t10 = _crossing_time(t, rel, 0.1 * abs(step))
@@ -164,13 +190,13 @@ def move_metrics(
 
     tip = _column(df, "tip_m")
     residual = tip_settle = None
-    if tip is not None:
+    if tip is not None and arrived:
         residual = max(0.0, float(np.max(sign * (tip[i_arrive:] - final))))
         tip_settle = _settling_time(t, tip - final, band, t_start)
 
     accel = _column(df, "accel_v")
     residual_accel = accel_fd = None
-    if accel is not None and t.size - i_arrive > 16:
+    if accel is not None and arrived and t.size - i_arrive > 16:
         fs = sample_rate_from_time(t)
         v = lowpass(accel, fs, cutoff_hz)[i_arrive:]
         k_a = k_a_m_s2_per_v if k_a_m_s2_per_v is not None else accel_calibration_from_meta(meta)
@@ -183,14 +209,12 @@ def move_metrics(
         residual_accel = max(0.0, float(np.max(sign * x)))
         accel_fd = float(fd)
 
-    err = _column(df, "err_m")
-    err = ref - base if err is None else err
     overshoot = max(0.0, float(np.max(sign * (base - final))))
-    return {
+    out.update({
         "step_m": step,
         "final_m": final,
         "move_start_s": t_start,
-        "ref_arrival_s": float(t[i_arrive] - t_start),
+        "ref_arrival_s": float(t[i_arrive] - t_start) if arrived else None,
         "residual_vibration_m": residual,
         "residual_vibration_accel_m": residual_accel,
         "accel_damped_freq_hz": accel_fd,
@@ -201,4 +225,5 @@ def move_metrics(
         "peak_following_error_m": float(np.max(np.abs(err))),
         "overshoot_m": overshoot,
         "overshoot_pct": 100.0 * overshoot / abs(step),
-    }
+    })  # fmt: skip
+    return out

@@ -145,6 +145,11 @@ def build_report(
     """
     df, meta, run_id = run
     metrics = move_metrics(df, meta)
+    if metrics["ref_arrival_s"] is None:
+        raise ValidationError(
+            f"run {run_id}: not a complete point-to-point move ({metrics['note']})",
+            field="run",
+        )
     out: dict = {
         "run": {"run_id": run_id, "metrics": metrics},
         "baseline": None,

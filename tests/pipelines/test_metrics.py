@@ -77,9 +77,23 @@ def test_calibration_from_plant_yaml():
     assert accel_calibration_from_meta({}) == 9.81
 
 
-def test_no_move_refused():
+def test_no_net_move_gives_empty_metrics():
+    # a chirp or a hold: the host still calls move_metrics after it
     df = _constructed()
     df["ref_raw_m"] = 0.0
     df["ref_m"] = 0.0
-    with pytest.raises(ValidationError, match="does not move"):
-        move_metrics(df)
+    m = move_metrics(df)
+    assert m["step_m"] == 0.0 and m["rise_time_s"] is None and "note" in m
+    assert_allclose(m["peak_following_error_m"], 1.05)
+
+
+def test_record_ending_before_arrival():
+    df = _constructed().iloc[:1500]  # the reference arrives at 1.9 s
+    m = move_metrics(df)
+    assert m["residual_vibration_m"] is None and m["ref_arrival_s"] is None
+    assert "note" in m
+
+
+def test_missing_columns_refused():
+    with pytest.raises(ValidationError, match="base_m"):
+        move_metrics(_constructed().drop(columns=["base_m"]))
