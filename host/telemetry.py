@@ -58,8 +58,9 @@ def decimate(batch: np.ndarray, last_t_s: float, period_s: float) -> tuple[np.nd
         target restarted) restarts the decimation.
     """
     keep = []
+    step_s = period_s * (1.0 - 1e-6)  # sample times are sums of periods: allow rounding
     for i, t in enumerate(batch["t_s"].tolist()):
-        if t >= last_t_s + period_s or t < last_t_s - 1.0:
+        if t >= last_t_s + step_s or t < last_t_s - 1.0:
             keep.append(i)
             last_t_s = t
     return batch[keep], last_t_s
