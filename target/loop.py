@@ -7,8 +7,10 @@ saturation → driver. Other threads never touch the loop's state directly:
   loop drains after each tick and answers through a per-call ``SimpleQueue``;
   validated objects are swapped in whole, between moves;
 - samples go out through a preallocated ring of :data:`SAMPLE_DTYPE` records
-  (one writer: the loop; one reader: the service's publisher thread, which
-  follows :attr:`Loop.written`) and events (run start/end, faults) through a
+  (a flat list of floats, one slice assignment per tick: a numpy record
+  assignment costs ~3.6 µs, the slice ~0.2 µs; one writer: the loop; one
+  reader: the service's publisher thread, which follows :attr:`Loop.written`
+  and converts blocks with :meth:`Loop.read_samples`) and events (run start/end, faults) through a
   ``SimpleQueue`` tagged with the sample sequence number they precede.
 
 Nothing in the tick blocks on a lock, and no exception leaves it: a failure
@@ -48,6 +50,7 @@ _F_FAULT = FLAG_BITS["fault"]
 _F_AMP = FLAG_BITS["amp_enabled"]
 _F_OVERRUN = FLAG_BITS["overrun"]
 _F_REC = FLAG_BITS["recording"]
+_NF = len(SAMPLE_DTYPE.names)
 
 
 @dataclass
@@ -153,7 +156,8 @@ class Loop:
         self.stats = TimingStats()
         self.mailbox: queue.SimpleQueue = queue.SimpleQueue()
         self.events: queue.SimpleQueue = queue.SimpleQueue()
-        self.ring = np.zeros(ring_size, dtype=SAMPLE_DTYPE)
+        self.ring_size = ring_size
+        self._ring = [0.0] * (ring_size * _NF)
         self._mask = ring_size - 1
         self.written = 0  # samples written so far; the next sample's seq
         self.consumed = 0  # advanced by the reader (virtual-clock back-pressure)
@@ -235,6 +239,21 @@ class Loop:
             reply.put((False, err))
         except Exception as err:  # a bug in a command must not stop the loop
             reply.put((False, LsctlError(f"internal error: {type(err).__name__}: {err}")))
+
+    def read_samples(self, start: int, stop: int) -> np.ndarray:
+        """Samples ``start`` ≤ seq < ``stop`` as :data:`SAMPLE_DTYPE` records (a copy).
+
+        For the reader thread; the range must not wrap the ring (``start`` and
+        ``stop - 1`` in the same lap) and must still be held (``written - start``
+        ≤ ring size).
+        """
+        i = (start & self._mask) * _NF
+        flat = np.array(self._ring[i : i + (stop - start) * _NF], dtype=np.float64)
+        flat = flat.reshape(-1, _NF)
+        out = np.empty(len(flat), dtype=SAMPLE_DTYPE)
+        for k, name in enumerate(SAMPLE_DTYPE.names):
+            out[name] = flat[:, k]
+        return out
 
     def _event(self, kind: str, payload: Any) -> None:
         self.events.put((self.written, kind, payload))
@@ -467,7 +486,8 @@ class Loop:
         else:
             late_us = late_s * 1e6
             tet_us = (time.perf_counter() - t_start) * 1e6
-        self.ring[seq & self._mask] = (
+        j = (seq & self._mask) * _NF
+        self._ring[j : j + _NF] = (
             seq,
             t_s,
             ref_raw,
@@ -539,7 +559,7 @@ class Loop:
 
     def _run_virtual(self, stop: Any) -> None:
         clock = self.clock
-        half = len(self.ring) // 2
+        half = self.ring_size // 2
         while not stop.is_set():
             if not self.busy():
                 try:

@@ -407,8 +407,7 @@ class TargetService:
 
     def _drain(self) -> None:
         loop = self.loop
-        ring = loop.ring
-        n = len(ring)
+        n = loop.ring_size
         mask = n - 1
         w = loop.written
         r = self._read
@@ -428,8 +427,7 @@ class TargetService:
             end = min(w, r + batch, r - (r & mask) + n)
             if pending:
                 end = min(end, pending[0][0])
-            i = r & mask
-            chunk = ring[i : i + (end - r)].copy()
+            chunk = loop.read_samples(r, end)
             self._telemetry_pub.put(encode_batch(chunk))
             self.published += len(chunk)
             self.batches += 1

@@ -261,3 +261,76 @@ def example_docs(*names: str) -> dict:
         doc = yaml.safe_load((EXAMPLES / name).read_text())
         out[doc["kind"]] = doc
     return out
+
+
+# --------------------------------------------------------------------------- in-process loop
+
+RATE_HZ = 1000.0
+
+
+def load_example(name: str):
+    from common.schemas import load_document
+
+    return load_document((EXAMPLES / name).read_text())
+
+
+def plan_move(loop, **fields):
+    """A :class:`MoveStart` for ``loop`` (as the service builds one)."""
+    from common.profiles import make_profile
+    from common.schemas import MoveCommand
+    from target.loop import MoveStart
+
+    fields.setdefault("move_id", "m1")
+    fields.setdefault("position_m", 1.0)
+    cmd = MoveCommand(**fields)
+    profile = make_profile(cmd, loop.hold_m, loop.active.limits_file)
+    return MoveStart(cmd, f"run-{cmd.move_id}", profile, loop.hold_m, {}, loop.hold_generation)
+
+
+def run_ticks(loop, n: int | None = None, *, until_idle: bool = True) -> None:
+    """Tick ``loop`` ``n`` times, or until it is idle (virtual clock, no threads)."""
+    count = 0
+    while (n is None or count < n) and (not until_idle or n is not None or loop.busy()):
+        loop.clock.wait_next()
+        loop.tick(0.0)
+        loop.consumed = loop.written
+        count += 1
+
+
+def loop_samples(loop):
+    return loop.read_samples(0, loop.written)
+
+
+def loop_events(loop) -> list:
+    out = []
+    while not loop.events.empty():
+        out.append(loop.events.get_nowait())
+    return out
+
+
+@pytest.fixture
+def sim_loop():
+    """``factory(shaper=None, limits=None, plant=None) -> Loop`` on the sim stage, ACTIVE."""
+    from common.schemas import DeployCommand
+    from target.clock import VirtualClock
+    from target.deployment import build_active, default_active
+    from target.drivers import get_driver
+    from target.loop import Loop
+
+    made = []
+
+    def factory(*, shaper=None, limits=None, plant=None):
+        driver = get_driver("sim", plant=plant) if plant is not None else get_driver("sim")
+        driver.open(RATE_HZ)
+        active = default_active(RATE_HZ, plant)
+        if shaper is not None or limits is not None:
+            active = build_active(active, DeployCommand(shaper=shaper, limits=limits), RATE_HZ)
+        loop = Loop(driver, VirtualClock(1.0 / RATE_HZ), active, stage_id="u", rate_hz=RATE_HZ)
+        loop.configure()
+        loop.activate()
+        made.append(loop)
+        return loop
+
+    yield factory
+    for loop in made:
+        loop.driver.close()

@@ -1,0 +1,91 @@
+"""Sleep policies and timing statistics (target.clock, target.stats)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from target.clock import RealTimeClock, VirtualClock, apply_rt_policy
+from target.stats import HIST_MAX_US, Histogram, TimingStats
+
+
+def test_histogram_percentiles_match_numpy_to_one_bin():
+    # Reference: numpy.percentile of the same values ("higher" method), to the
+    # 1 µs bin the histogram resolves.
+    rng = np.random.default_rng(1)
+    values = rng.gamma(2.0, 15.0, 20000)
+    h = Histogram()
+    for v in values:
+        h.add(float(v))
+    for q in (50, 99, 99.9):
+        ref = np.percentile(values, q, method="higher")
+        assert ref <= h.percentile(q) <= ref + 1.0
+    assert h.max_us == values.max()
+    assert h.count == len(values)
+
+
+def test_histogram_overflow_reports_the_exact_maximum():
+    h = Histogram()
+    for _ in range(98):
+        h.add(10.0)
+    h.add(HIST_MAX_US + 500.0)
+    h.add(HIST_MAX_US * 3.0)
+    assert h.percentile(50) == 11.0
+    assert h.percentile(99.5) == HIST_MAX_US * 3.0
+    h.add(-4.0)  # counted in bin 0
+    assert h.count == 101
+
+
+def test_timing_summary_shape():
+    st = TimingStats()
+    st.add(12.3, 0.4)
+    st.add_overruns(2)
+    s = st.summary()
+    assert set(s) == {"ticks", "overruns", "lateness_us", "tet_us"}
+    assert s["ticks"] == 1 and s["overruns"] == 2
+    assert set(s["tet_us"]) == {"p50", "p99", "max"}
+    assert s["tet_us"]["max"] == 12.3
+
+
+def test_virtual_clock_advances_one_period_without_waiting():
+    clock = VirtualClock(1e-3)
+    clock.start()
+    t0 = time.perf_counter()
+    for _ in range(10000):
+        assert clock.wait_next() == (0.0, 0)
+    assert time.perf_counter() - t0 < 0.5  # 10 s of virtual time
+    assert clock.now_s() == pytest.approx(10.0)
+
+
+def test_real_time_clock_has_no_drift_and_skips_late_ticks():
+    period = 2e-3
+    clock = RealTimeClock(period, spin_s=300e-6)
+    clock.start()
+    lates = []
+    for _ in range(100):
+        late, skipped = clock.wait_next()
+        lates.append(late)
+        assert skipped == 0 or len(lates) > 1
+    # Absolute deadlines: tick k ends at t0 + k * period, not k * (period + overhead).
+    elapsed = time.monotonic() - clock.t0_monotonic_s
+    assert elapsed == pytest.approx(clock.tick * period, abs=5e-3)
+    # A stall of 5.5 periods: the next wait skips the 5 deadlines already past,
+    # counts them, and does not run them in a burst.
+    time.sleep(5.5 * period)
+    tick_before = clock.tick
+    called = time.monotonic()
+    late, skipped = clock.wait_next()
+    woke = time.monotonic()
+    assert skipped >= 5  # more if the machine was busy
+    assert clock.tick == tick_before + 1 + skipped
+    deadline = clock.t0_monotonic_s + clock.tick * period
+    assert called <= deadline <= woke  # the next future deadline, no burst of old ones
+
+
+def test_rt_policy_reports_instead_of_failing():
+    report = apply_rt_policy(priority=1, cpus=[0])
+    assert set(report) >= {"sched_fifo", "notes", "cpus"}
+    if not report["sched_fifo"]:
+        assert any("SCHED_FIFO" in n for n in report["notes"])
