@@ -373,3 +373,19 @@ def test_reads_need_no_token(stack):
         "/moves",
     ):
         assert httpx.get(stack.base_url + path).status_code == 200, path
+
+
+def test_chunked_body_over_the_limit_gets_413(stack):
+    def body():
+        for _ in range(40):  # 2.5 MiB without a Content-Length
+            yield b"#" * 65536
+
+    try:
+        r = httpx.post(stack.base_url + "/controllers", content=body(), headers=YAML, timeout=10)
+    except httpx.HTTPError:  # the server may close while the client still sends
+        return_code = None
+    else:
+        return_code = r.status_code
+        assert "max_body_bytes" in r.json()["detail"]["message"]
+    assert return_code in (413, None)
+    assert httpx.get(stack.base_url + "/health").status_code == 200

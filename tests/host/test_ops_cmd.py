@@ -1,0 +1,99 @@
+"""The operator CLI against a real host and target: output, JSON, exit codes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from host.cli.common_opts import EXIT_CODES
+from host.cli.main import app
+from tests.host.conftest import EXAMPLES, TOKEN
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def run(stack):
+    runner = CliRunner()
+    env = {"LSCTL_HOST": stack.base_url, "LSCTL_TOKEN": TOKEN}
+
+    def _run(*args: str):
+        return runner.invoke(app, list(args), env=env)
+
+    return _run
+
+
+def test_deploy_move_wait_and_runs(run, tmp_path):
+    seed = tmp_path / "seed.yaml"
+    seed.write_text(
+        "\n---\n".join(
+            (EXAMPLES / f"{n}.yaml").read_text() for n in ("pickplace", "seed-pd", "table2")
+        )
+    )
+    r = run("deploy", str(seed), "--json")
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert {u["kind"] for u in out["uploaded"]} == {"shaper", "controller", "plant"}
+    assert out["active"]["shaper"] == "pickplace"
+
+    st = json.loads(run("status", "--json").stdout)
+    r = run(
+        "move",
+        "--to",
+        str(st["position_m"] + 0.1),
+        "--shaper",
+        "pickplace",
+        "--dwell",
+        "0.4",
+        "--wait",
+        "--json",
+    )
+    assert r.exit_code == 0, r.output
+    rec = json.loads(r.stdout)
+    assert rec["state"] == "done" and rec["metrics"]["residual_vibration_m"] >= 0
+
+    listing = json.loads(run("runs", "list", "--json").stdout)
+    assert rec["run_id"] in [x["run_id"] for x in listing["runs"]]
+    r = run("runs", "pull", rec["run_id"], "--out", str(tmp_path), "--json")
+    assert r.exit_code == 0, r.output
+    path = json.loads(r.stdout)["path"]
+    assert Path(path).read_bytes()[:8] == b"\x89MCAP0\r\n"  # the MCAP magic
+
+    text = run("status").stdout
+    assert "sim1: ACTIVE" in text and "shaper=pickplace" in text
+
+
+def test_exit_codes(run):
+    r = run("move", "--to", "0.2", "--shaper", "nope")
+    assert r.exit_code == EXIT_CODES["not_found"] and "nope" in r.output
+    r = run("move", "--to", "9")
+    assert r.exit_code == EXIT_CODES["usage"] and "travel_max_m" in r.output
+    r = run("runs", "pull", "no-such-run")
+    assert r.exit_code == EXIT_CODES["not_found"]
+    r = run("status", "--target", "ghost")
+    assert r.exit_code == EXIT_CODES["not_found"]
+    r = run("estop")
+    assert r.exit_code == 0 and "estop sim1" in r.output
+    r = run("move", "--to", "0.2")
+    assert r.exit_code == EXIT_CODES["state"] and "FAULT" in r.output
+    assert run("reset").exit_code == 0
+
+
+def test_wrong_token_and_unreachable_host(stack):
+    runner = CliRunner()
+    r = runner.invoke(
+        app, ["stop"], env={"LSCTL_HOST": stack.base_url, "LSCTL_TOKEN": "wrong-token-123"}
+    )
+    assert r.exit_code == EXIT_CODES["error"] and "token refused" in r.output
+    r = runner.invoke(app, ["status"], env={"LSCTL_HOST": "http://127.0.0.1:9"})
+    assert r.exit_code == EXIT_CODES["error"] and "cannot reach" in r.output
+
+
+def test_tail_prints_telemetry_lines(run):
+    r = run("tail", "--count", "5", "--json")
+    assert r.exit_code == 0, r.output
+    lines = [json.loads(x) for x in r.stdout.splitlines()]
+    assert len(lines) == 5 and all(x["target"] == "sim1" for x in lines)
