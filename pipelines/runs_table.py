@@ -5,8 +5,9 @@ Each row holds the run's identity (``run_id``, ``stage_id``, ``tag``,
 ``reason``), the mode measured from its free response (``damped_freq_hz``,
 ``zeta``), a few move metrics, and the drift of that mode against a reference
 for the same stage and tag: the first successful run of that (stage, tag)
-with a measured mode (drift 0 for that run itself), or a configured reference. A drift beyond the tolerance sets ``drift`` — the stage
-or its load has changed and the shaper should be re-tuned.
+with a measured mode (drift 0 for that run itself), or a configured reference.
+A drift beyond the tolerance sets ``drift`` — the stage or its load has changed
+and the shaper should be re-tuned.
 
 Writes are atomic (temporary file + ``os.replace``) and keyed by ``run_id``:
 writing a row for a run already in the table replaces it, so a retried commit
