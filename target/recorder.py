@@ -41,7 +41,7 @@ from common.wire import SAMPLE_DTYPE, SAMPLE_FIELDS, encode_batch, validate_run_
 __all__ = ["Recorder", "write_index_entry"]
 
 _FLUSH_FILL = 0.8  # close a chunk at this fraction of flush_interval_s: margin for queueing
-_JSON_SLICE = 100  # samples formatted per slice; the GIL is offered between slices
+_JSON_SLICE = 50  # samples formatted per slice (~0.5 ms); the GIL is offered between slices
 _SAMPLE_FMT = "{" + ",".join(f'"{name}":%s' for name in SAMPLE_FIELDS) + "}"
 
 
