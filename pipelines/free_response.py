@@ -19,7 +19,7 @@ from pipelines.design_shaper import MeasuredMode
 from pipelines.filters import DEFAULT_CUTOFF_HZ, lowpass, sample_rate_from_time
 from pipelines.fit import fit_regimes
 
-__all__ = ["FREE_RESPONSE_COLUMNS", "analyze_free_response", "measured_mode"]
+__all__ = ["FREE_RESPONSE_COLUMNS", "analyze_free_response", "measured_mode", "modes_from_run"]
 
 #: Columns a free response may be read from, in order of preference.
 FREE_RESPONSE_COLUMNS = ("accel_v", "tip_m")
@@ -51,7 +51,9 @@ def analyze_free_response(
     cutoff_hz : float or None
         Zero-phase low-pass [Hz] (20 Hz as in the seed); None: none.
     t_start_s : float, optional
-        Start of the free response [s]; default its largest excursion.
+        Start of the free response [s]; default: where the reference (``ref_m``,
+        else ``ref_raw_m``) last changes, if it moves at all (the residual
+        vibration after a move), else the largest excursion.
 
     Returns
     -------
@@ -79,6 +81,14 @@ def analyze_free_response(
         )
     t = df["t_s"].to_numpy(dtype=float)
     x = _finite(df, name)
+    if t_start_s is None:
+        # a run whose reference moves (a move, a chirp) is free only once it stops
+        for ref_name in ("ref_m", "ref_raw_m"):
+            ref = _finite(df, ref_name)
+            if ref is not None:
+                changed = np.nonzero(np.abs(np.diff(ref)) > 1e-12 * max(1.0, np.ptp(ref)))[0]
+                t_start_s = float(t[changed[-1] + 1])
+                break
     base = _finite(df, "base_m")
     dec = log_decrement(t, x, cutoff_hz=cutoff_hz, base_m=base, t_start_s=t_start_s)
     if dec.detected_by == "none" and base is not None:
@@ -110,3 +120,41 @@ def measured_mode(result: dict, source: str = "", min_freq_tol: float = 0.02) ->
     if fit and fit.get("damped_freq_hz_std"):
         tol = max(tol, 3 * fit["damped_freq_hz_std"] / fd)
     return MeasuredMode(float(fd), float(max(zeta, 0.0)), float(min(tol, 0.4)), source)
+
+
+def modes_from_run(
+    df: pd.DataFrame, source: str = "", *, cutoff_hz: float | None = DEFAULT_CUTOFF_HZ
+) -> list[MeasuredMode]:
+    """The modes a run identifies, for shaper design.
+
+    A free response gives one mode (:func:`measured_mode`); a run without one (a
+    chirp) gives the resonance peaks of its frequency response from the reference
+    to the tip (:func:`pipelines.freqresp.pick_modes`, ±5 % uncertainty: a peak
+    of a closed-loop response is only near the mode).
+
+    Raises
+    ------
+    ValidationError
+        Neither a free response nor a usable frequency response.
+    """
+    try:
+        return [measured_mode(analyze_free_response(df, cutoff_hz=cutoff_hz), source)]
+    except ValidationError as free_err:
+        from pipelines.freqresp import frequency_response, pick_modes
+
+        try:
+            fr = frequency_response(df, outputs=("accel_v", "tip_m", "base_m"))
+        except ValidationError:
+            raise free_err from None
+        modes = [
+            MeasuredMode(m["damped_freq_hz"], m["zeta"], 0.05, source)
+            for m in pick_modes(fr)
+            if math.isfinite(m["damped_freq_hz"]) and math.isfinite(m["zeta"])
+        ]
+        if not modes:
+            raise ValidationError(
+                f"{source or 'run'}: no free response and no resonance peak in its "
+                f"frequency response ({free_err.message})",
+                field="run",
+            ) from free_err
+        return modes

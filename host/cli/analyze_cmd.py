@@ -157,21 +157,23 @@ def design_shaper_cmd(
     cutoff_hz: Annotated[float, typer.Option("--cutoff-hz", help="Low-pass [Hz].")] = 20.0,
     as_json: JsonOpt = False,
 ) -> None:
-    """Design a shaper from the modes measured in one or several free-response runs."""
+    """Design a shaper from the modes measured in one or several runs (free responses;
+    chirp runs give the peaks of their frequency response)."""
 
     def go():
         from common.schemas import dump_yaml
         from common.shapers import design_shaper
         from pipelines.design_shaper import design_shaper_from_modes
-        from pipelines.free_response import analyze_free_response, measured_mode
+        from pipelines.free_response import modes_from_run
         from pipelines.report import load_run
 
-        measured = []
+        per_run = []
         for path in runs:
             df, _, run_id = load_run(path)
-            measured.append(measured_mode(analyze_free_response(df, cutoff_hz=cutoff_hz), run_id))
+            per_run.append(modes_from_run(df, run_id, cutoff_hz=cutoff_hz))
+        measured = [m for modes in per_run for m in modes]
         design = design_shaper_from_modes(
-            [[m] for m in measured], name=name, v_tol=v_tol, sources=[m.source for m in measured]
+            per_run, name=name, v_tol=v_tol, sources=[m[0].source for m in per_run]
         )
         if out is not None:
             out.write_text(dump_yaml(design.shaper), encoding="utf-8")

@@ -80,3 +80,28 @@ def test_distinct_modes_of_one_run_are_convolved():
 def test_no_modes_refused():
     with pytest.raises(ValidationError):
         design_shaper_from_modes([[]])
+
+
+def test_modes_from_free_response_and_chirp_runs():
+    # references: a synthetic free response (tests/pipelines/_signals.py) and a chirp
+    # through a 2.5 Hz, ζ = 0.02 second-order mode (ZOH-discretised here)
+    import pandas as pd
+    from scipy import signal
+
+    from pipelines.free_response import modes_from_run
+    from tests.pipelines._signals import free_response
+
+    t, x, _ = free_response(np.random.default_rng(0), t_stop_s=None)
+    (free,) = modes_from_run(pd.DataFrame({"t_s": t, "accel_v": x}), "free")
+    assert_allclose(free.damped_freq_hz, 2.5, rtol=0.01)
+    assert_allclose(free.zeta, 0.0178, rtol=0.1)
+    assert free.source == "free" and 0.02 <= free.freq_tol < 0.05
+
+    wn = 2 * np.pi * 2.5
+    num, den, _ = signal.cont2discrete(([wn**2], [1, 2 * 0.02 * wn, wn**2]), 1e-3)
+    t = np.arange(0, 80, 1e-3)
+    u = 0.01 * signal.chirp(t, 0.5, t[-1], 6.0)
+    df = pd.DataFrame({"t_s": t, "ref_m": u, "tip_m": signal.lfilter(num.ravel(), den, u)})
+    (chirp,) = modes_from_run(df, "chirp")
+    assert_allclose(chirp.freq_hz, 2.5, rtol=0.01)
+    assert chirp.freq_tol == 0.05
