@@ -334,3 +334,51 @@ def sim_loop():
     yield factory
     for loop in made:
         loop.driver.close()
+
+
+# --------------------------------------------------------------------------- run files
+
+
+def read_run(path: Path) -> tuple[np.ndarray, list[dict], dict[str, str], int]:
+    """Samples (``/batch``), events, ``lsctl.run`` metadata and ``/samples`` count of a run."""
+    from mcap.reader import make_reader
+
+    from common.wire import SAMPLE_DTYPE
+
+    batches, events, n_json = [], [], 0
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        meta = {}
+        for record in reader.iter_metadata():
+            if record.name == "lsctl.run":
+                meta = dict(record.metadata)
+        for _schema, channel, message in reader.iter_messages():
+            if channel.topic == "/batch":
+                batches.append(decode_batch(message.data))
+            elif channel.topic == "/events":
+                events.append(json.loads(message.data))
+            elif channel.topic == "/samples":
+                n_json += 1
+    samples = np.concatenate(batches) if batches else np.zeros(0, SAMPLE_DTYPE)
+    return samples, events, meta, n_json
+
+
+def fetch_run(client: TargetClient, run_id: str, out: Path, chunk: int = 256 * 1024) -> Path:
+    """Pull a run over ``lsctl/<id>/runs/<run_id>`` in chunks; verify its SHA-256."""
+    import hashlib
+
+    from common.wire import run_key
+
+    listing = {r["run_id"]: r for r in client.call("runs")["runs"]}
+    entry = listing[run_id]
+    data = bytearray()
+    while len(data) < entry["size_bytes"]:
+        body = encode_json({"offset": len(data), "length": chunk})
+        replies = list(client.session.get(run_key(client.stage_id, run_id), payload=body))
+        assert replies and replies[0].ok is not None, replies[0].err.payload.to_bytes()
+        part = replies[0].ok.payload.to_bytes()
+        assert part, "empty chunk before the end"
+        data += part
+    assert hashlib.sha256(data).hexdigest() == entry["sha256"]
+    out.write_bytes(bytes(data))
+    return out

@@ -1,0 +1,165 @@
+"""The target process over real Zenoh on loopback: commands, telemetry, runs.
+
+Every test starts ``python -m target`` (sim stage) on a free port and talks to it
+from a Zenoh peer session in the pytest process (multicast scouting off).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from common.wire import FLAG_BITS, encode_json
+from tests.target.conftest import example_docs, fetch_run, read_run
+
+REC = FLAG_BITS["recording"]
+FAULT = FLAG_BITS["fault"]
+AMP = FLAG_BITS["amp_enabled"]
+
+SEED_MOVE = {"position_m": 1.0, "profile": "ramp", "velocity_m_s": 1.0, "dwell_s": 3.0}
+
+
+def _contiguous(samples: np.ndarray) -> bool:
+    return bool(len(samples)) and bool(np.all(np.diff(samples["seq"].astype(np.int64)) == 1))
+
+
+def test_seed_move_end_to_end(target, tmp_path):
+    _tp, client = target
+    tel = client.subscribe_telemetry()
+    time.sleep(0.5)  # let the subscription reach the target before it ticks
+    deployed = client.call("deploy", example_docs("seed-pd.yaml", "pickplace.yaml"))
+    assert deployed["active"]["shaper"] == "pickplace"
+    assert deployed["active"]["controller"] == "seed-pd"
+    started = client.call("move", {**SEED_MOVE, "move_id": "seed1", "shaper": "pickplace"})
+    assert started["run_id"].startswith("t1-") and started["run_id"].endswith("-seed1")
+    last = client.wait_move("seed1")
+    assert last["state"] == "done", last
+    time.sleep(0.3)
+    got = tel.samples()
+    assert _contiguous(got), "telemetry has a sequence gap"
+    assert got["seq"][0] == 0  # virtual clock: no tick before the move
+    recorded_tel = got[(got["flags"] & REC) != 0]
+    # The move: 1 s ramp + 747 ms shaper + 3 s dwell at 1 kHz.
+    assert len(recorded_tel) == 1000 + 747 + 3000
+
+    path = fetch_run(client, started["run_id"], tmp_path / "run.mcap")
+    samples, events, meta, n_json = read_run(path)
+    assert samples.tobytes() == recorded_tel.tobytes()  # the same samples, bit for bit
+    assert n_json == len(samples)  # the per-sample viewable channel too
+    assert meta["move_id"] == "seed1" and meta["stage_id"] == "t1"
+    assert "2612.5" in meta["controller"] and "pickplace" in meta["shaper"]
+    assert json.loads(meta["move"])["velocity_m_s"] == 1.0
+    assert meta["sample_rate_hz"] == "1000.0"
+    types = [e["type"] for e in events]
+    assert types[:1] == ["move_start"] and "move_end" in types
+    # the reference arrives at 1 m and the stage follows it there
+    assert samples["ref_m"][-1] == pytest.approx(1.0, abs=1e-9)
+    assert samples["base_m"][-1] == pytest.approx(1.0, abs=0.01)
+
+
+@pytest.mark.slow
+def test_real_time_move_has_every_sample(target_factory, tmp_path):
+    _tp, client = target_factory(virtual=False, name="rt")
+    tel = client.subscribe_telemetry()
+    time.sleep(0.5)
+    started = client.call(
+        "move", {"move_id": "rt1", "position_m": 0.3, "velocity_m_s": 1.0, "dwell_s": 0.5}
+    )
+    assert client.wait_move("rt1")["state"] == "done"
+    time.sleep(0.3)
+    got = tel.samples()
+    assert _contiguous(got)
+    rec = got[(got["flags"] & REC) != 0]
+    assert len(rec) == 300 + 500
+    st = client.status()
+    assert st["timing"]["ticks"] > 1000
+    assert set(st["timing"]["lateness_us"]) == {"p50", "p99", "max"}
+    samples, *_ = read_run(fetch_run(client, started["run_id"], tmp_path / "rt.mcap"))
+    assert samples.tobytes() == rec.tobytes()
+    assert np.all(samples["tet_us"] > 0)  # measured on real time (0 on the virtual clock)
+
+
+def test_invalid_uploads_are_refused_and_change_nothing(target):
+    _tp, client = target
+    client.call("deploy", example_docs("seed-pd.yaml", "pickplace.yaml"))
+    before = client.status()["active"]
+    seed = example_docs("seed-pd.yaml")["controller"]
+
+    def refused(payload, err_type: str, *needles: str) -> None:
+        result = client.session.get(
+            "lsctl/t1/cmd/deploy",
+            payload=payload if isinstance(payload, bytes) else encode_json(payload),
+        )
+        reply = json.loads(next(iter(result)).ok.payload.to_bytes())
+        assert reply["ok"] is False
+        assert reply["error"]["type"] == err_type, reply
+        for needle in needles:
+            assert needle in reply["error"]["message"], reply
+        assert client.status()["active"] == before
+
+    # Unstable: the seed's PD with its sign flipped is positive feedback (one real
+    # closed-loop pole outside the unit circle, by common.models.check_stability).
+    unstable = {**seed, "name": "hot", "num": [-2750.0, 2612.5]}
+    refused({"controller": unstable}, "UnstableError", "unstable", "|z|")
+    # A custom shaper whose amplitudes sum to 0.9.
+    bad_shaper = {
+        "kind": "shaper",
+        "name": "lossy",
+        "modes": [
+            {
+                "method": "custom",
+                "impulses": [{"time_s": 0, "amplitude": 0.5}, {"time_s": 0.2, "amplitude": 0.4}],
+            }
+        ],
+    }
+    refused({"shaper": bad_shaper}, "ValidationError", "sum")
+    # NaN coefficients (not JSON; refused by the decoder before any schema).
+    nan_payload = (
+        b'{"controller": {"kind": "controller", "name": "n", "num": [NaN, 1], "den": [1, 0]}}'
+    )
+    refused(nan_payload, "ValidationError", "NaN")
+    # Unknown keys, at the top and inside a file.
+    refused({"controler": seed}, "ValidationError", "controler", "unknown key")
+    refused({"controller": {**seed, "gain": 3}}, "ValidationError", "gain", "unknown key")
+    # All or nothing: a good controller with a bad shaper deploys neither.
+    good = {**seed, "name": "seed-pd-2"}
+    refused({"controller": good, "shaper": bad_shaper}, "ValidationError", "sum")
+    # Moves the target cannot run are refused with the reason, nothing starts.
+    with pytest.raises(Exception, match="travel"):
+        client.call("move", {"move_id": "far", "position_m": 2.0})
+    with pytest.raises(Exception, match="not deployed"):
+        client.call("move", {"move_id": "x", "position_m": 0.1, "shaper": "other"})
+    assert client.status()["move"] is None
+
+
+def test_estop_and_host_lost_over_zenoh(target, tmp_path):
+    _tp, client = target
+    host = client.declare_host("h1")
+    slow = {"position_m": 1.0, "velocity_m_s": 0.02, "dwell_s": 0.5, "host_id": "h1"}
+    started = client.call("move", {**slow, "move_id": "wd1"})  # 50 s of virtual time
+    host.undeclare()  # the host disappears mid-move; default watchdog: stop after 1 s
+    st = client.wait_status(lambda s: s["state"] == "FAULT", timeout_s=30)
+    assert st["fault"]["code"] == "host_lost"
+    assert st["u_v"] == 0.0 and st["amp_enabled"] is False
+    assert client.wait_move("wd1")["state"] == "aborted"
+    samples, events, *_ = read_run(fetch_run(client, started["run_id"], tmp_path / "wd.mcap"))
+    faults = [e for e in events if e["type"] == "fault"]
+    assert [f["code"] for f in faults] == ["host_lost"]
+    k = int(np.flatnonzero(samples["flags"] & FAULT)[0])
+    assert samples["u_v"][k] == 0.0 and not samples["flags"][k] & AMP
+
+    assert client.call("reset")["state"] == "ACTIVE"
+    started = client.call("move", {**slow, "move_id": "es1", "host_id": None})
+    assert client.call("estop")["state"] == "FAULT"
+    st = client.status()
+    assert st["fault"]["code"] == "estop" and st["amp_enabled"] is False
+    assert client.wait_move("es1")["state"] == "failed"
+    samples, events, *_ = read_run(fetch_run(client, started["run_id"], tmp_path / "es.mcap"))
+    assert [e["code"] for e in events if e["type"] == "fault"] == ["estop"]
+    k = int(np.flatnonzero(samples["flags"] & FAULT)[0])
+    assert samples["u_v"][k] == 0.0 and not samples["flags"][k] & AMP
+    with pytest.raises(Exception, match="FAULT"):
+        client.call("move", {"move_id": "no", "position_m": 0.0})
