@@ -467,9 +467,12 @@ class _Pass:
         final = self.reports / run_id
         if not (work / ROW_FILE).exists():
             raise RuntimeError(f"analysis of {run_id} returned without writing {ROW_FILE}")
-        if final.exists():  # committed by an earlier attempt that crashed before 'done'
+        if (final / ROW_FILE).exists():  # committed by an attempt that crashed before 'done'
             shutil.rmtree(work, ignore_errors=True)
         else:
+            # a report someone else wrote there (``lsctl report``) is replaced; a crash
+            # between the two steps leaves no report, and the run is redone
+            shutil.rmtree(final, ignore_errors=True)
             os.replace(work, final)
         self.commit_row(run_id, final, attempt)
 

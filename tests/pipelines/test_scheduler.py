@@ -314,3 +314,25 @@ def test_scheduler_lock_refuses_a_second_scheduler(tmp_path):
     finally:
         held.release()
     assert run_once(tmp_path / "runs", out, 0).analysed == []
+
+
+def test_cli_run_once_and_serve(two_runs, tmp_path):
+    from typer.testing import CliRunner
+
+    from host.cli.main import app
+
+    a, _ = two_runs
+    store = _store(tmp_path, [a])
+    out = tmp_path / "out"
+    args = ["--runs", str(store), "--out", str(out), "--workers", "0"]
+    first = CliRunner().invoke(app, ["pipeline", "run-once", *args, "--json"])
+    assert first.exit_code == 0, first.output
+    data = json.loads(first.stdout)
+    assert data["analysed"] == [a.stem] and data["failed"] == {}
+    # serve: one more pass finds nothing new; the table still has one row
+    second = CliRunner().invoke(
+        app, ["pipeline", "serve", *args, "--interval-s", "0.01", "--max-passes", "2"]
+    )
+    assert second.exit_code == 0, second.output
+    assert second.output.count("analysed 0, failed 0") == 2
+    _check_exactly_once(out, [a.stem])
