@@ -91,6 +91,16 @@ def parse_fix(items: list[str] | None) -> dict[str, float]:
     return out
 
 
+def _output_limit_v(meta: Mapping[str, str]) -> float:
+    text = meta.get("controller") if meta else None
+    if text:
+        try:
+            return float(load_document(text, expected_kind="controller").output_limit_v)  # type: ignore[attr-defined]
+        except ValidationError:
+            pass
+    return 10.0  # the seed's amplifier range
+
+
 def _column(df, name: str, model: str) -> np.ndarray:
     if name not in df.columns:
         raise ValidationError(

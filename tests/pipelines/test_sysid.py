@@ -103,6 +103,7 @@ def test_flexible_with_tip_mass_fixed_recovers_table2(ramp_run):
     assert res.fit["at_bounds"] == ["b_b"]  # Table 2's b_b = 45 is the appendix's UB
 
 
+@pytest.mark.slow
 def test_confidence_intervals_cover_the_truth_about_95_percent(ramp_run):
     # Monte Carlo over 20 noise draws: the Jacobian intervals should cover the true
     # Table 2 values ~95 % of the time (b_b's bound widened so no bound is active)
@@ -229,3 +230,18 @@ def test_cli_json_and_plant_file(ramp_run, tmp_path):
     assert doc.params["k_m"] == pytest.approx(13.0, rel=0.05)
     bad = CliRunner().invoke(app, ["analyze", "sysid", str(csv), "--model", "rigid"])
     assert bad.exit_code == 2
+
+
+def test_identify_run_reads_an_mcap_run_and_its_controller(tmp_path):
+    """A real MCAP run (target Recorder) of Table 2 with m_t = 1.481 kg (the appendix's
+    weighed tip) and the seed's PD recorded in its metadata."""
+    from pipelines.sysid_run import identify_run
+    from tests.pipelines.test_scheduler import record
+
+    path = record(tmp_path, "stage1-20261213T000000-ramp", tip_mass_kg=1.481, seed=1)
+    res, info = identify_run(path, "flexible", fix={"m_t": 1.481}, t_max_s=3.5)
+    assert info["controller_source"] == "run metadata"
+    assert info["n_samples"] == 3501
+    want = dict(TABLE2, m_t=1.481)
+    for k, v in want.items():
+        assert res.params[k] == pytest.approx(v, rel=0.05), k
