@@ -18,6 +18,7 @@ import html
 import json
 import math
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -188,6 +189,31 @@ def build_report(
     return out
 
 
+def _loads(run_path, run, load_paths, summary: dict) -> list[dict]:
+    """Measured vibration per tip load: the run itself and each extra shaped run."""
+    base = summary["baseline"]["metrics"] if summary["baseline"] else None
+    key = "residual_vibration_m"
+    if base is not None and base[key] is None:
+        key = "residual_vibration_accel_m"
+    out = []
+    for path, (df, meta, run_id) in [(run_path, run), *((p, load_run(p)) for p in load_paths)]:
+        m = summary["run"]["metrics"] if path == run_path else move_metrics(df, meta)
+        mass = meta.get("tip_mass_kg")
+        pct = None
+        if base is not None and base.get(key) and m.get(key) is not None:
+            pct = 100.0 * m[key] / base[key]
+        out.append(
+            {
+                "run_id": run_id,
+                "path": str(path),
+                "tip_mass_kg": float(mass) if mass not in (None, "") else None,
+                "residual_vibration_m": m.get(key),
+                "vibration_pct": pct,
+            }
+        )
+    return out
+
+
 def _png_tag(path: Path, alt: str) -> str:
     data = base64.b64encode(path.read_bytes()).decode("ascii")
     return f'<figure><img alt="{html.escape(alt)}" src="data:image/png;base64,{data}"></figure>'
@@ -225,6 +251,20 @@ def _html(summary: dict, images: list[tuple[Path, str]]) -> str:
             f"shaped, over {min(sens['tip_mass_kg']):.3g}–{max(sens['tip_mass_kg']):.3g} kg, "
             f"at most {worst:.3g} % of that.</p>"
         )
+    loads = summary.get("loads") or []
+    load_table = ""
+    if len(loads) > 1:
+        load_rows = "".join(
+            f"<tr><td>{html.escape(str(x['run_id']))}</td><td>{_fmt(x['tip_mass_kg'], 1.0)}</td>"
+            f"<td>{_fmt(x['residual_vibration_m'], 1000.0)}</td>"
+            f"<td>{_fmt(x['vibration_pct'], 1.0)}</td></tr>"
+            for x in loads
+        )
+        load_table = (
+            "<h2>Tip loads</h2><table><tr><th>run</th><th>tip mass [kg]</th>"
+            "<th>residual vibration [mm]</th><th>% of baseline</th></tr>"
+            f"{load_rows}</table>"
+        )
     title = f"Vibration report: {html.escape(str(run['run_id']))}"
     return "\n".join(
         [
@@ -241,6 +281,7 @@ def _html(summary: dict, images: list[tuple[Path, str]]) -> str:
             f"<table>{head}{''.join(rows)}</table>",
             ("<h2>Vibration reduction</h2><ul>" + "".join(red_lines) + "</ul>") if base else "",
             sens_line,
+            load_table,
             *(_png_tag(p, alt) for p, alt in images),
             f"<p><small>lsctl report, {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}"
             "</small></p></body></html>",
@@ -252,6 +293,7 @@ def write_report(
     run_path: str | Path,
     baseline_path: str | Path | None = None,
     out_dir: str | Path = "report",
+    load_paths: Sequence[str | Path] = (),
     **overrides,
 ) -> dict:
     """Write the vibration report of a run (and an unshaped baseline) into ``out_dir``.
@@ -264,6 +306,9 @@ def write_report(
         The unshaped run to compare with.
     out_dir : str or Path
         Directory to write into (created).
+    load_paths : sequence of str or Path
+        More shaped runs at other tip loads (the seed's Figure 14): each becomes a
+        measured point of the tip-mass plot, its vibration as % of the baseline's.
     **overrides
         ``plant``, ``controller``, ``shaper`` (file models), ``tip_mass_kg``,
         ``n_mass_points``: see :func:`build_report`.
@@ -271,8 +316,10 @@ def write_report(
     Returns
     -------
     dict
-        The ``report.json`` content, with ``"files"`` (paths written) and
-        ``"elapsed_s"``.
+        The ``report.json`` content, with ``"loads"`` (``[{"run_id", "path",
+        "tip_mass_kg", "residual_vibration_m", "vibration_pct"}]``: the run and
+        each of ``load_paths``; ``vibration_pct`` needs the baseline), ``"files"``
+        (paths written) and ``"elapsed_s"``.
     """
     start = time.perf_counter()
     out = Path(out_dir)
@@ -280,6 +327,7 @@ def write_report(
     run = load_run(run_path)
     baseline = load_run(baseline_path) if baseline_path is not None else None
     summary = build_report(run, baseline, **overrides)
+    summary["loads"] = _loads(run_path, run, load_paths, summary)
     summary["run"]["path"] = str(run_path)
     if baseline is not None:
         summary["baseline"]["path"] = str(baseline_path)
@@ -301,12 +349,17 @@ def write_report(
         )
     sens = summary["sensitivity"]
     if sens["tip_mass"] is not None:
-        measured = None
-        red = summary["reduction_pct"]["residual_vibration"]
-        if red is None:
-            red = summary["reduction_pct"]["residual_vibration_accel"]
-        if red is not None:
-            measured = [(sens["tip_mass"]["nominal_tip_mass_kg"], 100.0 - red)]
+        measured = [
+            (load["tip_mass_kg"], load["vibration_pct"])
+            for load in summary["loads"]
+            if load["tip_mass_kg"] is not None and load["vibration_pct"] is not None
+        ]
+        if not measured:
+            red = summary["reduction_pct"]["residual_vibration"]
+            if red is None:
+                red = summary["reduction_pct"]["residual_vibration_accel"]
+            if red is not None:
+                measured = [(sens["tip_mass"]["nominal_tip_mass_kg"], 100.0 - red)]
         path = plots.plot_tip_mass_sensitivity(
             sens["tip_mass"], out / "tip_mass_sensitivity.png", measured
         )

@@ -216,6 +216,10 @@ def report_cmd(
     baseline: Annotated[
         Path | None, typer.Option("--baseline", help="Unshaped run to compare with.")
     ] = None,
+    loads: Annotated[
+        list[Path] | None,
+        typer.Option("--load", help="Another shaped run at another tip load (repeatable)."),
+    ] = None,
     mass_points: Annotated[
         int, typer.Option("--mass-points", min=2, max=500, help="Points of the tip-mass sweep.")
     ] = 50,
@@ -226,7 +230,7 @@ def report_cmd(
     def go() -> dict:
         from pipelines.report import write_report
 
-        return write_report(run, baseline, out, n_mass_points=mass_points)
+        return write_report(run, baseline, out, loads or (), n_mass_points=mass_points)
 
     summary = run_cli(go)
     if as_json:

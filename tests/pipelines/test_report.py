@@ -51,10 +51,10 @@ def test_figure15_shaper_keeps_vibration_below_6pct():
     assert min(unshaped["vibration_pct"]) > 50.0
 
 
-def _simulated_run(shaper, seed: int) -> np.ndarray:
+def _simulated_run(shaper, seed: int, tip_mass_kg: float = 1.481) -> np.ndarray:
     ref_raw = _ramp(5.0, start_s=0.5)
     ref = shape_reference(ref_raw, shaper, 1000.0)
-    sim = simulate_closed_loop(FlexibleParams(m_t=1.481), SEED_PD, ref)
+    sim = simulate_closed_loop(FlexibleParams(m_t=tip_mass_kg), SEED_PD, ref)
     rng = np.random.default_rng(seed)
     out = np.zeros(ref.size, SAMPLE_DTYPE)
     out["seq"] = np.arange(ref.size)
@@ -71,7 +71,9 @@ def _simulated_run(shaper, seed: int) -> np.ndarray:
     return out
 
 
-def _record(run_dir: Path, run_id: str, samples: np.ndarray, shaper_yaml: str) -> Path:
+def _record(
+    run_dir: Path, run_id: str, samples: np.ndarray, shaper_yaml: str, tip_mass_kg: float = 1.481
+) -> Path:
     from target.recorder import Recorder
 
     meta = {
@@ -80,7 +82,7 @@ def _record(run_dir: Path, run_id: str, samples: np.ndarray, shaper_yaml: str) -
         "tag": "report-test",
         "sample_rate_hz": "1000.0",
         "software_version": "0.1.0",
-        "tip_mass_kg": "1.481",
+        "tip_mass_kg": str(tip_mass_kg),
         "plant": TABLE2_YAML,
         "controller": SEED_PD_YAML,
         "shaper": shaper_yaml,
@@ -104,13 +106,20 @@ def runs(tmp_path_factory):
         (EXAMPLES / "pickplace.yaml").read_text(),
     )
     unshaped = _record(run_dir, "stage1-20261213T000001-unshaped", _simulated_run(None, 2), "")
-    return shaped, unshaped
+    loaded = _record(
+        run_dir,
+        "stage1-20261213T000002-loaded",
+        _simulated_run(PICKPLACE, 3, tip_mass_kg=2.599),
+        (EXAMPLES / "pickplace.yaml").read_text(),
+        tip_mass_kg=2.599,
+    )
+    return shaped, unshaped, loaded
 
 
 @pytest.mark.slow
 def test_report_writes_png_html_json(runs, tmp_path):
-    shaped, unshaped = runs
-    summary = write_report(shaped, unshaped, tmp_path / "report", n_mass_points=25)
+    shaped, unshaped, loaded = runs
+    summary = write_report(shaped, unshaped, tmp_path / "report", [loaded], n_mass_points=25)
     for name in REPORT_FILES:
         path = tmp_path / "report" / name
         assert path.exists() and path.stat().st_size > 1000, name
@@ -134,6 +143,10 @@ def test_report_writes_png_html_json(runs, tmp_path):
     assert run_m["rise_time_s"] > base_m["rise_time_s"]
     assert data["run"]["shaper"] == "pickplace" and data["sensitivity"]["frequency"] is not None
     assert len(data["sensitivity"]["tip_mass"]["tip_mass_kg"]) == 25
+    # the seed's loads: the fully loaded tip (2.599 kg) also keeps ≤ 6 % of the baseline
+    assert [x["tip_mass_kg"] for x in data["loads"]] == [1.481, 2.599]
+    assert all(x["vibration_pct"] <= 6.0 for x in data["loads"])
+    assert "Tip loads" in page
 
 
 def test_report_of_a_csv_run_without_baseline(runs, tmp_path):
