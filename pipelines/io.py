@@ -19,9 +19,6 @@ naming the file and what is wrong.
 from __future__ import annotations
 
 import json
-import os
-import struct
-import zlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +28,7 @@ import pandas as pd
 
 from common import runformat as rf
 from common.errors import ValidationError
-from common.wire import BATCH_MAGIC, SAMPLE_DTYPE, SAMPLE_FIELDS, WIRE_VERSION
+from common.wire import SAMPLE_DTYPE, SAMPLE_FIELDS
 
 __all__ = [
     "RunData",
@@ -45,16 +42,6 @@ __all__ = [
 ]
 
 _PARQUET_SUFFIXES = (".parquet", ".pq")
-# MCAP record layouts (mcap.dev spec): record header, chunk head, message head.
-_RECORD = struct.Struct("<BQ")
-_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, len(compression)
-_U64 = struct.Struct("<Q")
-_U16 = struct.Struct("<H")
-_MESSAGE_HEAD = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
-_GROUP = 16  # chunks read and decompressed per pool task (~1.3 MB of /batch samples)
-_OP_CHUNK = 0x06
-_OP_MESSAGE = 0x05
-_BATCH_HEADER = struct.Struct("<4sHI")  # as common.wire.encode_batch
 _RECOVER_HINT = "; a truncated run can be rewritten with `lsctl runs recover FILE`"
 
 
@@ -154,7 +141,7 @@ def load_mcap(
     ValidationError
         Not an MCAP file, truncated or corrupt, or not an lsctl run.
     """
-    from mcap.reader import make_reader
+    from pipelines import _mcapscan
 
     path = Path(path)
     if channel not in ("batch", "samples"):
@@ -165,17 +152,17 @@ def load_mcap(
         raise ValidationError(f"{path}: cannot open: {err.strerror}", field="path") from err
     with f:
         try:
-            reader = make_reader(f)
-            summary = reader.get_summary()
-            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        except Exception as err:  # any mcap/struct/zstd error means a bad file
+            summary = _mcapscan.read_summary(f)
+            metadata = _mcapscan.read_metadata(f, summary)
+        except Exception as err:  # any struct/decoding error means a bad file
+            text = (
+                err.message if isinstance(err, ValidationError) else f"{type(err).__name__}: {err}"
+            )
             raise ValidationError(
-                f"{path}: not a readable MCAP run file (truncated or corrupt: "
-                f"{type(err).__name__}: {err}){_RECOVER_HINT}",
+                f"{path}: not a readable MCAP run file (truncated or corrupt: {text})"
+                f"{_RECOVER_HINT}",
                 field="path",
             ) from err
-        if summary is None:
-            raise ValidationError(f"{path}: MCAP file has no summary{_RECOVER_HINT}", field="path")
         run_meta = metadata.get(rf.RUN_METADATA_NAME)
         topics = {ch.topic: ch for ch in summary.channels.values()}
         if run_meta is None:
@@ -193,9 +180,9 @@ def load_mcap(
             )
         try:
             if use_batch:
-                samples, events = _read_batches(f, summary)
+                samples, events = _mcapscan.read_batches(f, summary)
             else:
-                samples, events = _read_json_samples(reader, summary, max_duration_s)
+                samples, events = _read_json_samples(f, summary, max_duration_s)
         except ValidationError as err:
             raise ValidationError(f"{path}: {err.message}", field="path") from err
         except Exception as err:
@@ -244,170 +231,12 @@ def _check_format(path: Path, run_meta: dict, topics: dict, summary) -> None:
             )
 
 
-def _read_batches(f, summary) -> tuple[pd.DataFrame, list[dict]]:
-    """Samples of every ``/batch`` message, read chunk by chunk.
+def _read_json_samples(f, summary, max_duration_s) -> tuple[pd.DataFrame, list[dict]]:
+    """The per-tick JSON channel, through the ``mcap`` package's reader (the slow path)."""
+    from mcap.reader import make_reader
 
-    Only the chunks whose message index names ``/batch`` or ``/events`` are read;
-    groups of chunks are read (``os.pread``) and decompressed on a small thread
-    pool (zstd and crc32 release the GIL). The payload bodies of a group are
-    joined, decoded by one ``np.frombuffer`` and written, while still in cache,
-    straight into the final column arrays (sized from the chunks' uncompressed
-    sizes, an upper bound, and trimmed at the end).
-    """
-    from concurrent.futures import ThreadPoolExecutor
-
-    ids = {ch.id: ch.topic for ch in summary.channels.values()}
-    batch_id = next(i for i, topic in ids.items() if topic == rf.TOPIC_BATCH)
-    event_ids = {i for i, topic in ids.items() if topic == rf.TOPIC_EVENTS}
-    wanted = {batch_id, *event_ids}
-    chunks = [
-        index
-        for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
-        if not index.message_index_offsets or wanted & set(index.message_index_offsets)
-    ]
-    capacity = sum(c.uncompressed_size for c in chunks) // SAMPLE_DTYPE.itemsize
-    out = _Columns(capacity)
-    events: list[dict] = []
-    bodies: list[memoryview] = []
-    pending_bytes = 0
-    groups = [chunks[i : i + _GROUP] for i in range(0, len(chunks), _GROUP)]
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        for datas in _prefetched(pool, f.fileno(), groups):
-            for data in datas:
-                for channel_id, body in _messages(data, wanted):
-                    if channel_id == batch_id:
-                        _check_batch(body, out.count + pending_bytes // SAMPLE_DTYPE.itemsize)
-                        bodies.append(body[_BATCH_HEADER.size :])
-                        pending_bytes += len(body) - _BATCH_HEADER.size
-                    else:
-                        events.append(json.loads(bytes(body)))
-            out.extend(bodies)
-            bodies, pending_bytes = [], 0
-    if out.count == 0:
-        return pd.DataFrame(_empty_columns()), events
-    return out.frame(), events
-
-
-class _Columns:
-    """Final column arrays, filled block by block: one float64 2-D block plus the rest."""
-
-    def __init__(self, capacity: int) -> None:
-        self.floats = [n for n in SAMPLE_FIELDS if SAMPLE_DTYPE.fields[n][0] == np.float64]
-        self.block = np.empty((len(self.floats), capacity), dtype=np.float64)
-        self.others = {
-            n: np.empty(capacity, dtype=SAMPLE_DTYPE.fields[n][0])
-            for n in SAMPLE_FIELDS
-            if n not in self.floats
-        }
-        self.count = 0
-
-    def extend(self, bodies: list[memoryview]) -> None:
-        if not bodies:
-            return
-        samples = np.frombuffer(b"".join(bodies), dtype=SAMPLE_DTYPE)
-        start, stop = self.count, self.count + len(samples)
-        if stop > self.block.shape[1]:
-            raise ValidationError("more samples than the chunks' sizes allow (corrupt index)")
-        for row, name in enumerate(self.floats):
-            self.block[row, start:stop] = samples[name]
-        for name, column in self.others.items():
-            column[start:stop] = samples[name]
-        self.count = stop
-
-    def frame(self) -> pd.DataFrame:
-        n = self.count
-        frame = pd.DataFrame(self.block[:, :n].T, columns=self.floats, copy=False)
-        for loc, name in enumerate(SAMPLE_FIELDS):
-            if name in self.others:
-                frame.insert(loc, name, self.others[name][:n])
-        return frame
-
-
-def _prefetched(pool, fd: int, groups, depth: int = 4):
-    """Decompressed chunk groups in file order, at most ``depth`` groups in flight."""
-    from collections import deque
-
-    pending: deque = deque()
-    for group in groups:
-        pending.append(pool.submit(_read_group, fd, group))
-        if len(pending) >= depth:
-            yield pending.popleft().result()
-    while pending:
-        yield pending.popleft().result()
-
-
-def _read_group(fd: int, group) -> list[memoryview]:
-    out = []
-    for index in group:
-        raw = os.pread(fd, index.chunk_length, index.chunk_start_offset)
-        if len(raw) != index.chunk_length:
-            raise ValidationError(f"chunk at byte {index.chunk_start_offset} is truncated")
-        out.append(_decompress((index.chunk_start_offset, raw)))
-    return out
-
-
-def _decompress(item: tuple[int, bytes]) -> memoryview:
-    """The decompressed records of one chunk record, its size and CRC checked."""
-    offset, raw = item
-    opcode, _length = _RECORD.unpack_from(raw, 0)
-    if opcode != _OP_CHUNK:
-        raise ValidationError(f"no chunk record at byte {offset}")
-    _t0, _t1, size, crc, name_len = _CHUNK_HEAD.unpack_from(raw, _RECORD.size)
-    pos = _RECORD.size + _CHUNK_HEAD.size
-    compression = raw[pos : pos + name_len].decode()
-    pos += name_len
-    (records_len,) = _U64.unpack_from(raw, pos)
-    pos += _U64.size
-    body = memoryview(raw)[pos : pos + records_len]
-    if compression == "zstd":
-        import zstandard
-
-        data = zstandard.ZstdDecompressor().decompress(body, max_output_size=size)
-    elif compression == "lz4":
-        import lz4.frame
-
-        data = lz4.frame.decompress(body)
-    elif compression == "":
-        data = bytes(body)
-    else:
-        raise ValidationError(f"chunk compression {compression!r} is not supported")
-    if len(data) != size or (crc != 0 and zlib.crc32(data) != crc):
-        raise ValidationError(f"chunk at byte {offset} fails its CRC / size check (corrupt)")
-    return memoryview(data)
-
-
-def _messages(data: memoryview, wanted: set[int]):
-    """``(channel_id, data)`` of each message record of a chunk on a wanted channel."""
-    pos, end = 0, len(data)
-    while pos < end:
-        opcode, length = _RECORD.unpack_from(data, pos)
-        pos += _RECORD.size
-        if pos + length > end:
-            raise ValidationError("chunk record runs past the end of its chunk")
-        if opcode == _OP_MESSAGE:
-            (channel_id,) = _U16.unpack_from(data, pos)
-            if channel_id in wanted:
-                yield channel_id, data[pos + _MESSAGE_HEAD : pos + length]
-        pos += length
-
-
-def _check_batch(body: memoryview, before: int) -> int:
-    """Sample count of one /batch payload, its header and length checked."""
-    if len(body) < _BATCH_HEADER.size:
-        raise ValidationError(f"/batch message after sample {before} is shorter than its header")
-    magic, version, count = _BATCH_HEADER.unpack_from(body, 0)
-    if magic != BATCH_MAGIC or version > WIRE_VERSION:
-        raise ValidationError(
-            f"/batch message after sample {before} has magic {magic!r} version {version}"
-        )
-    if len(body) != _BATCH_HEADER.size + count * SAMPLE_DTYPE.itemsize:
-        raise ValidationError(
-            f"/batch message after sample {before}: {count} samples but {len(body)} bytes"
-        )
-    return count
-
-
-def _read_json_samples(reader, summary, max_duration_s) -> tuple[pd.DataFrame, list[dict]]:
+    f.seek(0)
+    reader = make_reader(f)
     end_ns = None
     if max_duration_s is not None:
         sample_ids = {c.id for c in summary.channels.values() if c.topic == rf.TOPIC_SAMPLES}
