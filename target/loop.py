@@ -173,6 +173,7 @@ class Loop:
         self.amp_enabled = False
         self._post_fault_s = float(post_fault_record_s)
         self._overrun_flag = 0
+        self._sample_seq = -1
         self.running = False
 
     # ------------------------------------------------------------------ lifecycle
@@ -420,12 +421,29 @@ class Loop:
         except Exception as err:
             self._trip("internal", f"{type(err).__name__}: {err}")
             self.driver.write(0.0)
+            self._fault_sample()
         self._drain_mailbox()
+
+    def _fault_sample(self) -> None:
+        """The sample of a tick that failed half-way: what is known, output 0, FAULT."""
+        seq = self.written
+        if seq != self._sample_seq:  # the failure came before the sample was written
+            return
+        s = self.driver.sensors
+        flags = _F_FAULT | (_F_REC if self.recording else 0)
+        j = (seq & self._mask) * _NF
+        hold = self.hold_m
+        self._ring[j : j + _NF] = (
+            seq, self.t_s, hold, hold, s.base_m, s.accel_v, 0.0, hold - s.base_m,
+            0.0, 0.0, flags, s.tip_m, s.base_true_m,
+        )  # fmt: skip
+        self.written = seq + 1
 
     def _tick_body(self, late_s: float, t_start: float) -> None:
         driver = self.driver
         lc = self.lifecycle
         seq = self.written
+        self._sample_seq = seq
         t_s = self.clock.tick * self.period_s
         self.t_s = t_s
         s = driver.read()
