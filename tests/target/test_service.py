@@ -7,6 +7,7 @@ from a Zenoh peer session in the pytest process (multicast scouting off).
 from __future__ import annotations
 
 import json
+import signal
 import time
 
 import numpy as np
@@ -163,3 +164,57 @@ def test_estop_and_host_lost_over_zenoh(target, tmp_path):
     assert samples["u_v"][k] == 0.0 and not samples["flags"][k] & AMP
     with pytest.raises(Exception, match="FAULT"):
         client.call("move", {"move_id": "no", "position_m": 0.0})
+
+
+@pytest.mark.slow
+def test_kill9_during_a_move_loses_at_most_the_last_second(tmp_path):
+    import zenoh
+
+    from tests.target.conftest import (
+        TargetClient,
+        client_config,
+        start_target_process,
+        wait_alive,
+    )
+
+    data = tmp_path / "k"
+    tp = start_target_process(data, virtual=False, stage_id="k9")
+    session = zenoh.open(client_config(tp.endpoint))
+    try:
+        wait_alive(session, "k9")
+        client = TargetClient(session, "k9")
+        tel = client.subscribe_telemetry()
+        time.sleep(0.3)
+        started = client.call(
+            "move", {"move_id": "k1", "position_m": 1.0, "velocity_m_s": 0.25, "dwell_s": 1.0}
+        )
+        time.sleep(2.5)
+        tp.kill(signal.SIGKILL)  # mid-ramp, no chance to close the file
+        got = tel.samples()
+        client.close()
+    finally:
+        session.close()
+        tp.kill()
+    recorded = got[(got["flags"] & REC) != 0]
+    assert len(recorded) > 2000  # the loop really was in the move for > 2 s
+
+    # A restart recovers the truncated run at start-up and serves it.
+    tp2 = start_target_process(data, virtual=True, stage_id="k9")
+    session = zenoh.open(client_config(tp2.endpoint))
+    try:
+        wait_alive(session, "k9")
+        client = TargetClient(session, "k9")
+        assert started["run_id"] in client.status()["recovered_runs"]
+        path = fetch_run(client, started["run_id"], tmp_path / "recovered.mcap")
+    finally:
+        session.close()
+        tp2.kill(signal.SIGTERM)
+    samples, events, meta, _ = read_run(path)
+    assert meta["move_id"] == "k1"
+    assert events[0]["type"] == "move_start"
+    assert _contiguous(samples) and samples["seq"][0] == recorded["seq"][0]
+    # at most the last second (1000 samples at 1 kHz) is lost...
+    assert samples["seq"][-1] >= recorded["seq"][-1] - 1000
+    # ...and what is kept is exactly what was streamed
+    n = len(samples)
+    assert samples.tobytes() == recorded[:n].tobytes()
