@@ -13,7 +13,6 @@ import json
 
 import numpy as np
 import pandas as pd
-import pytest
 from numpy.testing import assert_allclose
 from scipy import signal
 from typer.testing import CliRunner
@@ -93,7 +92,6 @@ def test_design_shaper_json_and_yaml(tmp_path):
     assert doc.name == "pp" and len(doc.modes) == 2
 
 
-@pytest.mark.slow
 def test_report_json(tmp_path):
     t = np.arange(0, 5, 1e-3)
     ref = np.clip(t - 0.5, 0, 1)

@@ -116,7 +116,6 @@ def runs(tmp_path_factory):
     return shaped, unshaped, loaded
 
 
-@pytest.mark.slow
 def test_report_writes_png_html_json(runs, tmp_path):
     shaped, unshaped, loaded = runs
     summary = write_report(shaped, unshaped, tmp_path / "report", [loaded], n_mass_points=25)
