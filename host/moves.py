@@ -38,6 +38,7 @@ log = logging.getLogger("lsctl.host.moves")
 
 MOVE_STATES = ("queued", "running", "done", "failed", "aborted")
 _TERMINAL = ("done", "failed", "aborted")
+_FRESH_STATUS_S = 0.3  # a published status younger than this [s] stands for a query
 
 
 @dataclass
@@ -50,6 +51,7 @@ class MoveRecord:
     state: str = "queued"
     phase: str = ""  # running: moving | transferring | analyzing
     run_id: str | None = None
+    start_tick: int | None = None  # the target's tick (sample seq) the move started at
     reason: str = ""
     created_s: float = field(default_factory=time.time)
     started_s: float | None = None
@@ -162,7 +164,7 @@ class MoveTracker:
         move_id = f"m{secrets.token_hex(6)}"
         self._busy[stage] = move_id
         try:
-            status = await self.zenoh.command(stage, "status", {})
+            status = await self._status(stage)
             _check_state(stage, status)
             start_m = status.get("position_m")
             start_m = float(start_m) if isinstance(start_m, (int, float)) else 0.0
@@ -195,9 +197,26 @@ class MoveTracker:
         rec.state = "running"
         rec.phase = "moving"
         rec.run_id = result.get("run_id")
+        tick = result.get("start_tick")
+        rec.start_tick = int(tick) if isinstance(tick, int) else None
         rec.started_s = time.time()
         self._remember(rec)
         return rec
+
+    async def _status(self, stage: str) -> dict[str, Any]:
+        """The target's status: the last published one when fresh and idle, else asked for.
+
+        The published status (~10 Hz) spares a round trip on the way to ``cmd/move``;
+        anything that would refuse the move is confirmed by a fresh query first. The
+        target checks the move against its own state and limits again in any case.
+        """
+        info = self.zenoh.targets.get(stage)
+        if info is not None and info.status is not None and info.status_rx_s is not None:
+            fresh = time.monotonic() - info.status_rx_s < _FRESH_STATUS_S
+            status = info.status
+            if fresh and status.get("state") == "ACTIVE" and not status.get("move"):
+                return status
+        return await self.zenoh.command(stage, "status", {})
 
     # ------------------------------------------------------------------ following (loop thread)
 

@@ -160,6 +160,9 @@ class MoveOut(BaseModel):
     state: Literal["queued", "running", "done", "failed", "aborted"]
     phase: str = Field(description="while running: moving | transferring | analyzing")
     run_id: str | None
+    start_tick: int | None = Field(
+        None, description="the target's tick (telemetry seq) at which the move started"
+    )
     reason: str
     request: dict[str, Any]
     created_s: float

@@ -1,0 +1,214 @@
+"""Benchmark: the host's latency from ``POST /moves`` to the move's first tick, and
+``GET /status`` under 50 concurrent clients against ``GET /health``.
+
+A real simulated target (real-time clock) and a real host run on loopback as
+separate processes (``host.stack.LocalStack``). This process listens to the
+target's telemetry with its own Zenoh session.
+
+1. Move latency: 200 moves of 1 mm (ramp at 1 m/s, no dwell), alternating
+   direction, one after the other. For each, the time from just before the
+   ``POST /moves`` request is sent to the moment the target ran the move's first
+   tick: the target reports that tick's number (``start_tick``, the sample's
+   ``seq``); its sample carries ``t_s`` (deadline since the target clock's start)
+   and ``late_us``, and the target's status gives the clock's start
+   ``t0_monotonic_s`` on this machine's monotonic clock, so the tick ran at
+   ``t0 + t_s + late``. Reported: p50 / p99 / max [ms] and, for reference, the
+   HTTP round trip of the 202 reply. Target (issue 4): p99 ≤ 10 ms.
+2. Throughput: 50 concurrent asyncio clients (one ``httpx.AsyncClient``, 50
+   connections) call ``GET /status`` (a Zenoh query to the target per request)
+   for a fixed time, then ``GET /health`` (no Zenoh) the same way, alternating
+   three rounds each. Reported: requests per second and p50/p99 latency for
+   both, and the ratio status / health. The clients share the 2 cores with the
+   host and the target, so absolute figures are a lower bound.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import json
+import secrets
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+
+from bench._util import percentile
+
+__all__ = ["run"]
+
+MOVES = 200
+CLIENTS = 50
+ROUND_S = 3.0
+ROUNDS = 3
+TARGET_P99_MS = 10.0
+
+
+def _telemetry_listener(endpoint: str, stage: str):
+    """Own Zenoh session on the target; returns (session, {seq: monotonic run time - t0})."""
+    import zenoh
+
+    from common.wire import decode_batch, telemetry_key
+    from host.zenoh_client import session_config
+
+    ticks: dict[int, float] = {}
+    order: collections.deque = collections.deque()
+    lock = threading.Lock()
+
+    def on_sample(sample) -> None:
+        batch = decode_batch(sample.payload.to_bytes())
+        with lock:
+            for seq, t_s, late_us in zip(
+                batch["seq"].tolist(),
+                batch["t_s"].tolist(),
+                batch["late_us"].tolist(),
+                strict=True,
+            ):
+                ticks[seq] = t_s + late_us * 1e-6
+                order.append(seq)
+            while len(order) > 200_000:
+                ticks.pop(order.popleft(), None)
+
+    session = zenoh.open(session_config([endpoint]))
+    sub = session.declare_subscriber(telemetry_key(stage), on_sample)
+    return session, sub, ticks, lock
+
+
+def _move_latency(base_url: str, token: str, endpoint: str, stage: str) -> dict:
+    session, _sub, ticks, lock = _telemetry_listener(endpoint, stage)
+    auth = {"Authorization": f"Bearer {token}"}
+    lat_ms, rtt_ms, missing = [], [], 0
+    try:
+        with httpx.Client(base_url=base_url, timeout=30.0) as http:
+            status = http.get("/status").json()
+            t0 = float(status["clock"]["t0_monotonic_s"])
+            pos = float(status["position_m"])
+            time.sleep(1.0)  # let the telemetry subscription settle
+            for i in range(MOVES):
+                goal = pos + (0.001 if i % 2 == 0 else -0.001)
+                body = {"position_m": goal, "velocity_m_s": 1.0, "dwell_s": 0.0, "tag": "bench"}
+                t_post = time.monotonic()
+                r = http.post("/moves", json=body, headers=auth)
+                t_reply = time.monotonic()
+                r.raise_for_status()
+                move_id = r.json()["id"]
+                while True:
+                    rec = http.get(f"/moves/{move_id}").json()
+                    if rec["state"] in ("done", "failed", "aborted"):
+                        break
+                    time.sleep(0.005)
+                if rec["state"] != "done":
+                    raise RuntimeError(
+                        f"bench move {move_id} ended {rec['state']}: {rec['reason']}"
+                    )
+                pos = goal
+                rtt_ms.append((t_reply - t_post) * 1e3)
+                tick = rec.get("start_tick")
+                deadline = time.monotonic() + 1.0
+                while True:
+                    with lock:
+                        ran = ticks.get(tick)
+                    if ran is not None or time.monotonic() > deadline:
+                        break
+                    time.sleep(0.01)
+                if ran is None:
+                    missing += 1
+                    continue
+                lat_ms.append((t0 + ran - t_post) * 1e3)
+    finally:
+        session.close()
+    return {
+        "moves": MOVES,
+        "measured": len(lat_ms),
+        "missing_ticks": missing,
+        "first_tick_ms": {
+            "p50": percentile(lat_ms, 50),
+            "p99": percentile(lat_ms, 99),
+            "max": max(lat_ms) if lat_ms else float("nan"),
+            "min": min(lat_ms) if lat_ms else float("nan"),
+        },
+        "http_202_ms": {"p50": percentile(rtt_ms, 50), "p99": percentile(rtt_ms, 99)},
+        "target_p99_ms": TARGET_P99_MS,
+        "meets_target": bool(lat_ms) and percentile(lat_ms, 99) <= TARGET_P99_MS,
+    }
+
+
+async def _hammer(base_url: str, path: str, seconds: float) -> tuple[int, list[float], int]:
+    limits = httpx.Limits(max_connections=CLIENTS, max_keepalive_connections=CLIENTS)
+    lat: list[float] = []
+    errors = 0
+    async with httpx.AsyncClient(base_url=base_url, limits=limits, timeout=10.0) as http:
+        end = time.monotonic() + seconds
+
+        async def client() -> None:
+            nonlocal errors
+            while time.monotonic() < end:
+                t = time.perf_counter()
+                r = await http.get(path)
+                lat.append((time.perf_counter() - t) * 1e3)
+                if r.status_code != 200:
+                    errors += 1
+
+        await asyncio.gather(*(client() for _ in range(CLIENTS)))
+    return len(lat), lat, errors
+
+
+def _throughput(base_url: str) -> dict:
+    out: dict[str, dict] = {}
+    for path in ("/status", "/health"):
+        out[path] = {"requests": 0, "seconds": 0.0, "lat": [], "errors": 0}
+    asyncio.run(_hammer(base_url, "/health", 0.5))  # warm-up
+    for _ in range(ROUNDS):
+        for path in ("/status", "/health"):
+            n, lat, errors = asyncio.run(_hammer(base_url, path, ROUND_S))
+            acc = out[path]
+            acc["requests"] += n
+            acc["seconds"] += ROUND_S
+            acc["lat"].extend(lat)
+            acc["errors"] += errors
+    result = {}
+    for path, acc in out.items():
+        result[path.strip("/")] = {
+            "rps": acc["requests"] / acc["seconds"],
+            "p50_ms": percentile(acc["lat"], 50),
+            "p99_ms": percentile(acc["lat"], 99),
+            "errors": acc["errors"],
+            "requests": acc["requests"],
+        }
+    result["status_over_health_rps"] = result["status"]["rps"] / result["health"]["rps"]
+    result["clients"] = CLIENTS
+    return result
+
+
+def run() -> dict:
+    """Start a target and a host, measure, stop them; the results as a dict."""
+    from host.stack import LocalStack, StackConfig
+
+    token = secrets.token_urlsafe(16)
+    with tempfile.TemporaryDirectory(prefix="lsctl-bench-host-") as tmp:
+        stack = LocalStack(StackConfig(data_dir=Path(tmp), stage_id="bench1", token=token))
+        try:
+            stack.start(timeout_s=60.0)
+            moves = _move_latency(stack.base_url, token, stack.zenoh_endpoint, "bench1")
+            load = _throughput(stack.base_url)
+        finally:
+            stack.stop()
+    fl = moves["first_tick_ms"]
+    summary = (
+        f"POST /moves -> first tick: p50 {fl['p50']:.2f} ms, p99 {fl['p99']:.2f} ms, "
+        f"max {fl['max']:.2f} ms over {moves['measured']} moves "
+        f"(target p99 <= {TARGET_P99_MS:g} ms: {'met' if moves['meets_target'] else 'NOT met'}); "
+        f"202 reply p50 {moves['http_202_ms']['p50']:.2f} ms\n"
+        f"{CLIENTS} clients: GET /status {load['status']['rps']:.0f} req/s "
+        f"(p50 {load['status']['p50_ms']:.1f} ms, p99 {load['status']['p99_ms']:.1f} ms), "
+        f"GET /health {load['health']['rps']:.0f} req/s (p50 {load['health']['p50_ms']:.1f} ms, "
+        f"p99 {load['health']['p99_ms']:.1f} ms): status/health = "
+        f"{load['status_over_health_rps']:.2f}"
+    )
+    return {"summary": summary, "moves": moves, "load": load}
+
+
+if __name__ == "__main__":
+    print(json.dumps(run(), indent=1))
