@@ -34,7 +34,7 @@ from pipelines.filters import lowpass, sample_rate_from_time
 from pipelines.metrics import accel_calibration_from_meta, move_metrics
 from pipelines.sensitivity import SEED_PD, frequency_sensitivity, tip_mass_sensitivity
 
-__all__ = ["REPORT_FILES", "build_report", "load_run", "write_report"]
+__all__ = ["REPORT_FILES", "build_report", "write_report"]
 
 #: Files a report directory holds.
 REPORT_FILES = (
@@ -57,7 +57,7 @@ _METRIC_ROWS = (
 )
 
 
-def load_run(path: str | Path) -> tuple[pd.DataFrame, dict, str]:
+def _load(path: str | Path) -> tuple[pd.DataFrame, dict, str]:
     """(samples, metadata, run id) of an MCAP, CSV or Parquet run (``pipelines.io``)."""
     from pipelines.io import load_any
 
@@ -131,7 +131,8 @@ def build_report(
     Parameters
     ----------
     run, baseline : (DataFrame, metadata dict, run id)
-        As :func:`load_run` returns; the baseline is the unshaped move.
+        Samples, metadata and run id (``pipelines.io.load_any``: ``samples``,
+        ``metadata``, ``run_id``); the baseline is the unshaped move.
     plant, controller, shaper : file models, optional
         Override (or supply, for CSV runs) the run's metadata.
     tip_mass_kg : float, optional
@@ -196,7 +197,7 @@ def _loads(run_path, run, load_paths, summary: dict) -> list[dict]:
     if base is not None and base[key] is None:
         key = "residual_vibration_accel_m"
     out = []
-    for path, (df, meta, run_id) in [(run_path, run), *((p, load_run(p)) for p in load_paths)]:
+    for path, (df, meta, run_id) in [(run_path, run), *((p, _load(p)) for p in load_paths)]:
         m = summary["run"]["metrics"] if path == run_path else move_metrics(df, meta)
         mass = meta.get("tip_mass_kg")
         pct = None
@@ -324,8 +325,8 @@ def write_report(
     start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    run = load_run(run_path)
-    baseline = load_run(baseline_path) if baseline_path is not None else None
+    run = _load(run_path)
+    baseline = _load(baseline_path) if baseline_path is not None else None
     summary = build_report(run, baseline, **overrides)
     summary["loads"] = _loads(run_path, run, load_paths, summary)
     summary["run"]["path"] = str(run_path)

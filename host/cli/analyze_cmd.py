@@ -59,9 +59,9 @@ def decrement_cmd(
 
     def go() -> dict:
         from pipelines.free_response import analyze_free_response
-        from pipelines.report import load_run
+        from pipelines.io import load_any
 
-        df, _, _ = load_run(run)
+        df = load_any(run).samples
         return analyze_free_response(df, column=column, cutoff_hz=cutoff_hz, t_start_s=t_start_s)
 
     result = run_cli(go)
@@ -112,9 +112,9 @@ def freqresp_cmd(
 
     def go():
         from pipelines.freqresp import frequency_response, pick_modes, plot_bode
-        from pipelines.report import load_run
+        from pipelines.io import load_any
 
-        df, _, _ = load_run(run)
+        df = load_any(run).samples
         fr = frequency_response(
             df, input=input_col, outputs=("base_m", "accel_v", "tip_m"), segment_s=segment_s
         )
@@ -165,12 +165,12 @@ def design_shaper_cmd(
         from common.shapers import design_shaper
         from pipelines.design_shaper import design_shaper_from_modes
         from pipelines.free_response import modes_from_run
-        from pipelines.report import load_run
+        from pipelines.io import load_any
 
         per_run = []
         for path in runs:
-            df, _, run_id = load_run(path)
-            per_run.append(modes_from_run(df, run_id, cutoff_hz=cutoff_hz))
+            loaded = load_any(path)
+            per_run.append(modes_from_run(loaded.samples, loaded.run_id, cutoff_hz=cutoff_hz))
         measured = [m for modes in per_run for m in modes]
         design = design_shaper_from_modes(
             per_run, name=name, v_tol=v_tol, sources=[m[0].source for m in per_run]
