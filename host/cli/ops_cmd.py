@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -86,6 +87,7 @@ def register(app: typer.Typer) -> None:
                 token=token,
             )
             stack = LocalStack(cfg)
+            signal.signal(signal.SIGTERM, _raise_interrupt)  # kill PID stops both as Ctrl-C
             typer.echo(
                 f"starting target {stage_id} on {stack.zenoh_endpoint} and the host ...", err=True
             )
@@ -356,6 +358,10 @@ def register(app: typer.Typer) -> None:
         sys.stdout.flush()
         sys.stderr.flush()
         os.execv(sys.executable, args)
+
+
+def _raise_interrupt(_signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 def _endpoint_port(endpoint: str) -> int:
