@@ -23,7 +23,8 @@ Data: Table 2 with the appendix's weighed tip mass m_t = 1.481 kg (inside the
 appendix's bounds), the seed's PD in the loop, 0 → 1 m in 1 s, Tf = 3.5 s,
 5 µm rms encoder noise then 1 µm quantisation.
 
-Usage: ``python bench/bench_sysid.py [--cap-s 60] [--repeats 5] [--out FILE.json]``
+Usage: ``python -m bench sysid`` or
+``python bench/bench_sysid.py [--cap-s 60] [--repeats 5] [--out FILE.json]``
 """
 
 from __future__ import annotations
@@ -163,18 +164,14 @@ def make_data(seed: int = 0):
     return t, y, yd
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cap-s", type=float, default=60.0, help="baseline wall-time cap [s]")
-    ap.add_argument("--repeats", type=int, default=5, help="repeats of our fit (median)")
-    ap.add_argument("--out", type=Path, default=Path("bench/results/bench_sysid.json"))
-    args = ap.parse_args()
-
+def run(cap_s: float = 60.0, repeats: int = 5) -> dict:
+    """Both cases (without and with the appendix's ``nonlcon``); ``python -m bench sysid``."""
     t, y, yd = make_data()
-    results = {"data": {"n_samples": int(t.size), "true_params": TRUE}, "cases": {}}
+    results: dict = {"data": {"n_samples": int(t.size), "true_params": TRUE}, "cases": {}}
+    lines = []
     for name, constrained in (("unconstrained", False), ("appendix_nonlcon_fd_2.5", True)):
-        ours = run_ours(t, y, yd, constrained, args.repeats)
-        base = run_baseline(t, y, yd, constrained, args.cap_s)
+        ours = run_ours(t, y, yd, constrained, repeats)
+        base = run_baseline(t, y, yd, constrained, cap_s)
         case = {
             "ours": ours,
             "baseline_appendix_port": base,
@@ -182,11 +179,25 @@ def main() -> None:
             "cost_ratio_ours_over_baseline": ours["cost"] / base["cost"],
         }
         results["cases"][name] = case
-        print(
-            f"{name:26s} ours {ours['wall_s_median'] * 1e3:8.1f} ms  cost {ours['cost']:.4e} | "
-            f"appendix port {base['wall_s']:7.2f} s{' (capped)' if base['capped'] else ''}  "
-            f"cost {base['cost']:.4e}  nfev {base['nfev']} | speed-up {case['speedup']:.0f}x"
+        lines.append(
+            f"{name:24s} ours {ours['wall_s_median'] * 1e3:7.1f} ms (median of {repeats}) "
+            f"cost {ours['cost']:.6e} | appendix port {base['wall_s']:6.2f} s"
+            f"{f' (capped at {cap_s:g} s)' if base['capped'] else ''} cost {base['cost']:.6e} "
+            f"({base['nfev']} simulations) | {case['speedup']:.0f}x faster, "
+            f"cost ratio {case['cost_ratio_ours_over_baseline']:.6f}"
         )
+    results["summary"] = "\n".join(lines)
+    return results
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cap-s", type=float, default=60.0, help="baseline wall-time cap [s]")
+    ap.add_argument("--repeats", type=int, default=5, help="repeats of our fit (median)")
+    ap.add_argument("--out", type=Path, default=Path("bench/results/bench_sysid.json"))
+    args = ap.parse_args()
+    results = run(args.cap_s, args.repeats)
+    print(results["summary"])
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
     print(f"wrote {args.out}")
