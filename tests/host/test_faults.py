@@ -54,6 +54,9 @@ def test_target_killed_during_a_move_then_restarted(fresh_stack):
 
         fresh_stack.start_target()
         assert c.wait_online("sim1", timeout_s=30.0) == "sim1"
+        # The target recovers the run the kill truncated; the host pulls it once it is back.
+        _wait(lambda: move["run_id"] in [r["run_id"] for r in c.runs_list()], 15.0, 0.2)
+        assert c.get_move(move["id"])["run_stored"]
         pos = c.status()["position_m"]
         done = c.move(pos + 0.1, **SHORT_MOVE)
         assert done["state"] == "done" and done["run_stored"], done
