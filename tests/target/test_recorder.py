@@ -250,3 +250,17 @@ def test_file_size_limit_in_child_is_reported_and_yields_no_complete_run(tmp_pat
     assert _complete(tmp_path) == []
     (entry,) = RunIndex(tmp_path).list()
     assert entry["run_id"] == "r-fsize" and not entry["complete"]
+
+
+def test_same_input_and_time_origin_give_bit_identical_files(tmp_path):
+    """What a virtual-clock run needs: chunking follows sample time, not wall time."""
+    samples = make_samples(4000)
+    digests = []
+    for k in range(2):
+        run_dir = tmp_path / f"d{k}"
+        record_run(run_dir, "r-same", samples, events=EVENTS)
+        digests.append(hashlib.sha256((run_dir / "r-same.mcap").read_bytes()).hexdigest())
+    assert digests[0] == digests[1]
+    record_run(tmp_path / "d2", "r-same", make_samples(4000, seed=1), events=EVENTS)
+    other = hashlib.sha256((tmp_path / "d2" / "r-same.mcap").read_bytes()).hexdigest()
+    assert other != digests[0]
