@@ -68,6 +68,10 @@ class ZenohIODriver(Driver):
         How long :meth:`read` waits for a sample that has not arrived [s].
     connect_timeout_s : float
         How long :meth:`open` waits for the node's first answer [s].
+    max_missed : int
+        Consecutive late samples tolerated (the last values are repeated with
+        ``ok`` True, as an EtherCAT master tolerates lost frames up to its
+        watchdog); one more gives ``ok = False``, ``"io timeout"``. Default 0.
     """
 
     name = "zenoh-io"
@@ -80,6 +84,7 @@ class ZenohIODriver(Driver):
         listen: Sequence[str] = (),
         deadline_s: float = 0.0005,
         connect_timeout_s: float = 5.0,
+        max_missed: int = 0,
     ) -> None:
         super().__init__()
         self.node_id = validate_stage_id(node_id)
@@ -92,7 +97,13 @@ class ZenohIODriver(Driver):
                 raise ValidationError(f"{field} = {value} must be > 0", field=field)
         self.deadline_s = float(deadline_s)
         self.connect_timeout_s = float(connect_timeout_s)
+        if int(max_missed) != max_missed or max_missed < 0:
+            raise ValidationError(
+                f"max_missed = {max_missed} must be an integer >= 0", field="max_missed"
+            )
+        self.max_missed = int(max_missed)
         self.timeouts = 0  # samples that missed their deadline
+        self._missed = 0  # consecutive ones
         self._session = None
         self._pub = None
         self._sub = None
@@ -171,8 +182,12 @@ class ZenohIODriver(Driver):
         return True
 
     def _read(self, sensors: Sensors) -> None:
-        if not self._wait(self.deadline_s):
-            self.timeouts += 1
+        if self._wait(self.deadline_s):
+            self._missed = 0
+            return
+        self.timeouts += 1
+        self._missed += 1
+        if self._missed > self.max_missed:
             sensors.ok = False
             sensors.reason = "io timeout"
 

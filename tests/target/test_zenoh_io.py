@@ -176,6 +176,27 @@ def test_closed_loop_at_1_khz_matches_local_sim_and_kill_times_out():
         _stop(proc)
 
 
+def test_max_missed_tolerates_late_samples():
+    proc, endpoint = _start_node("io-miss")
+    try:
+        with ZenohIODriver("io-miss", connect=[endpoint], deadline_s=0.02, max_missed=1) as drv:
+            drv.open(1000.0)
+            for _ in range(5):
+                assert drv.read().ok
+                drv.write(0.0)
+            assert drv.read().ok  # the answer to the last command is in
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(5)
+            drv.write(0.0)
+            before = drv.read().base_m  # no sample: the last one is repeated, ok
+            assert drv.sensors.ok and drv.timeouts == 1
+            drv.write(0.0)
+            assert drv.read().reason == "io timeout" and drv.sensors.base_m == before
+            assert drv.timeouts == 2
+    finally:
+        _stop(proc)
+
+
 def test_open_without_node_times_out():
     drv = ZenohIODriver("nobody", connect=[f"tcp/127.0.0.1:{_free_port()}"], connect_timeout_s=0.5)
     with pytest.raises(LsctlTimeoutError, match="nobody"):
@@ -187,5 +208,7 @@ def test_open_without_node_times_out():
 def test_bad_options_are_refused():
     with pytest.raises(ValidationError, match="deadline_s"):
         ZenohIODriver("io1", deadline_s=0.0)
+    with pytest.raises(ValidationError, match="max_missed"):
+        ZenohIODriver("io1", max_missed=-1)
     with pytest.raises(ValidationError, match="lists of endpoints"):
         ZenohIODriver("io1", connect="tcp/127.0.0.1:1")
