@@ -91,8 +91,11 @@ class Executor(Protocol):
     def map(self, fn: Callable, *iterables: Iterable) -> Iterator:
         """``fn`` over the iterables, results in order."""
 
-    def as_completed(self, futures: Iterable) -> Iterator:
-        """The futures as they finish."""
+    def as_completed(self, futures: Iterable, timeout: float | None = None) -> Iterator:
+        """The futures as they finish; ``TimeoutError`` after ``timeout`` seconds."""
+
+    def kill(self) -> None:
+        """Stop the workers now (a hung analysis); their futures fail."""
 
     def shutdown(self) -> None:
         """Release the workers (idempotent)."""
@@ -132,8 +135,14 @@ class ProcessExecutor:
     def map(self, fn: Callable, *iterables: Iterable) -> Iterator:
         return self._pool.map(fn, *iterables)
 
-    def as_completed(self, futures: Iterable) -> Iterator:
-        return cf.as_completed(list(futures))
+    def as_completed(self, futures: Iterable, timeout: float | None = None) -> Iterator:
+        return cf.as_completed(list(futures), timeout=timeout)
+
+    def kill(self) -> None:
+        # the pool has no public way to stop a running task: kill its processes, which
+        # breaks the pool (BrokenProcessPool on every pending future)
+        for proc in list(getattr(self._pool, "_processes", {}).values()):
+            proc.kill()
 
     def shutdown(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
@@ -176,11 +185,14 @@ class SerialExecutor:
     def map(self, fn: Callable, *iterables: Iterable) -> Iterator:
         return map(fn, *iterables)
 
-    def as_completed(self, futures: Iterable) -> Iterator:
+    def as_completed(self, futures: Iterable, timeout: float | None = None) -> Iterator:
         for fut in list(futures):
             with contextlib.suppress(Exception):  # the caller's result() raises it again
                 fut.result()
             yield fut
+
+    def kill(self) -> None:
+        pass
 
     def shutdown(self) -> None:
         pass
@@ -324,7 +336,11 @@ class SchedulerConfig:
     workers : int
         Worker processes; 0 runs in-process (:class:`SerialExecutor`).
     max_attempts : int
-        Analyses of one run that may crash their worker before it is failed.
+        Analyses of one run that may crash their worker (or time out) before
+        it is recorded as failed.
+    timeout_s : float or None
+        Longest one analysis may take [s]; a hung one has its worker killed and
+        counts as a crash. None: no limit (and no limit with ``workers=0``).
     min_age_s : float
         Ignore run files modified less than this long ago [s] (still arriving).
     drift : DriftConfig
@@ -335,6 +351,7 @@ class SchedulerConfig:
 
     workers: int = 2
     max_attempts: int = 3
+    timeout_s: float | None = 600.0
     min_age_s: float = 0.0
     drift: DriftConfig = field(default_factory=DriftConfig)
     report_options: dict = field(default_factory=dict)
@@ -432,6 +449,13 @@ class _Pass:
         self.work.mkdir()
         self.journal = _Journal(out / JOURNAL)
         self.result = RunOnceResult()
+        self.timed_out: set[str] = set()
+
+    def crash_reason(self, run_id: str) -> str:
+        attempt = int(self.journal.state.get(run_id, {}).get("attempt", 0))
+        if run_id in self.timed_out:
+            return f"analysis timed out (> {self.cfg.timeout_s:g} s), {attempt} attempt(s)"
+        return f"analysis crashed its worker {attempt} times"
 
     def commit_row(self, run_id: str, final: Path, attempt: int) -> None:
         row = json.loads((final / ROW_FILE).read_text())
@@ -486,14 +510,17 @@ def _process(pas: _Pass, ex: Executor, todo: list[str], files: dict[str, Path], 
     """
     queue = list(todo)
     inflight: dict = {}
+    started: dict = {}
     crashed: list[str] = []
     while queue or inflight:
         while queue and len(inflight) < window:
             run_id = queue.pop(0)
             attempt, work = pas.claim(run_id)
             args = (str(files[run_id]), str(work), pas.cfg.report_options)
-            inflight[ex.submit(pas.analyze, *args)] = (run_id, attempt, work)
-        fut = next(iter(ex.as_completed(list(inflight))))
+            fut = ex.submit(pas.analyze, *args)
+            inflight[fut] = (run_id, attempt, work)
+            started[fut] = time.monotonic()
+        fut = _next_done(pas, ex, inflight, started)
         run_id, attempt, work = inflight.pop(fut)
         try:
             fut.result()
@@ -507,6 +534,27 @@ def _process(pas: _Pass, ex: Executor, todo: list[str], files: dict[str, Path], 
             continue
         pas.finish(run_id, attempt, work)
     return crashed, []
+
+
+def _next_done(pas: _Pass, ex: Executor, inflight: dict, started: dict):
+    """The next finished future; kills the workers when one analysis overran."""
+    limit = pas.cfg.timeout_s
+    while True:
+        if limit is None:
+            return next(iter(ex.as_completed(list(inflight))))
+        now = time.monotonic()
+        first_deadline = min(started[f] for f in inflight) + limit
+        try:
+            return next(iter(ex.as_completed(list(inflight), max(0.0, first_deadline - now))))
+        except (TimeoutError, cf.TimeoutError):
+            overdue = [f for f in inflight if time.monotonic() - started[f] >= limit]
+            for f in overdue:
+                pas.timed_out.add(inflight[f][0])
+            log.warning("analysis of %s exceeded %g s: killing its workers",
+                        [inflight[f][0] for f in overdue], limit)  # fmt: skip
+            ex.kill()
+            # the broken pool now fails the futures; loop to collect them
+            limit = None
 
 
 def _make_executor(workers: int) -> Executor:
@@ -577,10 +625,7 @@ def _run_pass(pas: _Pass, runs: Path, n_workers: int, factory) -> RunOnceResult:
             pas.commit_row(run_id, pas.reports / run_id, int(rec.get("attempt", 1)))
             pas.result.recovered.append(run_id)
         elif int(rec.get("attempt", 0)) >= pas.cfg.max_attempts:
-            pas.commit_failure(
-                run_id, int(rec["attempt"]),
-                f"analysis crashed its worker {rec['attempt']} times",
-            )  # fmt: skip
+            pas.commit_failure(run_id, int(rec["attempt"]), pas.crash_reason(run_id))
         else:
             pas.result.retried.append(run_id)
             todo.append(run_id)
@@ -599,7 +644,7 @@ def _run_pass(pas: _Pass, runs: Path, n_workers: int, factory) -> RunOnceResult:
         while True:
             attempt = int(pas.journal.state.get(run_id, {}).get("attempt", 0))
             if attempt >= pas.cfg.max_attempts:
-                pas.commit_failure(run_id, attempt, f"analysis crashed its worker {attempt} times")
+                pas.commit_failure(run_id, attempt, pas.crash_reason(run_id))
                 break
             pas.result.retried.append(run_id)
             ex = factory(min(n_workers, 1))

@@ -114,6 +114,12 @@ def always_crash_analyze(run_path: str, work_dir: str, options: dict) -> dict:
     return counting_analyze(run_path, work_dir, options)
 
 
+def hang_analyze(run_path: str, work_dir: str, options: dict) -> dict:
+    if Path(run_path).stem.endswith("hang"):
+        time.sleep(120)  # a hung analysis
+    return counting_analyze(run_path, work_dir, options)
+
+
 # --- tests -------------------------------------------------------------------------------
 
 
@@ -273,6 +279,24 @@ def test_a_run_that_always_kills_its_worker_is_failed_after_max_attempts(two_run
     assert res.analysed == [a.stem]
     assert res.failed == {bad.stem: "analysis crashed its worker 2 times"}
     _check_exactly_once(out, [a.stem, bad.stem])
+    assert _analyses(out) == [a.stem]
+
+
+def test_a_hung_analysis_is_killed_and_failed_the_other_run_goes_on(two_runs, tmp_path):
+    a, _ = two_runs
+    hung = tmp_path / "stage1-20261213T000009-hang.mcap"
+    hung.write_bytes(a.read_bytes())
+    store = _store(tmp_path, [a, hung])
+    out = tmp_path / "out"
+    cfg = SchedulerConfig(max_attempts=1, timeout_s=3.0, report_options=FAST)
+    t0 = time.monotonic()
+    res = run_once(store, out, 2, config=cfg, analyze=hang_analyze,
+                   executor_factory=lambda n: ProcessExecutor(n, "fork"))  # fmt: skip
+    assert time.monotonic() - t0 < 60
+    assert res.failed == {hung.stem: "analysis timed out (> 3 s), 1 attempt(s)"}
+    # in flight or not when the pool was killed, a is committed exactly once
+    assert res.analysed == [a.stem]
+    _check_exactly_once(out, [a.stem, hung.stem])
     assert _analyses(out) == [a.stem]
 
 
