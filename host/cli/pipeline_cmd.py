@@ -33,6 +33,9 @@ FreqTolOpt = Annotated[
 ZetaTolOpt = Annotated[
     float, typer.Option("--zeta-tol-pct", help="Damping-ratio drift that flags a re-tune [%].")
 ]
+TimeoutOpt = Annotated[
+    float, typer.Option("--timeout-s", help="Longest one analysis may take [s].")
+]
 JsonOpt = Annotated[bool, typer.Option("--json", help="One JSON object on stdout.")]
 
 
@@ -45,12 +48,13 @@ def _paths(runs: Path | None, out: Path | None) -> tuple[Path, Path]:
     return (runs or data_dir / "runs"), (out or data_dir)
 
 
-def _config(workers: int, freq_tol_pct: float, zeta_tol_pct: float):
+def _config(workers: int, freq_tol_pct: float, zeta_tol_pct: float, timeout_s: float):
     from pipelines.runs_table import DriftConfig
     from pipelines.scheduler import SchedulerConfig
 
     return SchedulerConfig(
         workers=workers,
+        timeout_s=timeout_s,
         drift=DriftConfig(freq_tol_pct=freq_tol_pct, zeta_tol_pct=zeta_tol_pct),
     )
 
@@ -86,6 +90,7 @@ def run_once_cmd(
     workers: WorkersOpt = 2,
     freq_tol_pct: FreqTolOpt = 3.0,
     zeta_tol_pct: ZetaTolOpt = 30.0,
+    timeout_s: TimeoutOpt = 600.0,
     as_json: JsonOpt = False,
 ) -> None:
     """Analyse every run of the store not analysed yet, then exit."""
@@ -94,7 +99,9 @@ def run_once_cmd(
         from pipelines.scheduler import run_once
 
         runs_dir, out_dir = _paths(runs, out)
-        result = run_once(runs_dir, out_dir, config=_config(workers, freq_tol_pct, zeta_tol_pct))
+        result = run_once(
+            runs_dir, out_dir, config=_config(workers, freq_tol_pct, zeta_tol_pct, timeout_s)
+        )
         if as_json:
             table = str(out_dir / "runs.parquet")
             echo_json({**result.as_dict(), "out": str(out_dir), "runs_table": table})
@@ -114,6 +121,7 @@ def serve_cmd(
     workers: WorkersOpt = 2,
     freq_tol_pct: FreqTolOpt = 3.0,
     zeta_tol_pct: ZetaTolOpt = 30.0,
+    timeout_s: TimeoutOpt = 600.0,
     max_passes: Annotated[
         int | None, typer.Option("--max-passes", help="Stop after N passes (default: never).")
     ] = None,
@@ -127,7 +135,7 @@ def serve_cmd(
         try:
             serve(
                 runs_dir, out_dir, interval_s,
-                config=_config(workers, freq_tol_pct, zeta_tol_pct),
+                config=_config(workers, freq_tol_pct, zeta_tol_pct, timeout_s),
                 max_passes=max_passes,
                 on_pass=lambda r: _print_pass(r, out_dir),
             )  # fmt: skip
