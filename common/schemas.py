@@ -233,7 +233,7 @@ class SimParams(_Strict):
     makes the stage follow ``params`` exactly.
     """
 
-    substeps: Annotated[int, Field(ge=1, le=100)] = 2
+    substeps: Annotated[int, Field(ge=1, le=100)] = 1
     friction: FrictionParams = FrictionParams()
     amplifier: AmplifierParams = AmplifierParams()
     encoder: EncoderParams = EncoderParams()

@@ -14,7 +14,7 @@ params:            # the identified linear model, eq. (3) (SI units)
   b_t: 3.2         # spring damping [N s/m]
   k_m: 13.0        # amplifier/motor gain [N/V]
 sim:
-  substeps: 2                  # integration steps per loop period
+  substeps: 1                  # integration steps per loop period (1: within 1% of 8)
   tip_mass_kg: 1.481           # true (weighed) tip mass [kg]; loads add 0.289, 0.291, 0.538
   true_params:                 # the stage's true values where Table 2 is approximate
     b_b: 40.0                  # linear part of the track's viscous friction [N s/m]
