@@ -187,12 +187,14 @@ def test_encoder_over_speed_fault_above_1_25_m_s():
         plant.step(10.0)
     assert plant.base_true_m - plant.base_m > 1e-3
     assert not plant.ok  # still too fast
-    lost = plant.base_true_m - plant.base_m
     while plant.base_velocity_m_s > 1.0:  # brake below the limit
         plant.step(-10.0)
-    plant.step(0.0)
     assert plant.ok and plant.reason == ""
-    assert plant.base_true_m - plant.base_m == pytest.approx(lost, abs=2e-6)  # still lost
+    lost = plant.base_true_m - plant.base_m
+    assert lost > 1e-3
+    for _ in range(200):
+        plant.step(-2.0)
+    assert plant.base_true_m - plant.base_m == pytest.approx(lost, abs=2e-6)  # stays lost
 
 
 def test_accelerometer_volts_follow_tip_acceleration():
