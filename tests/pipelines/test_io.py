@@ -169,3 +169,36 @@ def test_mcap_that_is_not_an_lsctl_run_is_refused(tmp_path):
         load_any(tmp_path / "run.txt")
     with pytest.raises(ValidationError, match="cannot open"):
         load_any(tmp_path / "missing.mcap")
+
+
+def test_fast_summary_reader_agrees_with_the_mcap_package(run_file):
+    """pipelines._mcapscan parses the summary itself; the mcap package is the reference."""
+    from mcap.reader import make_reader
+
+    from pipelines import _mcapscan
+
+    path, _ = run_file
+    with open(path, "rb") as f:
+        ours = _mcapscan.read_summary(f)
+        metadata = _mcapscan.read_metadata(f, ours)
+        f.seek(0)
+        reader = make_reader(f)
+        ref = reader.get_summary()
+        ref_metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    assert metadata == ref_metadata
+    assert {i: (c.topic, c.message_encoding, c.schema_id) for i, c in ours.channels.items()} == {
+        i: (c.topic, c.message_encoding, c.schema_id) for i, c in ref.channels.items()
+    }
+    assert {i: (s.name, s.encoding, s.data) for i, s in ours.schemas.items()} == {
+        i: (s.name, s.encoding, s.data) for i, s in ref.schemas.items()
+    }
+    assert [
+        (c.chunk_start_offset, c.chunk_length, c.message_start_time, c.uncompressed_size)
+        for c in ours.chunk_indexes
+    ] == [
+        (c.chunk_start_offset, c.chunk_length, c.message_start_time, c.uncompressed_size)
+        for c in ref.chunk_indexes
+    ]
+    assert [c.message_index_offsets for c in ours.chunk_indexes] == [
+        dict(c.message_index_offsets) for c in ref.chunk_indexes
+    ]

@@ -264,3 +264,20 @@ def test_same_input_and_time_origin_give_bit_identical_files(tmp_path):
     record_run(tmp_path / "d2", "r-same", make_samples(4000, seed=1), events=EVENTS)
     other = hashlib.sha256((tmp_path / "d2" / "r-same.mcap").read_bytes()).hexdigest()
     assert other != digests[0]
+
+
+def test_a_full_queue_drops_batches_and_counts_them_never_blocks(tmp_path):
+    samples = make_samples(50 * 2000)
+    with Recorder(tmp_path, max_queue=5, fsync=False) as rec:
+        rec.start_run("r-drop", METADATA, time_origin_ns=0)
+        t0 = time.perf_counter()
+        for i in range(0, len(samples), 50):
+            rec.write(samples[i : i + 50])
+        enqueue_s = time.perf_counter() - t0
+        rec.finish_run()
+    status = rec.status()
+    assert status["dropped_samples"] > 0 and status["ok"]
+    assert status["dropped_samples"] + status["samples_written"] == len(samples)
+    assert enqueue_s < 2.0  # 2000 calls; a blocking put would wait for the writer
+    seq = load_mcap(tmp_path / "r-drop.mcap").samples["seq"].to_numpy()
+    assert len(seq) == status["samples_written"] and (np.diff(seq.astype(np.int64)) > 0).all()
