@@ -38,22 +38,21 @@ wrapped to replace the process pool.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import contextlib
 import fcntl
 import json
 import logging
 import math
-import multiprocessing
 import os
 import shutil
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
 
 from common.errors import StateError, ValidationError
 from pipelines.runs_table import DriftConfig, upsert_row
+from pipelines.scheduler_analysis import ROW_FILE, analyze_run
+from pipelines.scheduler_executors import Executor, ProcessExecutor, SerialExecutor
 
 __all__ = [
     "Executor",
@@ -74,221 +73,6 @@ TABLE = "runs.parquet"
 REPORTS = "reports"
 WORK = ".work"
 LOCK = ".lock"
-ROW_FILE = "row.json"
-
-AnalyzeFn = Callable[[str, str], dict]
-
-
-# --------------------------------------------------------------------------- executors
-
-
-class Executor(Protocol):
-    """What the scheduler needs from an executor (process pool, Dask client, ...)."""
-
-    def submit(self, fn: Callable, /, *args: Any) -> Any:
-        """Schedule ``fn(*args)``; return a future with ``result()``."""
-
-    def map(self, fn: Callable, *iterables: Iterable) -> Iterator:
-        """``fn`` over the iterables, results in order."""
-
-    def as_completed(self, futures: Iterable, timeout: float | None = None) -> Iterator:
-        """The futures as they finish; ``TimeoutError`` after ``timeout`` seconds."""
-
-    def kill(self) -> None:
-        """Stop the workers now (a hung analysis); their futures fail."""
-
-    def shutdown(self) -> None:
-        """Release the workers (idempotent)."""
-
-
-def _worker_init() -> None:
-    # many small matrix products per analysis: BLAS threads would only contend
-    try:
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(1, user_api="blas")
-    except ImportError:  # pragma: no cover - optional speed-up
-        pass
-
-
-class ProcessExecutor:
-    """A ``concurrent.futures.ProcessPoolExecutor`` behind the :class:`Executor` calls.
-
-    Parameters
-    ----------
-    workers : int
-        Worker processes (≥ 1).
-    start_method : str
-        ``"spawn"`` by default: workers never inherit a forked copy of the
-        parent's sockets or threads (a Zenoh session must never be forked).
-    """
-
-    def __init__(self, workers: int, start_method: str = "spawn") -> None:
-        if workers < 1:
-            raise ValidationError(f"workers {workers} must be >= 1", field="workers")
-        ctx = multiprocessing.get_context(start_method)
-        self._pool = cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init)
-
-    def submit(self, fn: Callable, /, *args: Any) -> cf.Future:
-        return self._pool.submit(fn, *args)
-
-    def map(self, fn: Callable, *iterables: Iterable) -> Iterator:
-        return self._pool.map(fn, *iterables)
-
-    def as_completed(self, futures: Iterable, timeout: float | None = None) -> Iterator:
-        return cf.as_completed(list(futures), timeout=timeout)
-
-    def kill(self) -> None:
-        # the pool has no public way to stop a running task: kill its processes, which
-        # breaks the pool (BrokenProcessPool on every pending future)
-        for proc in list(getattr(self._pool, "_processes", {}).values()):
-            proc.kill()
-
-    def shutdown(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
-
-    def __enter__(self) -> ProcessExecutor:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.shutdown()
-
-
-class _LazyFuture:
-    """A call run on first ``result()`` (so work starts only when it is waited for)."""
-
-    def __init__(self, fn: Callable, args: tuple) -> None:
-        self._call = (fn, args)
-        self._done = False
-        self._value: Any = None
-        self._error: BaseException | None = None
-
-    def result(self, timeout: float | None = None) -> Any:
-        if not self._done:
-            fn, args = self._call
-            try:
-                self._value = fn(*args)
-            except Exception as err:  # delivered through result(), as a pool would
-                self._error = err
-            self._done = True
-        if self._error is not None:
-            raise self._error
-        return self._value
-
-
-class SerialExecutor:
-    """Runs each call in the calling process, when waited for (no crash isolation)."""
-
-    def submit(self, fn: Callable, /, *args: Any) -> _LazyFuture:
-        return _LazyFuture(fn, args)
-
-    def map(self, fn: Callable, *iterables: Iterable) -> Iterator:
-        return map(fn, *iterables)
-
-    def as_completed(self, futures: Iterable, timeout: float | None = None) -> Iterator:
-        for fut in list(futures):
-            with contextlib.suppress(Exception):  # the caller's result() raises it again
-                fut.result()
-            yield fut
-
-    def kill(self) -> None:
-        pass
-
-    def shutdown(self) -> None:
-        pass
-
-
-# --------------------------------------------------------------------------- the analysis
-
-
-def _meta_float(meta: dict, key: str) -> float | None:
-    try:
-        value = float(meta.get(key, ""))
-    except (TypeError, ValueError):
-        return None
-    return value if math.isfinite(value) else None
-
-
-def _free_response_mode(df, metrics: dict | None) -> tuple[float | None, float | None, str]:
-    """f_d [Hz] and ζ of the run's free response (after the reference arrives)."""
-    from pipelines.free_response import analyze_free_response
-
-    t_start = None
-    if metrics and metrics.get("move_start_s") is not None and metrics.get("ref_arrival_s"):
-        t_start = float(metrics["move_start_s"]) + float(metrics["ref_arrival_s"])
-    try:
-        res = analyze_free_response(df, t_start_s=t_start)
-    except ValidationError as err:
-        return None, None, f"no free response: {err.message}"
-    return res.get("damped_freq_hz"), res.get("zeta"), f"log decrement of {res['column']}"
-
-
-def analyze_run(run_path: str, work_dir: str, report_options: dict | None = None) -> dict:
-    """Analyse one run into ``work_dir``: report, measured mode, and the table row.
-
-    The report is :func:`pipelines.report.write_report` (``report.html``,
-    ``report.json``, PNGs); the mode is the log decrement of the free response
-    after the reference arrives (accelerometer, else ground-truth tip). A run
-    that cannot be loaded gives ``status = "failed"`` with the reason; a report
-    that cannot be built (e.g. a free-response run without a move) is noted in
-    ``reason`` while the mode still counts. ``row.json`` is written last.
-
-    Parameters
-    ----------
-    run_path : str
-        The run file (``<run_id>.mcap``; CSV/Parquet work too).
-    work_dir : str
-        Empty directory to write into.
-    report_options : dict, optional
-        Keyword arguments for ``write_report`` (e.g. ``n_mass_points``).
-
-    Returns
-    -------
-    dict
-        The row (keys of :data:`pipelines.runs_table.COLUMNS`).
-    """
-    from pipelines.io import load_run
-    from pipelines.report import write_report
-
-    path = Path(run_path)
-    out = Path(work_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    row: dict = {"run_id": path.stem, "status": "failed", "reason": None}
-    try:
-        df, meta, _events = load_run(path)
-    except Exception as err:  # any unreadable file becomes a failed row, not a crash
-        row["reason"] = f"cannot load run: {type(err).__name__}: {err}"
-        (out / ROW_FILE).write_text(json.dumps(row))
-        return row
-    row.update(
-        stage_id=meta.get("stage_id") or None,
-        tag=meta.get("tag") or None,
-        tip_mass_kg=_meta_float(meta, "tip_mass_kg"),
-        n_samples=len(df),
-        duration_s=float(df["t_s"].iloc[-1] - df["t_s"].iloc[0]) if len(df) > 1 else 0.0,
-    )
-    metrics = None
-    notes = []
-    try:
-        summary = write_report(path, None, out, **(report_options or {}))
-        metrics = summary["run"]["metrics"]
-    except Exception as err:
-        notes.append(f"no report: {type(err).__name__}: {err}")
-    fd, zeta, source = _free_response_mode(df, metrics)
-    row.update(damped_freq_hz=fd, zeta=zeta, mode_source=source)
-    if metrics:
-        row.update(
-            residual_vibration_m=metrics.get("residual_vibration_m"),
-            residual_vibration_accel_m=metrics.get("residual_vibration_accel_m"),
-            settling_time_s=metrics.get("settling_time_s"),
-        )
-    if metrics is None and fd is None:
-        row["reason"] = "; ".join([*notes, source])
-    else:
-        row["status"] = "ok"
-        row["reason"] = "; ".join(notes) or None
-    (out / ROW_FILE).write_text(json.dumps(row, allow_nan=True))
-    return row
 
 
 # --------------------------------------------------------------------------- journal
