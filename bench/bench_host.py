@@ -14,8 +14,8 @@ target's telemetry with its own Zenoh session.
    ``t0_monotonic_s`` on this machine's monotonic clock, so the tick ran at
    ``t0 + t_s + late``. Reported: p50 / p99 / max [ms] and, for reference, the
    HTTP round trip of the 202 reply. Target (issue 4): p99 ≤ 10 ms.
-2. Throughput: 50 concurrent asyncio clients (one ``httpx.AsyncClient``, 50
-   connections) call ``GET /status`` (a Zenoh query to the target per request)
+2. Throughput: 50 concurrent asyncio clients (50 keep-alive HTTP/1.1
+   connections, a minimal client) call ``GET /status`` (a Zenoh query to the target per request)
    for a fixed time, then ``GET /health`` (no Zenoh) the same way, alternating
    three rounds each. Reported: requests per second and p50/p99 latency for
    both, and the ratio status / health. The clients share the 2 cores with the
@@ -135,24 +135,38 @@ def _move_latency(base_url: str, token: str, endpoint: str, stage: str) -> dict:
     }
 
 
+async def _raw_client(port: int, path: str, end: float, lat: list[float], err: list[int]) -> None:
+    """One keep-alive HTTP/1.1 connection sending GET ``path`` until ``end``.
+
+    A minimal client on purpose: httpx's AsyncClient with 50 connections tops out
+    near 100 req/s on this machine (its pool, not the server, is the bottleneck).
+    """
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    request = f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n".encode()
+    try:
+        while time.monotonic() < end:
+            t = time.perf_counter()
+            writer.write(request)
+            head = await reader.readuntil(b"\r\n\r\n")
+            length = 0
+            for line in head.split(b"\r\n"):
+                if line[:15].lower() == b"content-length:":
+                    length = int(line[15:])
+            await reader.readexactly(length)
+            lat.append((time.perf_counter() - t) * 1e3)
+            if not head.startswith(b"HTTP/1.1 200"):
+                err[0] += 1
+    finally:
+        writer.close()
+
+
 async def _hammer(base_url: str, path: str, seconds: float) -> tuple[int, list[float], int]:
-    limits = httpx.Limits(max_connections=CLIENTS, max_keepalive_connections=CLIENTS)
+    port = int(base_url.rsplit(":", 1)[1])
     lat: list[float] = []
-    errors = 0
-    async with httpx.AsyncClient(base_url=base_url, limits=limits, timeout=10.0) as http:
-        end = time.monotonic() + seconds
-
-        async def client() -> None:
-            nonlocal errors
-            while time.monotonic() < end:
-                t = time.perf_counter()
-                r = await http.get(path)
-                lat.append((time.perf_counter() - t) * 1e3)
-                if r.status_code != 200:
-                    errors += 1
-
-        await asyncio.gather(*(client() for _ in range(CLIENTS)))
-    return len(lat), lat, errors
+    err = [0]
+    end = time.monotonic() + seconds
+    await asyncio.gather(*(_raw_client(port, path, end, lat, err) for _ in range(CLIENTS)))
+    return len(lat), lat, err[0]
 
 
 def _throughput(base_url: str) -> dict:

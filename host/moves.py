@@ -216,7 +216,7 @@ class MoveTracker:
             status = info.status
             if fresh and status.get("state") == "ACTIVE" and not status.get("move"):
                 return status
-        return await self.zenoh.command(stage, "status", {})
+        return await self.zenoh.status(stage)
 
     # ------------------------------------------------------------------ following (loop thread)
 

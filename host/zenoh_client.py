@@ -141,6 +141,7 @@ class ZenohClient:
         self._decls: list[Any] = []
         self._worker: threading.Thread | None = None
         self._watch_task: asyncio.Task | None = None
+        self._status_inflight: dict[str, asyncio.Future] = {}
         self._listeners: dict[str, list[Listener]] = {
             "status": [],
             "online": [],
@@ -336,6 +337,20 @@ class ZenohClient:
         if not info.online:
             raise StateError(f"target {target!r} is offline: {info.reason}", field="target")
         return target
+
+    async def status(self, stage: str) -> dict:
+        """``cmd/status`` of ``stage``, one query in flight per stage.
+
+        Requests that arrive while a status query is on its way share its reply (at
+        most one round trip old), so many clients polling ``GET /status`` cost the
+        target one query per round trip, not one each. Do not mutate the result.
+        """
+        future = self._status_inflight.get(stage)
+        if future is None:
+            future = asyncio.ensure_future(self.command(stage, "status", {}))
+            self._status_inflight[stage] = future
+            future.add_done_callback(lambda _f: self._status_inflight.pop(stage, None))
+        return await asyncio.shield(future)
 
     async def command(
         self, stage: str, verb: str, payload: dict | None = None, timeout_s: float | None = None

@@ -32,7 +32,7 @@ async def deploy(
     """Validate controller/shaper/plant (stability against the plant that will be
     active) and send one ``cmd/deploy``; a refusal changes nothing."""
     stage = zenoh.resolve(body.target)
-    status = await zenoh.command(stage, "status", {})
+    status = await zenoh.status(stage)
     result = await deploy_to_target(
         zenoh,
         registry,

@@ -32,7 +32,7 @@ def _target(query: str | None, body: TargetIn | None) -> str | None:
 async def get_status(zenoh: ZenohDep, target: str | None = TargetQuery) -> StatusOut:
     """The target's status, asked for now (``cmd/status``)."""
     stage = zenoh.resolve(target)
-    return StatusOut(**await zenoh.command(stage, "status", {}))
+    return StatusOut(**await zenoh.status(stage))
 
 
 @router.post("/stop", response_model=CommandOut, responses=_ERRORS)
