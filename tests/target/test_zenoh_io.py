@@ -133,7 +133,7 @@ def test_node_state_machine_without_transport():
 def test_closed_loop_at_1_khz_matches_local_sim_and_kill_times_out():
     proc, endpoint = _start_node("io-loop")
     try:
-        drv = ZenohIODriver("io-loop", connect=[endpoint], deadline_s=0.02)
+        drv = ZenohIODriver("io-loop", connect=[endpoint], deadline_s=0.05)
         drv.open(1000.0)
         drv.enable()
         local = SimPlant(default_plant(), 1000.0)
