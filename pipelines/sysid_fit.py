@@ -33,6 +33,10 @@ MASS_DAMPER_KEYS = ("m", "b", "k_m")
 
 _Z95 = 1.959963984540054
 _FIX_EXAMPLE = {"flexible-two-mass": "m_t=1.481", "mass-damper": "m=13"}
+_SCALED = {
+    "flexible-two-mass": "all masses, dampings, the stiffness and k_m",
+    "mass-damper": "m, b and k_m",
+}
 
 
 @dataclass(frozen=True)
@@ -286,7 +290,7 @@ def finish_result(
         notes.append(
             "no parameter fixed: the data determine only the ratios "
             + ", ".join(identifiable)
-            + " (a common scale of all masses, dampings, the stiffness and k_m is "
+            + f" (a common scale of {_SCALED[prob.model]} is "
             f"unobservable); fix one (e.g. --fix {_FIX_EXAMPLE[prob.model]}) for physical values"
         )
         notes.append(

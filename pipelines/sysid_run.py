@@ -102,12 +102,14 @@ def _output_limit_v(meta: Mapping[str, str]) -> float:
 
 
 def _column(df, name: str, model: str) -> np.ndarray:
-    if name not in df.columns:
+    values = df[name].to_numpy(dtype=float) if name in df.columns else None
+    if values is None or not np.any(np.isfinite(values)):
+        have = [c for c in df.columns if df[c].notna().any()]
         raise ValidationError(
-            f"model {model!r} needs column {name!r}; the run has {list(df.columns)}",
+            f"model {model!r} needs column {name!r}; the run has data in {have}",
             field=name,
         )
-    return df[name].to_numpy(dtype=float)
+    return values
 
 
 def identify_run(
