@@ -28,7 +28,7 @@ from common.errors import (
     ValidationError,
 )
 from host.api.deps import Services
-from host.api.routes import ROUTERS
+from host.api.routes import ROUTERS, design
 from host.core.config import Settings, token_file
 from host.core.security import BodySizeLimitMiddleware, ensure_token
 from host.moves import MoveTracker
@@ -154,7 +154,7 @@ def create_app(settings: Settings) -> FastAPI:
             status_code=500,
         )
 
-    for router in ROUTERS:
+    for router in (*ROUTERS, design.router):
         app.include_router(router)
 
     @app.get("/", include_in_schema=False)
