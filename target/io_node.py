@@ -168,6 +168,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         plant = None
         if args.plant is not None:
             plant = load_document(args.plant.read_text(), expected_kind="plant")
+        SimPlant(plant)  # refuse a plant the simulator cannot run before going online
     except (OSError, LsctlError) as err:
         print(f"io_node: {err}", file=sys.stderr)
         return 2

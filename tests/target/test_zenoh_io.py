@@ -212,3 +212,27 @@ def test_bad_options_are_refused():
         ZenohIODriver("io1", max_missed=-1)
     with pytest.raises(ValidationError, match="lists of endpoints"):
         ZenohIODriver("io1", connect="tcp/127.0.0.1:1")
+
+
+def test_io_node_refuses_a_bad_plant_file(tmp_path):
+    bad = tmp_path / "p.yaml"
+    bad.write_text("kind: plant\nname: p\nparams: {m: 1, b: 1, k_m: 1}\nbogus: 1\n")
+    out = subprocess.run(
+        [sys.executable, "-m", "target.io_node", "--plant", str(bad)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert out.returncode == 2
+    assert "bogus" in out.stderr
+    bad.write_text("kind: plant\nname: p\nmodel: mass-damper\nparams: {m: 1, b: 1, k_m: 1}\n")
+    out = subprocess.run(
+        [sys.executable, "-m", "target.io_node", "--plant", str(bad)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert out.returncode == 2
+    assert "flexible-two-mass" in out.stderr
