@@ -128,6 +128,15 @@ def test_truncated_file_recovers_a_bit_exact_prefix(tmp_path):
     assert run.metadata["run_id"] == "r-full"
     assert run.recovery["source"] == "cut.mcap"
     assert result.messages_by_topic[rf.TOPIC_BATCH] == n // 50
+    # The mcap package (the reference reader) agrees: CRCs, indexes, statistics.
+    with open(out, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        stats = reader.get_summary().statistics
+        by_topic = {}
+        for _s, channel, _m in reader.iter_messages(topics=[rf.TOPIC_BATCH, rf.TOPIC_SAMPLES]):
+            by_topic[channel.topic] = by_topic.get(channel.topic, 0) + 1
+    assert stats.message_count == result.messages_kept
+    assert by_topic == {k: v for k, v in result.messages_by_topic.items() if k != rf.TOPIC_RUN}
 
 
 def test_complete_file_is_copied_whole(tmp_path):
