@@ -19,6 +19,8 @@ from common.errors import StateError, ValidationError
 
 __all__ = ["Driver", "Sensors"]
 
+_INF = math.inf
+
 
 @dataclass(slots=True)
 class Sensors:
@@ -134,7 +136,7 @@ class Driver(abc.ABC):
         """
         if not self._is_open:
             return
-        if not (self._enabled and -math.inf < u_v < math.inf):  # NaN compares False
+        if not (self._enabled and -_INF < u_v < _INF):  # NaN compares False
             u_v = 0.0
         try:
             self._write(u_v)

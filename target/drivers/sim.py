@@ -102,7 +102,7 @@ class SimDriver(Driver):
         new = SimPlant(plant, self.sample_rate_hz or 1000.0)
         if self.plant is not None:
             new.reset(base_m=self.plant.base_true_m)
-            self.plant = new
+            self._use(new)
             self._copy_out(self.sensors)
         self.plant_file = plant
 
@@ -114,9 +114,13 @@ class SimDriver(Driver):
         return self.plant
 
     def _open(self, sample_rate_hz: float) -> None:
-        self.plant = SimPlant(self.plant_file, sample_rate_hz)
+        self._use(SimPlant(self.plant_file, sample_rate_hz))
         self.plant.reset(base_m=self.start_m)
         self._copy_out(self.sensors)
+
+    def _use(self, plant: SimPlant) -> None:
+        self.plant = plant
+        self._write = plant.step  # the plant's step is the write hook: one call less per tick
 
     def _copy_out(self, s: Sensors) -> None:
         p = self.plant
