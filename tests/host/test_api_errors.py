@@ -389,3 +389,10 @@ def test_chunked_body_over_the_limit_gets_413(stack):
         assert "max_body_bytes" in r.json()["detail"]["message"]
     assert return_code in (413, None)
     assert httpx.get(stack.base_url + "/health").status_code == 200
+
+
+def test_tokens_are_never_logged(stack):
+    httpx.post(stack.base_url + "/stop", headers={"Authorization": "Bearer wrong-token-xyz"})
+    httpx.post(stack.base_url + "/controllers", content=CTRL, headers=YAML)
+    log = (stack.config.data_dir / "logs" / "host.log").read_text()
+    assert "wrong-token-xyz" not in log and TOKEN not in log

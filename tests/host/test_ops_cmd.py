@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -97,3 +99,61 @@ def test_tail_prints_telemetry_lines(run):
     assert r.exit_code == 0, r.output
     lines = [json.loads(x) for x in r.stdout.splitlines()]
     assert len(lines) == 5 and all(x["target"] == "sim1" for x in lines)
+
+
+def _lsctl(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    import os
+
+    exe = Path(sys.executable).parent / "lsctl"
+    return subprocess.run(
+        [str(exe), *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, **(env or {})},
+    )
+
+
+def test_runs_recover_rewrites_a_truncated_file(run, stack, tmp_path):
+    listing = json.loads(run("runs", "list", "--json").stdout)["runs"]
+    if not listing:
+        st = json.loads(run("status", "--json").stdout)
+        run("move", "--to", str(st["position_m"] + 0.05), "--dwell", "0.3", "--wait")
+        listing = json.loads(run("runs", "list", "--json").stdout)["runs"]
+    path = Path(
+        json.loads(
+            run("runs", "pull", listing[0]["run_id"], "--out", str(tmp_path), "--json").stdout
+        )["path"]
+    )
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])  # a crash: no footer, a torn chunk
+    out = tmp_path / "fixed.mcap"
+    r = _lsctl("runs", "recover", str(cut), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    from mcap.reader import make_reader
+
+    with open(out, "rb") as f:
+        n = sum(1 for _ in make_reader(f).iter_messages(topics=["/samples"]))
+    assert n > 0
+
+
+def test_host_refuses_a_public_bind_without_token(tmp_path):
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "host",
+            "--bind",
+            "0.0.0.0",
+            "--port",
+            "0",
+            "--data-dir",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={"PATH": "/usr/bin:/bin", "HOME": str(tmp_path)},
+    )
+    assert r.returncode == 2 and "not loopback" in r.stderr
