@@ -44,6 +44,7 @@ UNLOADED_TIP_MASS_KG = 1.481
 FAULT_KINDS = ("encoder-glitch", "accel-stuck", "nan", "over-speed", "clear")
 
 _NOISE_BLOCK = 4096
+_floor = math.floor
 
 
 def default_plant() -> PlantFile:
@@ -207,7 +208,7 @@ class SimPlant:
         )
         self._rng = np.random.default_rng(self.sim.noise_seed)
         self._noise: list[float] = []
-        self._noise_i = 0
+        self._noise_i = _NOISE_BLOCK  # the first sample draws the first block
         self._discretise()
         self.reset()
 
@@ -396,7 +397,7 @@ class SimPlant:
         a_t = (self.k_t * (yb - yt) + self.b_t * (vb - vt)) / self.tip_mass_kg
         self.tip_accel_m_s2 = a_t
         # encoder: a counter card that misses counts above its speed limit
-        counts = math.floor(rel / self._res)
+        counts = _floor(rel / self._res)
         if advance:
             delta = counts - self._last_counts
             lim = self._max_counts
@@ -420,16 +421,16 @@ class SimPlant:
             self._hp_out = self._hp_alpha * (self._hp_out + s - self._hp_in)
             self._hp_in = s
             s = self._hp_out
-        if self._noise_v > 0.0:
-            s += self._noise_v * self._next_normal()
-        s += self._bias_v
+        i = self._noise_i
+        if i >= _NOISE_BLOCK:
+            self._refill_noise()
+            i = 0
+        self._noise_i = i + 1
+        s += self._noise[i]
         r = self._range_v
         self.accel_v = r if s > r else (-r if s < -r else s)
 
-    def _next_normal(self) -> float:
-        i = self._noise_i
-        if i >= len(self._noise):
-            self._noise = self._rng.standard_normal(_NOISE_BLOCK).tolist()
-            i = 0
-        self._noise_i = i + 1
-        return self._noise[i]
+    def _refill_noise(self) -> None:
+        """The next block of bias + noise [V]: numpy once per 4096 ticks, never per tick."""
+        block = self._rng.standard_normal(_NOISE_BLOCK) * self._noise_v + self._bias_v
+        self._noise = block.tolist()
