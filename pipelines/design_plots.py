@@ -16,7 +16,13 @@ from common.controllers import DiscreteTF
 from common.design import DesignReport, Margins, RootLocus, loop_response, predict_move
 from common.models import PlantParams, StateSpaceModel, simulate_closed_loop
 
-__all__ = ["plot_bode", "plot_responses", "plot_root_locus", "write_design_plots"]
+__all__ = [
+    "plot_bode",
+    "plot_controller_locus",
+    "plot_responses",
+    "plot_root_locus",
+    "write_design_plots",
+]
 
 
 def _pyplot():
@@ -82,6 +88,10 @@ def plot_root_locus(
     gain : float, optional
         The chosen gain, for the title.
     """
+    return _save(_root_locus_figure(locus, chosen_z, gain), path)
+
+
+def _root_locus_figure(locus: RootLocus, chosen_z: np.ndarray, gain: float | None):
     plt = _pyplot()
     chosen = np.asarray(chosen_z, dtype=complex)
     fig, axes = plt.subplots(1, 2, figsize=(12, 6))
@@ -95,7 +105,29 @@ def plot_root_locus(
         title += f": K = {gain:.6g}, C₀(z) zeros {np.round(np.roots(num), 5).tolist()}"
     axes[0].set_title(title, fontsize=9)
     axes[1].set_title("zoom near z = 1 ('+': closed-loop poles)", fontsize=9)
-    return _save(fig, path)
+    return fig
+
+
+def plot_controller_locus(
+    params: PlantParams, controller: DiscreteTF, path: str | Path
+) -> tuple[Path, RootLocus, np.ndarray]:
+    """Root locus of a given controller's shape with its own closed-loop poles marked.
+
+    Table 1's mass–damper with eq. (2) reproduces the seed's Figure 5.
+
+    Returns
+    -------
+    (Path, RootLocus, numpy.ndarray)
+        The PNG, the locus data and the closed-loop poles at the controller's gain.
+    """
+    from common.design import root_locus
+    from common.models import plant_discrete
+
+    plant_d = plant_discrete(params, controller.sample_rate_hz)
+    locus = root_locus(plant_d, controller)
+    gain = float(np.trim_zeros(np.array(controller.num), "f")[0])
+    chosen = locus.poles_at(gain)
+    return plot_root_locus(locus, chosen, path, gain=gain), locus, chosen
 
 
 def plot_bode(

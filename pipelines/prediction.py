@@ -137,7 +137,7 @@ def simulate_run(
     true = np.empty(n)
     tip = np.empty(n)
     u = np.empty(n)
-    dev = ref - start_m  # linear model: deviations from the rest position
+    # the linear plant's state is the deviation from rest at start_m
     for k in range(n):
         y = plant.base_m + start_m
         if res is not None:
@@ -145,7 +145,7 @@ def simulate_run(
         read[k] = y
         true[k] = plant.base_m + start_m
         tip[k] = plant.tip_m + start_m
-        u[k] = ctrl.step(dev[k] + start_m - y)
+        u[k] = ctrl.step(ref[k] - y)
         plant.step(u[k])
     return {"base_m": read, "base_true_m": true, "tip_m": tip, "u_v": u}
 

@@ -194,6 +194,58 @@ def controller_cmd(
     run_cli(go)
 
 
+@design_app.command("locus")
+def locus_cmd(
+    plant: Annotated[
+        Path, typer.Option("--plant", exists=True, dir_okay=False, help="Plant YAML.")
+    ],
+    controller: Annotated[
+        Path, typer.Option("--controller", exists=True, dir_okay=False, help="Controller YAML.")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="PNG to write.")] = Path("root_locus.png"),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """z-plane root locus of a controller's shape, its closed-loop poles '+' (Figure 5)."""
+
+    def go() -> None:
+        import math
+
+        import numpy as np
+
+        from common.controllers import DiscreteTF
+        from common.models import params_from_plant
+        from common.schemas import load_document
+        from pipelines.design_plots import plot_controller_locus
+
+        params = params_from_plant(load_document(plant.read_text(), "plant"))  # type: ignore[arg-type]
+        tf = DiscreteTF.from_file(load_document(controller.read_text(), "controller"))  # type: ignore[arg-type]
+        out.parent.mkdir(parents=True, exist_ok=True)
+        path, locus, chosen = plot_controller_locus(params, tf, out)
+        lo, hi = locus.stable_gain_range()
+        data = locus.as_dict()
+        summary = {
+            "gain": float(np.trim_zeros(np.array(tf.num), "f")[0]),
+            "closed_loop_poles_z": [[float(p.real), float(p.imag)] for p in chosen],
+            "open_loop_poles_z": data["open_loop_poles_z"],
+            "open_loop_zeros_z": data["open_loop_zeros_z"],
+            "stable_gain_range": None if math.isnan(lo) else [lo, hi],
+            "plot": str(path),
+        }
+        if as_json:
+            echo_json(summary)
+            return
+        typer.echo(f"root locus of {controller.name} on {plant.name}: {path}")
+        typer.echo(f"  gain {summary['gain']:.6g}; closed-loop poles:")
+        for p in chosen:
+            typer.echo(f"    {p.real:.6f}{p.imag:+.6f}j  |z| {abs(p):.6f}")
+        if summary["stable_gain_range"] is None:
+            typer.echo("  unstable at every swept gain")
+        else:
+            typer.echo(f"  stable over the swept gains {lo:.4g} .. {hi:.4g}")
+
+    run_cli(go)
+
+
 @design_app.command("predict")
 def predict_cmd(
     run: Annotated[Path, typer.Argument(exists=True, dir_okay=False, help="RUN.mcap (or CSV).")],

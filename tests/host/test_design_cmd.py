@@ -190,3 +190,23 @@ def test_predict_with_another_controller_file(tmp_path):
     s = json.loads(res.stdout)
     assert s["controller"] == "k" and s["sources"]["controller"] == "given"
     assert s["errors"]["base_m"]["max"] > 1e-4
+
+
+def test_locus_reproduces_figure_5(tmp_path):
+    """Table 1 + eq. (2): the '+' poles of the locus are python-control's closed-loop poles."""
+    out = tmp_path / "fig5.png"
+    res = runner.invoke(
+        app,
+        ["design", "locus", "--plant", TABLE1, "--controller", str(EXAMPLES / "seed-pd.yaml"),
+         "--out", str(out), "--json"],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.stdout)
+    assert s["gain"] == 2750.0
+    got = np.array([complex(*p) for p in s["closed_loop_poles_z"]])
+    ref = _closed_poles([2750.0, -2612.5], [1.0, 0.0], TABLE1)
+    assert max(np.min(np.abs(ref - p)) for p in got) < 1e-9 and got.size == ref.size
+    zeros = sorted(complex(*p).real for p in s["open_loop_zeros_z"])
+    assert zeros[1] == pytest.approx(0.95)  # the PD's zero; the other is the ZOH zero near −1
+    assert zeros[0] == pytest.approx(-1.0, abs=0.01)
+    assert out.read_bytes()[:4] == b"\x89PNG"
