@@ -187,3 +187,26 @@ def test_telemetry_stream_is_decimated(client):
     # 50 Hz after decimation of the 1 kHz samples: 20 ms apart (never closer).
     assert min(gaps) >= 0.02 - 1e-9
     assert sorted(gaps)[len(gaps) // 2] == pytest.approx(0.02, abs=1.5e-3)
+
+
+def test_report_written_by_the_pipeline_is_served(stack, client):
+    """The pipeline writes ``<host data dir>/reports/<run_id>/`` (where its scheduler
+    puts reports when pointed at the host's data directory); the host serves it."""
+    from pipelines.report import write_report
+
+    pos = client.status()["position_m"]
+    rec = client.move(pos + 0.1, shaper=None, tag="report", **SHORT_MOVE)
+    assert rec["state"] == "done"
+    run_id = rec["run_id"]
+    from common.errors import NotFoundError
+
+    with pytest.raises(NotFoundError, match=r"no report\.html yet"):
+        client._json("GET", f"/runs/{run_id}/report")
+    host_dir = stack.config.data_dir / "host"
+    write_report(host_dir / "runs" / f"{run_id}.mcap", out_dir=host_dir / "reports" / run_id)
+    assert "report.json" in client.run(run_id)["report"]
+    summary = client.report_json(run_id)
+    assert summary["run"]["run_id"] == run_id
+    page = httpx.get(f"{stack.base_url}/runs/{run_id}/report")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    assert "<html" in page.text.lower()
