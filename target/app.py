@@ -109,15 +109,18 @@ def run(cfg: TargetConfig, stop: threading.Event | None = None) -> int:
         post_fault_record_s=cfg.post_fault_record_s,
     )
     recorder, index, recovered = _recording(run_dir)
-    rt = {"sched_fifo": False, "notes": ["virtual clock"]}
-    if not cfg.virtual_clock:
-        rt = apply_rt_policy(cfg.rt_priority, cfg.cpus)
-    info = {"rt": rt, "recovered_runs": recovered, "driver": cfg.driver}
+    info = {"recovered_runs": recovered, "driver": cfg.driver}
     service = TargetService(loop, cfg, recorder, index, info)
     try:
         loop.configure()
         loop.activate()
         service.open()
+        # After every helper thread exists (they must not inherit the loop's priority).
+        rt = {"sched_fifo": False, "notes": ["virtual clock"]}
+        if not cfg.virtual_clock:
+            rt = apply_rt_policy(cfg.rt_priority, cfg.cpus, cfg.rt_helper_priority)
+            sys.setswitchinterval(cfg.switch_interval_us * 1e-6)
+        service.info["rt"] = rt
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: stop.set())

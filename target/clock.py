@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import gc
 import os
+import threading
 import time
 
 __all__ = ["RealTimeClock", "VirtualClock", "apply_rt_policy", "freeze_gc"]
@@ -118,23 +119,32 @@ class VirtualClock:
         return 0.0, 0
 
 
-def apply_rt_policy(priority: int | None = None, cpus: list[int] | None = None) -> dict:
+def apply_rt_policy(
+    priority: int | None = None,
+    cpus: list[int] | None = None,
+    helper_priority: int | None = None,
+) -> dict:
     """Ask for SCHED_FIFO at ``priority`` and pin the calling thread to ``cpus``.
 
     Parameters
     ----------
     priority : int, optional
-        SCHED_FIFO priority (1-99); None leaves the scheduler alone.
+        SCHED_FIFO priority (1-99) of the calling thread; None leaves the scheduler alone.
     cpus : list of int, optional
-        CPU numbers to pin to; None leaves the affinity alone.
+        CPU numbers to pin the calling thread to; None leaves the affinity alone.
+    helper_priority : int, optional
+        SCHED_FIFO priority for every other thread of the process that exists now
+        (publisher, recorder, Zenoh's). The loop shares the GIL with them: a helper
+        preempted by an ordinary process while holding the GIL would hold up the
+        loop for a whole time slice.
 
     Returns
     -------
     dict
-        ``{"sched_fifo": bool, "priority", "cpus", "notes": [str, ...]}``; a
-        request that was not permitted is reported in ``notes``, not raised.
+        ``{"sched_fifo": bool, "priority", "cpus", "helpers", "notes": [str, ...]}``;
+        a request that was not permitted is reported in ``notes``, not raised.
     """
-    report: dict = {"sched_fifo": False, "priority": None, "cpus": None, "notes": []}
+    report: dict = {"sched_fifo": False, "priority": None, "cpus": None, "helpers": 0, "notes": []}
     if priority is not None:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
@@ -142,6 +152,16 @@ def apply_rt_policy(priority: int | None = None, cpus: list[int] | None = None) 
             report["priority"] = int(priority)
         except (PermissionError, OSError, AttributeError) as err:
             report["notes"].append(f"SCHED_FIFO priority {priority} not permitted: {err}")
+    if report["sched_fifo"] and helper_priority is not None:
+        me = threading.get_native_id()
+        for tid in _thread_ids():
+            if tid == me:
+                continue
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(int(helper_priority)))
+                report["helpers"] += 1
+            except OSError as err:
+                report["notes"].append(f"helper thread {tid}: {err}")
     if cpus:
         try:
             os.sched_setaffinity(0, set(cpus))
@@ -149,6 +169,13 @@ def apply_rt_policy(priority: int | None = None, cpus: list[int] | None = None) 
         except (PermissionError, OSError, AttributeError) as err:
             report["notes"].append(f"pinning to CPUs {cpus} not permitted: {err}")
     return report
+
+
+def _thread_ids() -> list[int]:
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return []
 
 
 def freeze_gc() -> None:

@@ -14,6 +14,7 @@ Example ``target.yaml`` (every key optional; unknown keys are errors)::
     plant: examples/table2.yaml
     rt_priority: 80          # SCHED_FIFO when permitted; reported when not
     cpus: [1]
+    switch_interval_us: 50   # GIL hand-over interval (Python's default is 5000)
 """
 
 from __future__ import annotations
@@ -48,7 +49,10 @@ class TargetConfig(BaseModel):
     virtual_clock: bool = False
     plant: Path | None = None  # plant YAML for the simulated stage and the deployed model
     spin_us: Annotated[float, Field(ge=0, le=5000)] = 200.0
-    rt_priority: Annotated[int, Field(ge=1, le=99)] | None = None
+    # SCHED_FIFO of the loop thread (tried on real time, reported in status when not
+    # permitted; null: do not ask) and of the process's other threads.
+    rt_priority: Annotated[int, Field(ge=1, le=99)] | None = 80
+    rt_helper_priority: Annotated[int, Field(ge=1, le=99)] | None = 70
     cpus: list[int] | None = None
     encoder_max_speed_m_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1.25
     telemetry_batch: Annotated[int, Field(ge=1, le=1000)] = 50
@@ -56,6 +60,9 @@ class TargetConfig(BaseModel):
     status_period_s: Annotated[float, Field(gt=0, le=10)] = 0.1
     post_fault_record_s: Annotated[float, Field(ge=0, le=10)] = 0.5
     lease_ms: Annotated[int, Field(ge=100, le=60000)] = 1000
+    # How often another Python thread must hand the GIL back [µs]: the default 5 ms
+    # would make the loop wait that long behind the publisher or the recorder.
+    switch_interval_us: Annotated[float, Field(ge=10, le=5000)] = 50.0
 
 
 def load_config(path: Path | None, overrides: dict[str, Any]) -> TargetConfig:

@@ -89,6 +89,7 @@ class MoveStart:
     start_m: float
     metadata: dict[str, str]
     hold_generation: int
+    host_alive: bool = True  # False: the watchdog counts from the start of the move
 
 
 @dataclass
@@ -302,6 +303,8 @@ class Loop:
             end_s=arrive + cmd.dwell_s,
             prev_raw_m=ms.start_m,
         )
+        if cmd.host_id is not None and not ms.host_alive:
+            self.move.host_deadline_s = self.t_s + self.active.limits_file.watchdog.timeout_s
         self.recording = True
         self.recording_until_s = math.inf
         self._event("run_start", (ms.run_id, ms.metadata))

@@ -153,6 +153,7 @@ class TargetService:
         self._pending: collections.deque = collections.deque()
         self._run_open = False
         self._recent_events: collections.deque = collections.deque(maxlen=20)
+        self._hosts: set[str] = set()  # hosts whose liveliness token is present
         self.published = 0
         self.lost = 0
         self.batches = 0
@@ -236,13 +237,24 @@ class TargetService:
     def status(self) -> dict:
         """The status object: the loop's snapshot plus recorder, telemetry and start-up facts."""
         st = self.loop.status()
-        st["recorder"] = self.recorder.status() if self.recorder is not None else {}
+        rec = self.recorder.status() if self.recorder is not None else {}
+        st["recorder"] = rec
+        # True until the last run's file is closed and listed (a host waits for it).
+        st["run_busy"] = bool(
+            self.loop.recording
+            or self._run_open
+            or self._pending
+            or not self.loop.events.empty()
+            or rec.get("writing")
+            or rec.get("queue_depth")
+        )
         st["telemetry"] = {
             "published": self.published,
             "lost": self.lost,
             "batches": self.batches,
         }
         st["events"] = list(self._recent_events)
+        st["hosts"] = sorted(self._hosts)
         st["clock"] = {"t0_monotonic_s": getattr(self.loop.clock, "t0_monotonic_s", None)}
         st.update(self.info)
         return _json_safe(st)
@@ -323,6 +335,7 @@ class TargetService:
             start_m=start_m,
             metadata=metadata,
             hold_generation=generation,
+            host_alive=cmd.host_id is None or cmd.host_id in self._hosts,
         )
         return loop.call(lambda: loop.start_move(ms))
 
@@ -380,6 +393,10 @@ class TargetService:
             return
         host_id = parts[1]
         alive = sample.kind == zenoh.SampleKind.PUT
+        if alive:
+            self._hosts.add(host_id)
+        else:
+            self._hosts.discard(host_id)
         self.loop.mailbox.put(
             (lambda: self.loop.host_presence(host_id, alive), queue.SimpleQueue())
         )

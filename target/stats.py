@@ -1,32 +1,46 @@
 """Running timing statistics of the loop: O(1) per tick, percentiles on demand.
 
 Each quantity (task execution time, wake-up lateness) goes into a fixed
-histogram of 1 µs bins up to :data:`HIST_MAX_US`; values above land in the
-last bin, and the exact maximum is kept beside it. Percentiles are read from
-the histogram by the status thread (~10 Hz), never by the loop.
+histogram: 1 µs bins below 256 µs, 10 µs bins to 2.56 ms, 100 µs bins to
+:data:`HIST_MAX_US`; larger values land in the last bin, and the exact maximum
+is kept beside it. Percentiles are read from the histogram by the status
+thread (~10 Hz), never by the loop, with a plain Python loop over the ~1000
+bins: a single long C call (``numpy.asarray`` of the list) would hold the GIL
+for ~0.2 ms and make the loop late.
 """
 
 from __future__ import annotations
 
-import numpy as np
-
 __all__ = ["HIST_MAX_US", "Histogram", "TimingStats"]
 
-#: Upper edge of the 1 µs histogram [µs]; larger values share the last bin.
-HIST_MAX_US = 5000
+#: Upper edge of the histogram [µs]; larger values share the last bin.
+HIST_MAX_US = 51200
+
+_FINE_US = 256  # 1 µs bins below this
+_MID_US = 2560  # 10 µs bins below this, 100 µs bins above
+_N_MID = (_MID_US - _FINE_US) // 10
+_N_BINS = _FINE_US + _N_MID + (HIST_MAX_US - _MID_US) // 100 + 1
+
+
+def _upper_edge_us(i: int) -> float:
+    if i < _FINE_US:
+        return float(i + 1)
+    if i < _FINE_US + _N_MID:
+        return float(_FINE_US + (i - _FINE_US + 1) * 10)
+    return float(_MID_US + (i - _FINE_US - _N_MID + 1) * 100)
 
 
 class Histogram:
-    """A 1 µs histogram with an exact maximum.
+    """A log-ish histogram (1/10/100 µs bins) with an exact maximum.
 
-    ``add`` costs a few list operations and never allocates; ``percentile``
-    is O(bins) and meant for the reporting thread.
+    ``add`` costs a few comparisons and never allocates; ``percentile`` is
+    O(bins) and meant for the reporting thread.
     """
 
     __slots__ = ("_bins", "count", "max_us")
 
     def __init__(self) -> None:
-        self._bins = [0] * (HIST_MAX_US + 1)
+        self._bins = [0] * _N_BINS
         self.count = 0
         self.max_us = 0.0
 
@@ -34,42 +48,50 @@ class Histogram:
         """Count one value [µs]; negative values count as 0."""
         if value_us > self.max_us:
             self.max_us = value_us
-        i = int(value_us)
-        if i < 0:
-            i = 0
-        elif i > HIST_MAX_US:
-            i = HIST_MAX_US
+        if value_us < _FINE_US:
+            i = int(value_us) if value_us > 0 else 0
+        elif value_us < _MID_US:
+            i = _FINE_US + int((value_us - _FINE_US) * 0.1)
+        elif value_us < HIST_MAX_US:
+            i = _FINE_US + _N_MID + int((value_us - _MID_US) * 0.01)
+        else:
+            i = _N_BINS - 1
         self._bins[i] += 1
         self.count += 1
 
-    def percentile(self, q: float) -> float:
-        """The ``q``-th percentile [µs] (0 < q ≤ 100), to the upper edge of its 1 µs bin.
+    def percentiles(self, qs: tuple[float, ...]) -> list[float]:
+        """The ``qs``-th percentiles [µs] (0 < q ≤ 100), each the upper edge of its bin
+        (never above the exact maximum); 0.0 before any value was added."""
+        total = self.count
+        if total == 0:
+            return [0.0 for _ in qs]
+        ranks = [max(1, -(-q * total // 100)) for q in qs]
+        out = [self.max_us] * len(qs)
+        cum = 0
+        j = 0
+        order = sorted(range(len(qs)), key=lambda k: ranks[k])
+        for i, c in enumerate(self._bins):
+            cum += c
+            while j < len(order) and cum >= ranks[order[j]]:
+                k = order[j]
+                out[k] = self.max_us if i == _N_BINS - 1 else min(_upper_edge_us(i), self.max_us)
+                j += 1
+            if j == len(order):
+                break
+        return [float(v) for v in out]
 
-        Values beyond :data:`HIST_MAX_US` are reported as the exact maximum.
-        Returns 0.0 before any value was added.
-        """
-        if self.count == 0:
-            return 0.0
-        cum = np.cumsum(np.asarray(self._bins, dtype=np.int64))
-        total = int(cum[-1])
-        rank = max(1, int(np.ceil(q / 100.0 * total)))
-        i = int(np.searchsorted(cum, rank))
-        if i >= HIST_MAX_US:
-            return float(self.max_us)
-        return float(min(i + 1, self.max_us))
+    def percentile(self, q: float) -> float:
+        """The ``q``-th percentile [µs]; see :meth:`percentiles`."""
+        return self.percentiles((q,))[0]
 
     def summary(self) -> dict[str, float]:
         """``{"p50", "p99", "max"}`` [µs]."""
-        return {
-            "p50": self.percentile(50.0),
-            "p99": self.percentile(99.0),
-            "max": float(self.max_us),
-        }
+        p50, p99 = self.percentiles((50.0, 99.0))
+        return {"p50": p50, "p99": p99, "max": float(self.max_us)}
 
     def reset(self) -> None:
         """Forget every value."""
-        for i in range(len(self._bins)):
-            self._bins[i] = 0
+        self._bins = [0] * _N_BINS
         self.count = 0
         self.max_us = 0.0
 

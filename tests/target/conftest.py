@@ -113,7 +113,7 @@ class TargetClient:
             lambda s: (
                 (s.get("last_move") or {}).get("move_id") == move_id
                 and s.get("move") is None
-                and not s.get("recorder", {}).get("writing", False)
+                and not s["run_busy"]
             ),
             timeout_s,
         )

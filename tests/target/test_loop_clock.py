@@ -12,18 +12,20 @@ from target.stats import HIST_MAX_US, Histogram, TimingStats
 
 
 def test_histogram_percentiles_match_numpy_to_one_bin():
-    # Reference: numpy.percentile of the same values ("higher" method), to the
-    # 1 µs bin the histogram resolves.
+    # Reference: numpy.percentile of the same values ("higher" method), to the bin
+    # the histogram resolves (1 µs below 256 µs, 10 µs to 2.56 ms, 100 µs beyond).
     rng = np.random.default_rng(1)
-    values = rng.gamma(2.0, 15.0, 20000)
+    values = np.concatenate([rng.gamma(2.0, 15.0, 20000), rng.uniform(300, 9000, 300)])
     h = Histogram()
     for v in values:
         h.add(float(v))
     for q in (50, 99, 99.9):
         ref = np.percentile(values, q, method="higher")
-        assert ref <= h.percentile(q) <= ref + 1.0
+        width = 1.0 if ref < 256 else 10.0 if ref < 2560 else 100.0
+        assert ref <= h.percentile(q) <= ref + width
     assert h.max_us == values.max()
     assert h.count == len(values)
+    assert h.percentiles((99.9, 50)) == [h.percentile(99.9), h.percentile(50)]
 
 
 def test_histogram_overflow_reports_the_exact_maximum():
@@ -36,6 +38,7 @@ def test_histogram_overflow_reports_the_exact_maximum():
     assert h.percentile(99.5) == HIST_MAX_US * 3.0
     h.add(-4.0)  # counted in bin 0
     assert h.count == 101
+    assert Histogram().percentile(50) == 0.0
 
 
 def test_timing_summary_shape():

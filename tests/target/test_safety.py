@@ -171,3 +171,16 @@ def test_safety_unit_checks():
     assert s.check_following(0.2501) == "following_error"
     assert s.check_following(-0.2499) == ""
     assert s.clamp(12.0) == 10.0 and s.clamp(-12.0) == -10.0 and s.clamp(3.0) == 3.0
+
+
+def test_move_from_an_unseen_host_starts_the_watchdog_at_once(sim_loop):
+    # The host's token never reached the target (or is already gone): the move
+    # runs on the watchdog's grace time from its first tick.
+    limits = LimitsFile(name="wd", watchdog=WatchdogParams(action="stop", timeout_s=0.1))
+    loop = sim_loop(limits=limits)
+    ms = plan_move(loop, position_m=1.0, dwell_s=1.0, host_id="ghost")
+    ms.host_alive = False
+    loop.start_move(ms)
+    run_ticks(loop)
+    _check_trip(loop, "host_lost")
+    assert loop.last_move["state"] == "aborted"

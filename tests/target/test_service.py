@@ -136,11 +136,15 @@ def test_invalid_uploads_are_refused_and_change_nothing(target):
     assert client.status()["move"] is None
 
 
-def test_estop_and_host_lost_over_zenoh(target, tmp_path):
-    _tp, client = target
+@pytest.mark.slow
+def test_estop_and_host_lost_over_zenoh(target_factory, tmp_path):
+    # Real time, so the host's disappearance lands mid-move whatever the machine's load.
+    _tp, client = target_factory(virtual=False, name="t1")
     host = client.declare_host("h1")
-    slow = {"position_m": 1.0, "velocity_m_s": 0.02, "dwell_s": 0.5, "host_id": "h1"}
-    started = client.call("move", {**slow, "move_id": "wd1"})  # 50 s of virtual time
+    client.wait_status(lambda s: "h1" in s["hosts"], timeout_s=10)  # the target sees it
+    slow = {"position_m": 1.0, "velocity_m_s": 0.4, "dwell_s": 0.5, "host_id": "h1"}
+    started = client.call("move", {**slow, "move_id": "wd1"})  # 3 s
+    time.sleep(0.2)
     host.undeclare()  # the host disappears mid-move; default watchdog: stop after 1 s
     st = client.wait_status(lambda s: s["state"] == "FAULT", timeout_s=30)
     assert st["fault"]["code"] == "host_lost"
@@ -154,6 +158,7 @@ def test_estop_and_host_lost_over_zenoh(target, tmp_path):
 
     assert client.call("reset")["state"] == "ACTIVE"
     started = client.call("move", {**slow, "move_id": "es1", "host_id": None})
+    time.sleep(0.2)
     assert client.call("estop")["state"] == "FAULT"
     st = client.status()
     assert st["fault"]["code"] == "estop" and st["amp_enabled"] is False
