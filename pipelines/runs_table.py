@@ -42,6 +42,8 @@ COLUMNS: dict[str, str] = {
     "damped_freq_hz": "float64",
     "zeta": "float64",
     "mode_source": "string",
+    "fit_damped_freq_hz": "float64",
+    "fit_zeta": "float64",
     "residual_vibration_m": "float64",
     "residual_vibration_accel_m": "float64",
     "settling_time_s": "float64",

@@ -21,8 +21,14 @@ def _meta_float(meta: dict, key: str) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def _free_response_mode(df, metrics: dict | None) -> tuple[float | None, float | None, str]:
-    """f_d [Hz] and ζ of the run's free response (after the reference arrives)."""
+def _free_response_mode(df, metrics: dict | None) -> dict:
+    """f_d [Hz] and ζ of the run's free response (after the reference arrives).
+
+    ``damped_freq_hz``/``zeta`` are the log decrement's (the primary estimate of
+    :func:`pipelines.free_response.analyze_free_response`), ``fit_*`` the
+    damped-sinusoid fit's of the same regime; after a ramp the tip carries both
+    closed-loop modes, and the two estimators can differ by several percent.
+    """
     from pipelines.free_response import analyze_free_response
 
     t_start = None
@@ -31,8 +37,15 @@ def _free_response_mode(df, metrics: dict | None) -> tuple[float | None, float |
     try:
         res = analyze_free_response(df, t_start_s=t_start)
     except ValidationError as err:
-        return None, None, f"no free response: {err.message}"
-    return res.get("damped_freq_hz"), res.get("zeta"), f"log decrement of {res['column']}"
+        return {"mode_source": f"no free response: {err.message}"}
+    fit = res.get("fit") or {}
+    return {
+        "damped_freq_hz": res.get("damped_freq_hz"),
+        "zeta": res.get("zeta"),
+        "fit_damped_freq_hz": fit.get("damped_freq_hz"),
+        "fit_zeta": fit.get("zeta"),
+        "mode_source": f"log decrement of {res['column']}",
+    }
 
 
 def analyze_run(run_path: str, work_dir: str, report_options: dict | None = None) -> dict:
@@ -86,8 +99,10 @@ def analyze_run(run_path: str, work_dir: str, report_options: dict | None = None
         metrics = summary["run"]["metrics"]
     except Exception as err:
         notes.append(f"no report: {type(err).__name__}: {err}")
-    fd, zeta, source = _free_response_mode(df, metrics)
-    row.update(damped_freq_hz=fd, zeta=zeta, mode_source=source)
+    mode = _free_response_mode(df, metrics)
+    row.update(mode)
+    fd = mode.get("damped_freq_hz")
+    source = mode["mode_source"]
     if metrics:
         row.update(
             residual_vibration_m=metrics.get("residual_vibration_m"),

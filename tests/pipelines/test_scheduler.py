@@ -60,7 +60,35 @@ def _samples(tip_mass_kg: float, seed: int) -> np.ndarray:
     return out
 
 
-def record(run_dir: Path, run_id: str, tip_mass_kg: float = 1.481, seed: int = 0) -> Path:
+def _free_samples(tip_mass_kg: float, seed: int) -> np.ndarray:
+    """Free response of the closed loop (reference held at 0) to a 1 cm tip displacement,
+    as the seed's Table 3 measurement (compensator running)."""
+    from scipy.signal import dlsim
+
+    cl = closed_loop(plant_discrete(FlexibleParams(m_t=tip_mass_kg), 1000.0), SEED_CONTROLLER)
+    n = 6000
+    x0 = np.zeros(cl.A.shape[0])
+    x0[2] = 0.01  # tip position state
+    t = np.arange(n) * 1e-3
+    _, y, _ = dlsim((cl.A, cl.B, cl.C, cl.D, 1e-3), np.zeros(n), t, x0=x0)
+    base, tip, u = y[:, 0], y[:, 1], y[:, 2]
+    rng = np.random.default_rng(seed)
+    out = np.zeros(n, SAMPLE_DTYPE)
+    out["seq"] = np.arange(n)
+    out["t_s"] = t
+    out["base_m"] = np.round(base / 1e-6) * 1e-6
+    out["base_true_m"] = base
+    out["tip_m"] = tip
+    accel = np.gradient(np.gradient(tip, t), t)
+    out["accel_v"] = accel / 9.81 + 0.002 * rng.standard_normal(n)
+    out["u_v"] = u
+    out["err_m"] = -out["base_m"]
+    return out
+
+
+def record(
+    run_dir: Path, run_id: str, tip_mass_kg: float = 1.481, seed: int = 0, *, free=False
+) -> Path:
     from target.recorder import Recorder
 
     meta = {
@@ -75,7 +103,7 @@ def record(run_dir: Path, run_id: str, tip_mass_kg: float = 1.481, seed: int = 0
         "shaper": "",
         "move": '{"position_m": 1.0, "profile": "ramp"}',
     }
-    samples = _samples(tip_mass_kg, seed)
+    samples = (_free_samples if free else _samples)(tip_mass_kg, seed)
     with Recorder(run_dir, fsync=False) as rec:
         rec.start_run(run_id, meta, time_origin_ns=1_700_000_000_000_000_000)
         for i in range(0, samples.size, 50):
@@ -325,6 +353,32 @@ def test_runs_table_trends_the_mode_and_flags_drift(tmp_path):
     assert list(tr["drift"]) == [False, False, True]
     assert abs(tr["drift_freq_pct"].iloc[1]) < 1.0
     assert tr["drift_freq_pct"].iloc[2] < -3.0  # heavier tip: lower frequency
+
+
+def test_free_response_run_is_analysed_without_a_move(tmp_path):
+    """A free-response run (no move, as the seed's Table 3 measurements): no report
+    (nothing moved) but the mode is measured: the row holds what
+    pipelines.free_response gives for the same run, and the damped-sinusoid fit is
+    within 1 % of the model's upper closed-loop mode (common.models), the one the
+    tip displacement mostly excites."""
+    from pipelines.free_response import analyze_free_response
+    from pipelines.io import load_run
+
+    store = tmp_path / "runs"
+    store.mkdir()
+    run = record(store, "stage1-20261213T000000-free", 1.481, seed=6, free=True)
+    out = tmp_path / "out"
+    res = run_once(store, out, 0, config=SchedulerConfig(report_options=FAST))
+    assert res.analysed == [run.stem]
+    row = read_table(out / "runs.parquet").iloc[0]
+    assert row["status"] == "ok" and row["reason"].startswith("no report")
+    direct = analyze_free_response(load_run(run)[0])
+    assert row["damped_freq_hz"] == pytest.approx(direct["damped_freq_hz"], rel=1e-12)
+    assert row["zeta"] == pytest.approx(direct["zeta"], rel=1e-12)
+    cl = closed_loop(plant_discrete(FlexibleParams(m_t=1.481), 1000.0), SEED_CONTROLLER)
+    upper = modes(cl).modes[-1]
+    assert row["fit_damped_freq_hz"] == pytest.approx(upper.damped_freq_hz, rel=0.01)
+    assert row["drift"] == False  # noqa: E712 - first of its stage/tag: the reference
 
 
 def test_scheduler_lock_refuses_a_second_scheduler(tmp_path):
