@@ -36,27 +36,20 @@ SEED_PLANT = PlantFile(
 DEFAULT_LIMITS = LimitsFile(name="default")
 
 
-def active_plant(registry: Registry, status: dict[str, Any]) -> PlantFile:
-    """The plant model the target runs now, as a file.
+def active_plant(registry: Registry, status: dict[str, Any]) -> PlantFile | None:
+    """The plant model the target runs now, as a file, if the host knows it.
 
     Found in the registry by the name in ``status["active"]["plant"]``; the
-    target's built-in ``table2`` is the seed's Table 2.
-
-    Raises
-    ------
-    ValidationError
-        The target runs a plant this host does not know (name it in the deploy).
+    target's built-in ``table2`` is the seed's Table 2. None for a plant the
+    target was started with and this host never saw (``lsctl target --plant F``):
+    then only the target's own check (the same ``check_stability``) applies.
     """
     name = (status.get("active") or {}).get("plant")
     if name and name in registry.names("plant"):
         return registry.get("plant", name)  # type: ignore[return-value]
     if name in (None, SEED_PLANT.name):
         return SEED_PLANT
-    raise ValidationError(
-        f"target runs plant {name!r}, which is not in this host's registry: "
-        "upload it (POST /plants) or name a plant in the deploy",
-        field="plant",
-    )
+    return None
 
 
 def known_limits(status: dict[str, Any]) -> LimitsFile:
@@ -135,9 +128,9 @@ async def deploy(
         loop_ctrl = ctrl
         if loop_ctrl is None:
             loop_ctrl = _active_controller(registry, status)
-        if loop_ctrl is not None:
-            rate = status.get("rate_hz")
-            check_stability(loop_ctrl, plt or active_plant(registry, status), rate)
+        loop_plant = plt or active_plant(registry, status)
+        if loop_ctrl is not None and loop_plant is not None:
+            check_stability(loop_ctrl, loop_plant, status.get("rate_hz"))
     cmd = DeployCommand(controller=ctrl, shaper=shp, plant=plt, clear_shaper=clear_shaper)
     payload = cmd.model_dump(mode="json", exclude_none=True)
     return await zenoh.command(stage, "deploy", payload, timeout_s)
