@@ -134,7 +134,13 @@ def appendix_x0_clipped(bounds: Mapping[str, tuple[float, float]] | None = None)
     return {k: float(np.clip(v, *b[k])) for k, v in APPENDIX_X0.items()}
 
 
-def _check_rate_and_series(t_s, series: dict[str, np.ndarray]) -> tuple[float, dict]:
+def _check_rate_and_series(t_s, series: dict[str, np.ndarray]) -> tuple[float, dict, int]:
+    """(rate [Hz], series on a uniform grid, number of samples filled in).
+
+    Skipped ticks (the target counts and skips a late tick: a gap of a whole
+    number of periods) are filled by linear interpolation, so the model's
+    uniform-time simulation lines up; any other irregular sampling is refused.
+    """
     t = np.asarray(t_s, dtype=float).ravel()
     out = {}
     for name, values in series.items():
@@ -148,13 +154,25 @@ def _check_rate_and_series(t_s, series: dict[str, np.ndarray]) -> tuple[float, d
         raise ValidationError(f"t_s has {t.size} samples; at least 20 are needed", field="t_s")
     dt = np.diff(t)
     dt_s = float(np.median(dt))
-    if not (dt_s > 0 and np.max(np.abs(dt - dt_s)) <= _UNIFORM_TOL * dt_s):
+    steps = dt / dt_s if dt_s > 0 else dt
+    whole = np.round(steps)
+    if not (dt_s > 0 and np.all(whole >= 1) and np.max(np.abs(steps - whole)) <= _UNIFORM_TOL):
         raise ValidationError(
             f"t_s is not uniformly sampled (median step {dt_s:g} s, worst deviation "
-            f"{np.max(np.abs(dt - dt_s)):g} s > {_UNIFORM_TOL:.0%})",
+            f"{np.max(np.abs(dt - dt_s * np.maximum(whole, 1))):g} s > {_UNIFORM_TOL:.0%} of it)",
             field="t_s",
         )
-    return 1.0 / dt_s, out
+    filled = int(np.sum(whole) - whole.size)
+    if filled:
+        grid = t[0] + dt_s * np.arange(int(np.sum(whole)) + 1)
+        out = {k: np.interp(grid, t, v) for k, v in out.items()}
+    return 1.0 / dt_s, out, filled
+
+
+def _gap_note(filled: int) -> list[str]:
+    if not filled:
+        return []
+    return [f"{filled} skipped tick(s) in t_s filled by linear interpolation"]
 
 
 def _controller_at(controller: DiscreteTF | None, rate_hz: float) -> DiscreteTF:
@@ -195,7 +213,9 @@ def simulate_base_m(
     plant = plant_discrete(params, sample_rate_hz)
     if controller is None:
         return modal_lsim(plant.A, plant.B, plant.C[:1], plant.D[:1], input_)[0]
-    cl = closed_loop(plant, DiscreteTF(controller.num, controller.den, sample_rate_hz))
+    if controller.sample_rate_hz != sample_rate_hz:
+        controller = DiscreteTF(controller.num, controller.den, sample_rate_hz)
+    cl = closed_loop(plant, controller)
     return modal_lsim(cl.A, cl.B, cl.C[:1], cl.D[:1], input_)[0]
 
 
@@ -264,7 +284,7 @@ def identify_flexible(
     -------
     SysIdResult
     """
-    rate, s = _check_rate_and_series(t_s, {"ref_m": ref_m, "base_m": base_m})
+    rate, s, filled = _check_rate_and_series(t_s, {"ref_m": ref_m, "base_m": base_m})
     ctrl = _controller_at(controller, rate)
     fix = {k: float(v) for k, v in (fix or {}).items()}
     check_keys(FLEXIBLE_KEYS, fix, "fix")
@@ -331,7 +351,9 @@ def identify_flexible(
     def modes_fn(p: PlantParams) -> list[dict]:
         return [m.as_dict() for m in _closed_loop_modes(p, ctrl, rate)]
 
-    return finish_result(prob, full, fit, free, J, s2, modes_fn)
+    result = finish_result(prob, full, fit, free, J, s2, modes_fn)
+    result.notes.extend(_gap_note(filled))
+    return result
 
 
 def identify_mass_damper(
@@ -372,7 +394,7 @@ def identify_mass_damper(
     SysIdResult
         ``identifiable`` holds ``m/k_m`` [kg·V/N] and ``b/k_m`` [N·s/m·V/N].
     """
-    rate, s = _check_rate_and_series(t_s, {"u_v": u_v, "base_m": base_m})
+    rate, s, filled = _check_rate_and_series(t_s, {"u_v": u_v, "base_m": base_m})
     ctrl = _controller_at(controller, rate)
     fix = {k: float(v) for k, v in (fix or {}).items()}
     check_keys(MASS_DAMPER_KEYS, fix, "fix")
@@ -400,7 +422,9 @@ def identify_mass_damper(
     def modes_fn(p: PlantParams) -> list[dict]:
         return [m.as_dict() for m in _closed_loop_modes(p, ctrl, rate)]
 
-    return finish_result(prob, full, fit, free, J, s2, modes_fn)
+    result = finish_result(prob, full, fit, free, J, s2, modes_fn)
+    result.notes.extend(_gap_note(filled))
+    return result
 
 
 def _mass_damper_start(u, y, rate, fix) -> dict[str, float]:

@@ -161,6 +161,18 @@ def test_frequency_constraint_is_met(ramp_run):
     assert res.fit["cost"] > free.fit["cost"]
 
 
+def test_skipped_ticks_are_filled(ramp_run):
+    # the target skips a late tick (DESIGN.md): two samples missing from the record
+    t, ref, y = ramp_run
+    keep = np.ones(t.size, dtype=bool)
+    keep[[700, 1500]] = False
+    res = identify_flexible(t[keep], ref[keep], y[keep], fix={"m_t": 1.5})
+    assert any("2 skipped tick(s)" in n for n in res.notes)
+    assert res.fit["n_samples"] == t.size
+    for k, v in TABLE2.items():
+        assert res.params[k] == pytest.approx(v, rel=0.05), k
+
+
 def test_appendix_x0_is_clipped_into_its_bounds():
     x0 = appendix_x0_clipped()
     assert x0["k_t"] == 390.0  # appendix X0 3400 > UB 390
@@ -198,7 +210,7 @@ def test_bad_inputs_name_the_field(ramp_run):
     with pytest.raises(ValidationError, match="unknown fix"):
         identify_flexible(t, ref, y, fix={"mass": 1.0})
     t_bad = t.copy()
-    t_bad[100:] += 0.01
+    t_bad[100:] += 0.0005  # half a period: not a skipped tick
     with pytest.raises(ValidationError, match="uniformly"):
         identify_flexible(t_bad, ref, y)
     with pytest.raises(ValidationError, match="base_m"):
