@@ -76,16 +76,13 @@ def plant_response(plant_d: StateSpaceModel, z: np.ndarray) -> np.ndarray:
 
 
 def controller_response(controller: DiscreteTF, z: np.ndarray) -> np.ndarray:
-    """C(z) at the complex points ``z`` [V/m] (factored: products of root distances)."""
+    """C(z) at the complex points ``z`` [V/m].
+
+    Horner on the given coefficients: they are the controller (a file's ``num`` and
+    ``den``), so this is exact up to rounding, unlike a product over computed roots.
+    """
     pts = np.atleast_1d(np.asarray(z, dtype=complex))
-    num = np.trim_zeros(np.array(controller.num, dtype=float), "f")
-    lead = num[0] if num.size else 0.0
-    out = np.full(pts.shape, complex(lead))
-    for r in np.roots(num) if num.size > 1 else ():
-        out = out * (pts - r)
-    for p in controller.poles():
-        out = out / (pts - p)
-    return out
+    return np.polyval(np.array(controller.num), pts) / np.polyval(np.array(controller.den), pts)
 
 
 def loop_response(plant_d: StateSpaceModel, controller: DiscreteTF, freq_rad_s: np.ndarray):
