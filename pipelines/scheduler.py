@@ -474,6 +474,9 @@ def serve(
         except StateError as err:  # another scheduler holds the lock: try next time
             log.warning("%s", err.message)
             result = RunOnceResult()
+        except OSError as err:  # a disk hiccup must not end the service: next pass retries
+            log.error("analysis pass failed: %s", err)
+            result = RunOnceResult()
         passes += 1
         if on_pass is not None:
             on_pass(result)
