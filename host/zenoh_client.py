@@ -388,8 +388,11 @@ class ZenohClient:
             else:
                 pending.error = reply.err.payload.to_bytes()
 
+        started_s = time.monotonic()
+
         def on_done() -> None:  # zenoh thread: all replies in (or timed out)
-            self._post(_resolve, pending, key)
+            waited_s = time.monotonic() - started_s
+            self._post(_resolve, pending, key, waited_s >= 0.9 * timeout_s, timeout_s)
 
         session.get(
             key,
@@ -404,7 +407,7 @@ class ZenohClient:
             raise LsctlTimeoutError(f"no reply on {key} within {timeout_s:g} s") from err
 
 
-def _resolve(pending: _Pending, key: str) -> None:
+def _resolve(pending: _Pending, key: str, timed_out: bool, timeout_s: float) -> None:
     if pending.future.done():
         return
     if pending.chunks:
@@ -412,12 +415,26 @@ def _resolve(pending: _Pending, key: str) -> None:
     elif pending.error is not None:
         text = pending.error.decode("utf-8", "replace")
         try:
-            wire.decode_reply(pending.error)
-        except LsctlError as err:
-            pending.future.set_exception(err)
-            return
-        pending.future.set_exception(LsctlError(f"error reply on {key}: {text}"))
-    else:
+            data = wire.decode_json(pending.error)
+        except ValidationError:
+            data = None
+        if isinstance(data, dict) and "ok" in data:  # the target's error reply
+            try:
+                wire.decode_reply(pending.error)
+            except LsctlError as err:
+                pending.future.set_exception(err)
+                return
+        if timed_out or text.strip().lower() == "timeout":
+            pending.future.set_exception(
+                LsctlTimeoutError(f"no reply on {key} within {timeout_s:g} s", field="target")
+            )
+        else:
+            pending.future.set_exception(LsctlError(f"error reply on {key}: {text[:200]}"))
+    elif timed_out:  # a queryable took the query and did not answer in time
+        pending.future.set_exception(
+            LsctlTimeoutError(f"no reply on {key} within {timeout_s:g} s", field="target")
+        )
+    else:  # nothing answers on this key: the target is gone
         pending.future.set_exception(
             StateError(f"no reply on {key}: the target is not reachable", field="target")
         )
