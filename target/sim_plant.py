@@ -181,7 +181,6 @@ class SimPlant:
         self.k_t = true["k_t"]
         self.k_m = true["k_m"]
         self.tip_mass_kg = self.sim.tip_mass_kg or plant.params["m_t"]
-        self._tip_mass_default_kg = self.tip_mass_kg
         sup = self.sim.support
         if sup is not None:
             w = 2.0 * math.pi * sup.freq_hz
