@@ -106,6 +106,7 @@ class _Move:
     stop_v_m_s: float = 0.0
     stop_done_s: float = math.inf
     host_deadline_s: float = math.inf
+    wall_start_s: float = 0.0  # time.monotonic() at the start (virtual-clock speed)
 
 
 class Loop:
@@ -302,6 +303,7 @@ class Loop:
             arrive_s=arrive,
             end_s=arrive + cmd.dwell_s,
             prev_raw_m=ms.start_m,
+            wall_start_s=time.monotonic(),
         )
         if cmd.host_id is not None and not ms.host_alive:
             self.move.host_deadline_s = self.t_s + self.active.limits_file.watchdog.timeout_s
@@ -391,6 +393,8 @@ class Loop:
             "state": state,
             "reason": reason,
             "t_end_s": self.t_s,
+            "duration_s": (self.written - mv.start_tick) * self.period_s,
+            "wall_s": time.monotonic() - mv.wall_start_s,
         }
         self._event("event", {"t_s": self.t_s, "type": "move_end", **self.last_move})
         self.recording_until_s = self.t_s  # the dwell is part of the move
