@@ -280,6 +280,11 @@ def predict_run(
     )
 
 
+def _length(x_m: float) -> str:
+    """A length for a title: µm when small, mm otherwise."""
+    return f"{x_m * 1e6:.3g} µm" if abs(x_m) < 1e-3 else f"{x_m * 1e3:.3g} mm"
+
+
 def plot_prediction(pred: Prediction, path: str | Path) -> Path:
     """Three stacked panels (position, voltage, tip deflection), measured vs predicted; PNG."""
     import matplotlib
@@ -298,7 +303,7 @@ def plot_prediction(pred: Prediction, path: str | Path) -> Path:
     ax.set_ylabel("position [m]")
     ax.set_title(
         f"run {pred.run_id}: plant {pred.plant_name}, controller {pred.controller_name} "
-        f"(base error rms {e['rms'] * 1e6:.3g} µm, max {e['max'] * 1e6:.3g} µm)",
+        f"(base error rms {_length(e['rms'])}, max {_length(e['max'])})",
         fontsize=9,
     )
     ax.legend(loc="lower right", fontsize=8)
@@ -313,7 +318,7 @@ def plot_prediction(pred: Prediction, path: str | Path) -> Path:
     if "deflection_m" in pred.measured:
         ax.plot(t, pred.measured["deflection_m"] * 1e3, "r", lw=2, label="tip − base (data)")
         e = pred.errors["deflection_m"]
-        ax.set_title(f"error rms {e['rms'] * 1e6:.3g} µm, max {e['max'] * 1e6:.3g} µm", fontsize=9)
+        ax.set_title(f"error rms {_length(e['rms'])}, max {_length(e['max'])}", fontsize=9)
     ax.plot(t, pred.predicted["deflection_m"] * 1e3, "b--", lw=1.5, label="tip − base (model)")
     ax.set_ylabel("tip deflection [mm]")
     ax.set_xlabel("time [s]")
