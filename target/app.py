@@ -59,7 +59,7 @@ def _load_plant(path: Path | None):
     return load_document(Path(path).read_text(), "plant")
 
 
-def _recording(run_dir: Path) -> tuple[Any, Any, list[str]]:
+def _recording(run_dir: Path, fsync: bool) -> tuple[Any, Any, list[str]]:
     """Recorder, run index and the runs recovered at start-up (None if not installed)."""
     try:
         from target.recorder import Recorder
@@ -68,7 +68,7 @@ def _recording(run_dir: Path) -> tuple[Any, Any, list[str]]:
         return None, None, []
     index = RunIndex(run_dir)
     recovered = index.recover_incomplete()
-    return Recorder(run_dir), index, recovered
+    return Recorder(run_dir, fsync=fsync), index, recovered
 
 
 def run(cfg: TargetConfig, stop: threading.Event | None = None) -> int:
@@ -108,7 +108,8 @@ def run(cfg: TargetConfig, stop: threading.Event | None = None) -> int:
         encoder_max_speed_m_s=cfg.encoder_max_speed_m_s,
         post_fault_record_s=cfg.post_fault_record_s,
     )
-    recorder, index, recovered = _recording(run_dir)
+    fsync = cfg.record_fsync if cfg.record_fsync is not None else not cfg.virtual_clock
+    recorder, index, recovered = _recording(run_dir, fsync)
     info = {"recovered_runs": recovered, "driver": cfg.driver}
     service = TargetService(loop, cfg, recorder, index, info)
     try:

@@ -60,6 +60,9 @@ class TargetConfig(BaseModel):
     status_period_s: Annotated[float, Field(gt=0, le=10)] = 0.1
     post_fault_record_s: Annotated[float, Field(ge=0, le=10)] = 0.5
     lease_ms: Annotated[int, Field(ge=100, le=60000)] = 1000
+    # fsync run files at each flush (survives a power cut, not only a crash of the
+    # process); null: on real time, not on the virtual clock (a simulation).
+    record_fsync: bool | None = None
     # How often another Python thread must hand the GIL back [µs]: the default 5 ms
     # would make the loop wait that long behind the publisher or the recorder.
     switch_interval_us: Annotated[float, Field(ge=10, le=5000)] = 50.0

@@ -59,6 +59,7 @@ __all__ = ["MAX_CHUNK_BYTES", "TargetService", "make_run_id", "zenoh_config"]
 MAX_CHUNK_BYTES = 1 << 20
 
 _REC = FLAG_BITS["recording"]
+_REC_HIGH = 400  # recorder batches queued before the virtual clock is held back
 
 
 def zenoh_config(listen: str | None, connect: list[str], lease_ms: int = 1000):
@@ -408,6 +409,7 @@ class TargetService:
         period = self.cfg.telemetry_period_s
         while not self._stop.wait(period):
             try:
+                self._wait_for_recorder()
                 self._drain()
                 now = time.monotonic()
                 if now >= next_status:
@@ -421,6 +423,15 @@ class TargetService:
             self._status_pub.put(encode_json(self.status()))
         except Exception as err:
             self.info["publisher_error"] = f"{type(err).__name__}: {err}"
+
+    def _wait_for_recorder(self) -> None:
+        """Virtual clock only: hold off while the recorder is far behind, so that the
+        loop (which waits for this thread through the ring) never outruns the
+        recorder's queue and a simulated run is never recorded with gaps."""
+        if not self.loop.virtual or self.recorder is None:
+            return
+        while not self._stop.is_set() and self.recorder.status()["queue_depth"] > _REC_HIGH:
+            time.sleep(0.005)
 
     def _drain(self) -> None:
         loop = self.loop

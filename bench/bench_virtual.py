@@ -1,0 +1,113 @@
+"""Virtual clock: simulated seconds per wall second of the full loop path with recording.
+
+A ``python -m target --virtual-clock`` process (sim stage, seed PD and the
+seed's ZV*ZVD shaper deployed) runs the seed's shaped ramp move back and forth;
+each run is recorded to MCAP and streamed as telemetry to a subscriber here.
+Two figures per move: the loop's own (ticks of the move / wall time between
+its first and last tick, ``last_move.wall_s``) and end to end (simulated time /
+wall time from the move command until its run file is closed). For scale, the
+same loop in-process without Zenoh or recording, and the sim driver alone.
+Goal: >= 200x real time.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from pathlib import Path
+
+from bench._target import Collector, target_session
+from common.wire import telemetry_key
+
+__all__ = ["run"]
+
+REPO = Path(__file__).resolve().parents[1]
+MOVES = 6
+
+
+def _in_process_x(seconds: float = 20.0) -> dict:
+    """Loop + sim without threads, Zenoh or recording; and the sim driver alone."""
+    from common.profiles import make_profile
+    from common.schemas import DeployCommand, MoveCommand, load_document
+    from target.clock import VirtualClock
+    from target.deployment import build_active, default_active
+    from target.drivers import get_driver
+    from target.loop import Loop, MoveStart
+
+    shaper = load_document((REPO / "examples" / "pickplace.yaml").read_text())
+    driver = get_driver("sim")
+    driver.open(1000.0)
+    active = build_active(default_active(1000.0), DeployCommand(shaper=shaper), 1000.0)
+    loop = Loop(driver, VirtualClock(1e-3), active, stage_id="b", rate_hz=1000.0)
+    loop.configure()
+    loop.activate()
+    cmd = MoveCommand(
+        move_id="v", position_m=1.0, velocity_m_s=1.0 / (seconds - 4), shaper="pickplace"
+    )
+    ms = MoveStart(cmd, "r", make_profile(cmd, 0.0, active.limits_file), 0.0, {}, 1)
+    loop.start_move(ms)
+    t0 = time.perf_counter()
+    n = 0
+    while loop.busy():
+        loop.clock.wait_next()
+        loop.tick(0.0)
+        loop.consumed = loop.written
+        n += 1
+    loop_x = n / 1000.0 / (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    for i in range(20000):
+        driver.read()
+        driver.write(0.5 if i & 1 else -0.5)
+    sim_us = (time.perf_counter() - t0) / 20000 * 1e6
+    driver.close()
+    return {"loop_only_x": loop_x, "sim_driver_us_per_tick": sim_us}
+
+
+def run() -> dict:
+    """Simulated seconds per wall second, loop and end to end, with recording."""
+    loop_x, e2e_x = [], []
+    with target_session(virtual=True, stage_id="benchvirt") as ts:
+        col = Collector()
+        sub = ts.subscribe(telemetry_key(ts.stage_id), col)
+        time.sleep(0.5)
+        shaper = (REPO / "examples" / "pickplace.yaml").read_text()
+        import yaml
+
+        ts.call("deploy", {"shaper": yaml.safe_load(shaper)})
+        for k in range(MOVES):
+            t0 = time.monotonic()
+            ts.call(
+                "move",
+                {"move_id": f"v{k}", "position_m": float((k + 1) % 2), "shaper": "pickplace"},
+            )
+            st = ts.wait_move(f"v{k}", poll_s=0.002)
+            wall = time.monotonic() - t0
+            last = st["last_move"]
+            loop_x.append(last["duration_s"] / last["wall_s"])
+            e2e_x.append(last["duration_s"] / wall)
+        time.sleep(0.3)
+        sub.undeclare()
+        samples, _ = col.take()
+        recorder = st["recorder"]
+    inproc = _in_process_x()
+    result = {
+        "moves": MOVES,
+        "simulated_s_per_move": last["duration_s"],
+        "loop_x_median": statistics.median(loop_x),
+        "end_to_end_x_median": statistics.median(e2e_x),
+        "loop_x": loop_x,
+        "end_to_end_x": e2e_x,
+        "telemetry_samples": len(samples),
+        "recorder_samples_written": recorder.get("samples_written"),
+        "recorder_dropped": recorder.get("dropped_samples"),
+        **inproc,
+        "goal_200x": statistics.median(e2e_x) >= 200.0,
+    }
+    result["summary"] = (
+        f"virtual clock, seed shaped move with recording + telemetry: loop "
+        f"{result['loop_x_median']:.0f}x, end to end {result['end_to_end_x_median']:.0f}x real "
+        f"time (median of {MOVES}); in-process loop without Zenoh/recording "
+        f"{inproc['loop_only_x']:.0f}x; sim driver alone {inproc['sim_driver_us_per_tick']:.1f} "
+        f"us/tick"
+    )
+    return result
