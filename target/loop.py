@@ -106,6 +106,7 @@ class _Move:
     stop_v_m_s: float = 0.0
     stop_done_s: float = math.inf
     host_deadline_s: float = math.inf
+    position_at: Any = None  # the profile's position_at, looked up once
     wall_start_s: float = 0.0  # time.monotonic() at the start (virtual-clock speed)
 
 
@@ -303,6 +304,7 @@ class Loop:
             arrive_s=arrive,
             end_s=arrive + cmd.dwell_s,
             prev_raw_m=ms.start_m,
+            position_at=ms.profile.position_at,
             wall_start_s=time.monotonic(),
         )
         if cmd.host_id is not None and not ms.host_alive:
@@ -465,19 +467,27 @@ class Loop:
         state = lc.state
         mv = self.move
         if state is State.ACTIVE:
+            active = self.active
             if mv is not None:
                 rel = (seq - mv.start_tick) * self.period_s
-                ref_raw, f = self._reference(mv, rel)
-                flags |= f
+                if mv.stopping:
+                    ref_raw, f = self._reference(mv, rel)
+                    flags |= f
+                else:
+                    ref_raw = mv.position_at(rel)
+                    mv.prev_raw_m = ref_raw
+                    if rel < mv.arrive_s:
+                        flags |= _F_MOVING
                 if mv.shaped:
-                    ref = self.active.shaper.step(ref_raw)
+                    ref = active.shaper.step(ref_raw)
                     flags |= _F_SHAPED
                 else:
                     ref = ref_raw
             err = ref - base
-            u_c = self.active.controller.step(err)
+            ctl = active.controller
+            u_c = ctl.step(err)
             u = safety.clamp(u_c)
-            if u != u_c or self.active.controller.saturated:
+            if u != u_c or ctl.saturated:
                 flags |= _F_SAT
             if not code:
                 code = safety.check_following(err)
@@ -505,7 +515,9 @@ class Loop:
                 flags |= _F_REC
             else:
                 self.recording = False
-                self._event("run_end", {"complete": True, "reason": ""})
+                last = self.last_move or {}
+                done = last.get("state") == "done"
+                self._event("run_end", {"complete": done, "reason": last.get("reason", "")})
         if self.virtual:
             tet_us = late_us = 0.0
         else:
