@@ -6,11 +6,12 @@ second) from synthetic but plausible signals: repeated 1 m ramps, a lagging
 base quantised to 1 µm, a decaying tip oscillation, a noisy accelerometer.
 
 Measured: ``pipelines.io.load_mcap`` (the ``/batch`` channel) over the whole hour,
-median of repeats, seconds and samples per second; checked bit-exact against
-what was recorded. Baseline in the same run and file: reading the viewable
-per-tick ``/samples`` JSON channel (``load_mcap(..., channel="samples")``) — on
-the first 60 s only, extrapolated linearly to the hour (it is ~3.6 M JSON
-messages; the extrapolation is stated in the result).
+median of repeats, seconds and samples per second, and the CPU time of one load
+(all threads; less sensitive than wall time to other load on the 2 shared
+cores); checked bit-exact against what was recorded. Baseline in the same run
+and file: reading the viewable per-tick ``/samples`` JSON channel
+(``load_mcap(..., channel="samples")``) on the first 60 s only, extrapolated
+linearly to the hour (it is ~3.6 M JSON messages; the result says so).
 
 Target (issue 5): ≤ 2 s for the hour.
 """
@@ -35,7 +36,7 @@ RATE_HZ = 1000.0
 DURATION_S = 3600.0
 BATCH = 50  # samples per /batch message (~50 ms of telemetry)
 SLICE_S = 60.0  # the /samples baseline reads this much and is extrapolated
-REPEATS = 5
+REPEATS = 7
 BASELINE_REPEATS = 3
 TARGET_S = 2.0
 
@@ -101,6 +102,9 @@ def run() -> dict:
         )
         del loaded
         ours = summarize(time_repeats(lambda: load_mcap(path), REPEATS))
+        cpu0 = time.process_time()
+        load_mcap(path)
+        load_cpu_s = time.process_time() - cpu0  # all threads; robust to other load
 
         sliced = len(load_mcap(path, channel="samples", max_duration_s=SLICE_S).samples)
         slice_times = time_repeats(
@@ -122,6 +126,7 @@ def run() -> dict:
         "load_s": ours,
         "load_median_s": median_s,
         "samples_per_s": n / median_s,
+        "load_cpu_s": load_cpu_s,
         "bit_exact": exact,
         "baseline": {
             "what": "per-tick JSON /samples channel of the same file via load_mcap(channel="
@@ -138,7 +143,8 @@ def run() -> dict:
     }
     result["summary"] = (
         f"one hour at 1 kHz ({n} samples, {size_bytes / 1e6:.0f} MB): load /batch "
-        f"{median_s:.2f} s median ({n / median_s / 1e6:.1f} M samples/s, bit-exact {exact}); "
+        f"{median_s:.2f} s median, min {ours['min']:.2f} s, CPU {load_cpu_s:.2f} s "
+        f"({n / median_s / 1e6:.1f} M samples/s, bit-exact {exact}); "
         f"/samples JSON {baseline_hour_s:.1f} s (60 s slice extrapolated) -> "
         f"{result['ratio_vs_samples_channel']:.0f}x faster; target <= {TARGET_S} s: "
         f"{'met' if result['meets_target'] else 'MISSED'}\n"
