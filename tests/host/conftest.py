@@ -41,15 +41,15 @@ def kill_stack(stack: LocalStack) -> None:
     stack.stop()
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LocalStack]:
-    """One target + host shared by the tests of a module."""
+    """One target + host shared by the tests that leave it ACTIVE and online."""
     s = start_stack(tmp_path_factory.mktemp("stack"))
     yield s
     kill_stack(s)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def client(stack: LocalStack) -> Iterator[HostClient]:
     """An authenticated client of the module's host."""
     with HostClient(stack.base_url, TOKEN, timeout_s=30.0) as c:

@@ -17,7 +17,7 @@ from tests.host.conftest import EXAMPLES, TOKEN
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def run(stack):
     runner = CliRunner()
     env = {"LSCTL_HOST": stack.base_url, "LSCTL_TOKEN": TOKEN}
