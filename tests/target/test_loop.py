@@ -162,3 +162,24 @@ def test_virtual_clock_runs_are_bit_identical(tmp_path):
     assert np.all(a["tet_us"] == 0) and np.all(a["late_us"] == 0)
     # ...and not trivially so: the accelerometer noise and the motion are in there
     assert np.std(a["accel_v"]) > 0 and a["tip_m"].max() > 0.99
+
+
+def test_stop_is_a_controlled_stop(sim_loop):
+    loop = sim_loop(shaper=load_example("pickplace.yaml"))
+    loop.start_move(plan_move(loop, position_m=1.0, dwell_s=1.0, shaper="pickplace"))
+    run_ticks(loop, 400)
+    assert loop.stop_move()["stopped"] is True
+    run_ticks(loop)
+    s = loop_samples(loop)
+    assert loop.last_move["state"] == "aborted"
+    assert loop.lifecycle.state is State.ACTIVE and loop.driver.enabled
+    # From 1 m/s at 20 m/s^2 (LimitsFile.accel_max_m_s2) the raw reference stops
+    # within v^2 / 2a = 0.025 m of where it was (0.399 m at tick 399), then holds.
+    raw = s["ref_raw_m"]
+    assert raw[399] == pytest.approx(0.399)
+    assert raw[-1] == pytest.approx(0.399 + 0.025, abs=0.002)
+    assert np.all(np.diff(raw) >= -1e-12)
+    # the shaped reference settles there one shaper duration later; the stage holds it
+    assert s["ref_m"][-1] == pytest.approx(raw[-1], abs=1e-9)
+    assert loop.hold_m == pytest.approx(raw[-1], abs=1e-9)
+    assert loop.stop_move()["stopped"] is False  # nothing left to stop

@@ -223,3 +223,33 @@ def test_kill9_during_a_move_loses_at_most_the_last_second(tmp_path):
     # ...and what is kept is exactly what was streamed
     n = len(samples)
     assert samples.tobytes() == recorded[:n].tobytes()
+
+
+def test_runs_ack_and_chunk_errors(target, tmp_path):
+    _tp, client = target
+    started = client.call("move", {"move_id": "a1", "position_m": 0.1, "dwell_s": 0.2})
+    client.wait_move("a1")
+    run_id = started["run_id"]
+    listing = {r["run_id"]: r for r in client.call("runs")["runs"]}
+    assert listing[run_id]["complete"] is True and listing[run_id]["move_id"] == "a1"
+    fetch_run(client, run_id, tmp_path / "a1.mcap", chunk=4096)  # many small chunks
+    replies = list(
+        client.session.get(
+            f"lsctl/t1/runs/{run_id}", payload=encode_json({"offset": 0, "length": 2 << 20})
+        )
+    )
+    err = json.loads(replies[0].err.payload.to_bytes())
+    assert err["error"]["type"] == "ValidationError" and "length" in err["error"]["message"]
+    assert client.call("ack", {"run_id": run_id})["run_id"] == run_id
+    assert run_id not in {r["run_id"] for r in client.call("runs")["runs"]}
+
+
+def test_lsctl_target_execs_python_m_target():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    lsctl = Path(sys.executable).with_name("lsctl")
+    out = subprocess.run([str(lsctl), "target", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0
+    assert "python -m target" in out.stdout and "--virtual-clock" in out.stdout
