@@ -29,7 +29,13 @@ from pathlib import Path
 from typing import Any
 
 from common import wire
-from common.errors import LsctlError, LsctlTimeoutError, NotFoundError, ValidationError
+from common.errors import (
+    LsctlError,
+    LsctlTimeoutError,
+    NotFoundError,
+    StateError,
+    ValidationError,
+)
 from host.zenoh_client import ZenohClient
 
 __all__ = ["CHUNK_BYTES", "REPORT_FILES", "RunStore"]
@@ -221,6 +227,14 @@ class RunStore:
                 )
             if entry.get("complete") and entry.get("sha256"):
                 return entry
+            reason = str(entry.get("reason") or "")
+            if reason and not reason.startswith("being written"):
+                # Closed as not complete (an aborted or failed move): it stays on the target.
+                raise StateError(
+                    f"run {run_id!r} on {stage!r} is not complete ({reason}); it stays "
+                    "on the target",
+                    field="run_id",
+                )
             if time.monotonic() >= deadline:
                 raise LsctlTimeoutError(
                     f"run {run_id!r} on {stage!r} not complete within {wait_s:g} s"

@@ -165,6 +165,9 @@ def test_stop_aborts_a_move_and_estop_reset(client):
     client.stop()
     rec = client.wait_move(started["id"], timeout_s=30)
     assert rec["state"] == "aborted", rec
+    assert "stop" in rec["reason"]
+    # An aborted move's run is either pulled or, closed as not complete, left on the target.
+    assert rec["run_stored"] or "not complete" in rec["run_error"], rec
     client.estop()
     assert client.status()["state"] == "FAULT"
     from common.errors import StateError
