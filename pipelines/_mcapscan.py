@@ -217,15 +217,11 @@ def read_batches(f, summary: Summary) -> tuple[pd.DataFrame, list[dict]]:
 
 
 class _Columns:
-    """Final column arrays, filled block by block: one float64 2-D block plus the rest."""
+    """Final column arrays (one contiguous array per field), filled block by block."""
 
     def __init__(self, capacity: int) -> None:
-        self.floats = [n for n in SAMPLE_FIELDS if SAMPLE_DTYPE.fields[n][0] == np.float64]
-        self.block = np.empty((len(self.floats), capacity), dtype=np.float64)
-        self.others = {
-            n: np.empty(capacity, dtype=SAMPLE_DTYPE.fields[n][0])
-            for n in SAMPLE_FIELDS
-            if n not in self.floats
+        self.columns = {
+            n: np.empty(capacity, dtype=SAMPLE_DTYPE.fields[n][0]) for n in SAMPLE_FIELDS
         }
         self.count = 0
 
@@ -234,21 +230,15 @@ class _Columns:
             return
         samples = np.frombuffer(b"".join(bodies), dtype=SAMPLE_DTYPE)
         start, stop = self.count, self.count + len(samples)
-        if stop > self.block.shape[1]:
+        if stop > len(self.columns["seq"]):
             raise ValidationError("more samples than the chunks' sizes allow (corrupt index)")
-        for row, name in enumerate(self.floats):
-            self.block[row, start:stop] = samples[name]
-        for name, column in self.others.items():
+        for name, column in self.columns.items():
             column[start:stop] = samples[name]
         self.count = stop
 
     def frame(self) -> pd.DataFrame:
-        n = self.count
-        frame = pd.DataFrame(self.block[:, :n].T, columns=self.floats, copy=False)
-        for loc, name in enumerate(SAMPLE_FIELDS):
-            if name in self.others:
-                frame.insert(loc, name, self.others[name][:n])
-        return frame
+        # copy=False keeps each column as its own block: no consolidation copy.
+        return pd.DataFrame({n: c[: self.count] for n, c in self.columns.items()}, copy=False)
 
 
 def _prefetched(pool, fd: int, groups, depth: int = 4):
