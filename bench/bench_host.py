@@ -13,7 +13,9 @@ target's telemetry with its own Zenoh session.
    and ``late_us``, and the target's status gives the clock's start
    ``t0_monotonic_s`` on this machine's monotonic clock, so the tick ran at
    ``t0 + t_s + late``. Reported: p50 / p99 / max [ms] and, for reference, the
-   HTTP round trip of the 202 reply. Target (issue 4): p99 ≤ 10 ms.
+   HTTP round trip of the 202 reply. Baseline in the same run, interleaved: the
+   same move sent as ``cmd/move`` straight over Zenoh from this process (what the
+   host adds is HTTP, validation and the tracker). Target (issue 4): p99 ≤ 10 ms.
 2. Throughput: 50 concurrent asyncio clients (50 keep-alive HTTP/1.1
    connections, a minimal client) call ``GET /status`` (a Zenoh query to the target per request)
    for a fixed time, then ``GET /health`` (no Zenoh) the same way, alternating
@@ -76,10 +78,52 @@ def _telemetry_listener(endpoint: str, stage: str):
     return session, sub, ticks, lock
 
 
+def _first_tick(ticks: dict, lock: threading.Lock, tick: int | None) -> float | None:
+    """Target-clock run time [s since t0] of tick ``tick``, once its telemetry is in."""
+    deadline = time.monotonic() + 1.0
+    while tick is not None:
+        with lock:
+            ran = ticks.get(tick)
+        if ran is not None or time.monotonic() > deadline:
+            return ran
+        time.sleep(0.01)
+    return None
+
+
+def _direct_move(session, stage: str, goal: float, n: int) -> tuple[float, int | None]:
+    """Baseline: ``cmd/move`` straight over Zenoh from this process, then wait for its end.
+
+    Returns the monotonic send time and the target's ``start_tick``.
+    """
+    from common.schemas import MoveCommand
+    from common.wire import cmd_key, decode_reply, encode_json
+
+    cmd = MoveCommand(
+        position_m=goal,
+        velocity_m_s=1.0,
+        dwell_s=0.0,
+        tag="bench-direct",
+        move_id=f"d{n}x{secrets.token_hex(3)}",
+    )
+    payload = encode_json(cmd.model_dump(mode="json"))
+    t_send = time.monotonic()
+    replies = list(session.get(cmd_key(stage, "move"), payload=payload, timeout=5.0))
+    result = decode_reply(replies[0].ok.payload.to_bytes())
+    while True:
+        st = decode_reply(
+            next(
+                iter(session.get(cmd_key(stage, "status"), payload=b"{}", timeout=5.0))
+            ).ok.payload.to_bytes()
+        )
+        if st.get("move") is None and (st.get("last_move") or {}).get("move_id") == cmd.move_id:
+            return t_send, result.get("start_tick")
+        time.sleep(0.005)
+
+
 def _move_latency(base_url: str, token: str, endpoint: str, stage: str) -> dict:
     session, _sub, ticks, lock = _telemetry_listener(endpoint, stage)
     auth = {"Authorization": f"Bearer {token}"}
-    lat_ms, rtt_ms, missing = [], [], 0
+    lat_ms, rtt_ms, direct_ms, missing = [], [], [], 0
     try:
         with httpx.Client(base_url=base_url, timeout=30.0) as http:
             status = http.get("/status").json()
@@ -105,30 +149,38 @@ def _move_latency(base_url: str, token: str, endpoint: str, stage: str) -> dict:
                     )
                 pos = goal
                 rtt_ms.append((t_reply - t_post) * 1e3)
-                tick = rec.get("start_tick")
-                deadline = time.monotonic() + 1.0
-                while True:
-                    with lock:
-                        ran = ticks.get(tick)
-                    if ran is not None or time.monotonic() > deadline:
-                        break
-                    time.sleep(0.01)
+                ran = _first_tick(ticks, lock, rec.get("start_tick"))
                 if ran is None:
                     missing += 1
-                    continue
-                lat_ms.append((t0 + ran - t_post) * 1e3)
+                else:
+                    lat_ms.append((t0 + ran - t_post) * 1e3)
+                if i % 2 == 1:  # the baseline, interleaved so both see the same load
+                    goal = pos + 0.001
+                    t_send, tick = _direct_move(session, stage, goal, i)
+                    ran = _first_tick(ticks, lock, tick)
+                    if ran is not None:
+                        direct_ms.append((t0 + ran - t_send) * 1e3)
+                    goal = pos
+                    t_send, tick = _direct_move(session, stage, goal, i + MOVES)
     finally:
         session.close()
+
+    def stats(xs: list[float]) -> dict:
+        return {
+            "p50": percentile(xs, 50),
+            "p99": percentile(xs, 99),
+            "max": max(xs) if xs else float("nan"),
+            "min": min(xs) if xs else float("nan"),
+            "n": len(xs),
+        }
+
     return {
         "moves": MOVES,
         "measured": len(lat_ms),
         "missing_ticks": missing,
-        "first_tick_ms": {
-            "p50": percentile(lat_ms, 50),
-            "p99": percentile(lat_ms, 99),
-            "max": max(lat_ms) if lat_ms else float("nan"),
-            "min": min(lat_ms) if lat_ms else float("nan"),
-        },
+        "first_tick_ms": stats(lat_ms),
+        "direct_zenoh_first_tick_ms": stats(direct_ms),
+        "host_over_direct_p50": percentile(lat_ms, 50) / percentile(direct_ms, 50),
         "http_202_ms": {"p50": percentile(rtt_ms, 50), "p99": percentile(rtt_ms, 99)},
         "target_p99_ms": TARGET_P99_MS,
         "meets_target": bool(lat_ms) and percentile(lat_ms, 99) <= TARGET_P99_MS,
@@ -214,7 +266,10 @@ def run() -> dict:
         f"POST /moves -> first tick: p50 {fl['p50']:.2f} ms, p99 {fl['p99']:.2f} ms, "
         f"max {fl['max']:.2f} ms over {moves['measured']} moves "
         f"(target p99 <= {TARGET_P99_MS:g} ms: {'met' if moves['meets_target'] else 'NOT met'}); "
-        f"202 reply p50 {moves['http_202_ms']['p50']:.2f} ms\n"
+        f"202 reply p50 {moves['http_202_ms']['p50']:.2f} ms; baseline cmd/move straight over "
+        f"Zenoh: p50 {moves['direct_zenoh_first_tick_ms']['p50']:.2f} ms, p99 "
+        f"{moves['direct_zenoh_first_tick_ms']['p99']:.2f} ms (host / direct p50 = "
+        f"{moves['host_over_direct_p50']:.2f})\n"
         f"{CLIENTS} clients: GET /status {load['status']['rps']:.0f} req/s "
         f"(p50 {load['status']['p50_ms']:.1f} ms, p99 {load['status']['p99_ms']:.1f} ms), "
         f"GET /health {load['health']['rps']:.0f} req/s (p50 {load['health']['p50_ms']:.1f} ms, "
