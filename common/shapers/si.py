@@ -41,7 +41,8 @@ def _candidates(zeta: float, v_tol: float):
     yield zv(f, zeta)
     yield ei(f, zeta, v_tol)
     yield two_hump_ei(f, zeta, v_tol)
-    yield three_hump_ei(f, zeta, v_tol)
+    if zeta <= METHODS["3hump-ei"].zeta_max:  # its solution is not continuous beyond
+        yield three_hump_ei(f, zeta, v_tol)
     base = zv(f, zeta)
     seq = convolve(base, base, base, base)
     for _ in range(8):  # up to ZV^12: covers high/low = 3 at V_tol = 5 %
