@@ -56,6 +56,19 @@ def validate_name(name: str, field: str = "name") -> str:
     return name
 
 
+class _NoAliasLoader(yaml.SafeLoader):
+    """Safe loader that refuses aliases: no file of ours needs them, and a few
+    nested aliases ("billion laughs") make validation walk an exponential tree."""
+
+    def compose_node(self, parent, index):  # type: ignore[no-untyped-def]
+        if self.check_event(yaml.AliasEvent):
+            mark = self.peek_event().start_mark
+            raise yaml.composer.ComposerError(
+                None, None, "YAML aliases (*name) are not accepted", mark
+            )
+        return super().compose_node(parent, index)
+
+
 def parse_upload(body: bytes, kind: str) -> FileModel:
     """Validate an uploaded YAML or JSON document of ``kind``.
 
@@ -72,9 +85,11 @@ def parse_upload(body: bytes, kind: str) -> FileModel:
     except UnicodeDecodeError as err:
         raise ValidationError(f"body is not UTF-8 text: {err}", field="body") from err
     try:
-        docs = [d for d in yaml.safe_load_all(text) if d is not None]
+        docs = [d for d in yaml.load_all(text, Loader=_NoAliasLoader) if d is not None]
     except yaml.YAMLError as err:
         raise ValidationError(f"body is not valid YAML or JSON: {err}", field="body") from err
+    except RecursionError as err:
+        raise ValidationError("body is nested too deeply", field="body") from err
     if len(docs) != 1:
         raise ValidationError(
             f"body must hold exactly one {kind} document, found {len(docs)}", field="body"

@@ -35,6 +35,8 @@ def test_json_upload_without_kind(tmp_path):
         (b"- 1\n- 2\n", "plant", ["mapping"]),
         ((EXAMPLES / "seed-pd.yaml").read_bytes(), "shaper", ["kind"]),
         (b"kind: controller\nname: c\nnum: [1]\nden: [1]\nextra: 1\n", "controller", ["extra"]),
+        (b"a: &x [1, 2]\nb: [*x, *x, *x]\n", "plant", ["aliases"]),  # "billion laughs"
+        (b"[" * 5000 + b"]" * 5000, "plant", ["nested"]),
     ],
 )
 def test_bad_uploads(body, kind, words):
