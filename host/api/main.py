@@ -18,6 +18,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from common import __version__
 from common.errors import (
@@ -139,6 +140,30 @@ def create_app(settings: Settings) -> FastAPI:
     @app.exception_handler(RequestValidationError)
     async def _bad_request(_request: Request, err: RequestValidationError) -> JSONResponse:
         return JSONResponse({"detail": _request_error(err)}, status_code=422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(_request: Request, err: StarletteHTTPException) -> JSONResponse:
+        detail = err.detail
+        if not isinstance(detail, dict):
+            text = str(detail)
+            field = "body" if "body" in text.lower() else None
+            detail = {"type": "HTTPError", "message": text, "field": field}
+        return JSONResponse(
+            {"detail": detail}, status_code=err.status_code, headers=getattr(err, "headers", None)
+        )
+
+    @app.exception_handler(RecursionError)
+    async def _too_deep(_request: Request, _err: RecursionError) -> JSONResponse:
+        return JSONResponse(
+            {
+                "detail": {
+                    "type": "ValidationError",
+                    "message": "body is nested too deeply",
+                    "field": "body",
+                }
+            },
+            status_code=422,
+        )
 
     @app.exception_handler(Exception)
     async def _unexpected(_request: Request, err: Exception) -> JSONResponse:
