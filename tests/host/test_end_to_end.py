@@ -213,3 +213,25 @@ def test_report_written_by_the_pipeline_is_served(stack, client):
     page = httpx.get(f"{stack.base_url}/runs/{run_id}/report")
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
     assert "<html" in page.text.lower()
+
+
+def test_move_deploys_its_shaper_first_and_acked_runs_leave_the_target(stack, client):
+    client.upload("shaper", (EXAMPLES / "pickplace.yaml").read_text())
+    client.deploy(clear_shaper=True)
+    assert client.status()["active"]["shaper"] is None
+    pos = client.status()["position_m"]
+    rec = client.move(pos + 0.05, shaper="pickplace", **SHORT_MOVE)
+    assert rec["state"] == "done" and rec["run_stored"], rec
+    assert client.status()["active"]["shaper"] == "pickplace"
+    # The MCAP's move_start says the move ran through the shaper.
+    path = stack.config.data_dir / "host" / "runs" / f"{rec['run_id']}.mcap"
+    with open(path, "rb") as f:
+        starts = [
+            json.loads(m.data)
+            for _s, _c, m in make_reader(f).iter_messages(topics=["/events"])
+            if json.loads(m.data)["type"] == "move_start"
+        ]
+    assert starts[0]["shaped"] is True
+    # After the verified pull the host acked: the target deleted its copy.
+    target_runs = stack.config.data_dir / "target" / "runs"
+    assert not list(target_runs.glob(f"{rec['run_id']}*.mcap*"))

@@ -157,3 +157,51 @@ def test_host_refuses_a_public_bind_without_token(tmp_path):
         env={"PATH": "/usr/bin:/bin", "HOME": str(tmp_path)},
     )
     assert r.returncode == 2 and "not loopback" in r.stderr
+
+
+def test_up_starts_target_and_host_until_terminated(tmp_path):
+    import signal
+    import time
+
+    import httpx
+
+    from host.stack import free_port
+
+    port, zport = free_port(), free_port()
+    exe = Path(sys.executable).parent / "lsctl"
+    proc = subprocess.Popen(
+        [
+            str(exe),
+            "up",
+            "--port",
+            str(port),
+            "--zenoh",
+            f"tcp/127.0.0.1:{zport}",
+            "--data-dir",
+            str(tmp_path),
+            "--stage-id",
+            "up1",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        online = False
+        while time.monotonic() < deadline and not online:
+            try:
+                targets = httpx.get(f"http://127.0.0.1:{port}/targets", timeout=1).json()
+                online = any(t["id"] == "up1" and t["online"] for t in targets["targets"])
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        assert online
+        assert (tmp_path / "host" / "token").stat().st_mode & 0o077 == 0  # owner only
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert "stopping" in err
+    with pytest.raises(httpx.HTTPError):
+        httpx.get(f"http://127.0.0.1:{port}/health", timeout=1)
