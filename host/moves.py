@@ -166,7 +166,8 @@ class MoveTracker:
         try:
             status = await self._status(stage)
             _check_state(stage, status)
-            start_m = status.get("position_m")
+            # The move starts from the position the loop holds (else the measured one).
+            start_m = status.get("hold_m", status.get("position_m"))
             start_m = float(start_m) if isinstance(start_m, (int, float)) else 0.0
             profile = make_profile(req, start_m, known_limits(status))
             active_shaper = (status.get("active") or {}).get("shaper")
