@@ -177,13 +177,20 @@ class FrictionParams(_Strict):
     coulomb_n: NonNegFloat = 4.0
     stiction_n: NonNegFloat = 6.0
     stribeck_velocity_m_s: PositiveFloat = 0.005
-    viscous_quadratic_n_s2_m2: NonNegFloat = 60.0
+    viscous_quadratic_n_s2_m2: NonNegFloat = 10.0
 
 
 class AmplifierParams(_Strict):
-    """Amplifier: the command saturates at ±``limit_v``."""
+    """Amplifier and motor: the command saturates at ±``limit_v``.
+
+    ``no_load_speed_m_s``: the amplifier's voltage headroom shrinks with the
+    motor's back-EMF, so the force it can drive in the direction of motion falls
+    linearly from K_m·limit_v at rest to 0 at this speed (braking is not
+    limited). None: an ideal force source.
+    """
 
     limit_v: PositiveFloat = 10.0
+    no_load_speed_m_s: PositiveFloat | None = 3.5
 
 
 class EncoderParams(_Strict):
@@ -241,7 +248,7 @@ class SimParams(_Strict):
     support: SupportModeParams | None = SupportModeParams()
     tip_mass_kg: PositiveFloat | None = 1.481  # true (weighed) tip mass; None: params.m_t
     true_params: dict[str, NonNegFloat] = Field(
-        default_factory=lambda: {"b_b": 40.0, "b_t": 0.83, "k_t": 365.0}
+        default_factory=lambda: {"b_b": 70.0, "b_t": 0.83, "k_t": 365.0}
     )
     noise_seed: int = 0
 

@@ -17,16 +17,17 @@ sim:
   substeps: 1                  # integration steps per loop period (1: within 1% of 8)
   tip_mass_kg: 1.481           # true (weighed) tip mass [kg]; loads add 0.289, 0.291, 0.538
   true_params:                 # the stage's true values where Table 2 is approximate
-    b_b: 40.0                  # linear part of the track's viscous friction [N s/m]
+    b_b: 70.0                  # linear part of the track's viscous friction [N s/m]
     b_t: 0.83                  # spring's structural damping [N s/m]
     k_t: 365.0                 # spring rate [N/m] (2.50 Hz with the base held)
   friction:
     coulomb_n: 4.0             # kinetic (Coulomb) friction [N]
     stiction_n: 6.0            # break-away force [N]
     stribeck_velocity_m_s: 0.005
-    viscous_quadratic_n_s2_m2: 60.0   # effective viscous b_b + 60 |v| [N s/m]
+    viscous_quadratic_n_s2_m2: 10.0   # effective viscous b_b + 10 |v| [N s/m]
   amplifier:
     limit_v: 10.0              # command saturation [V]
+    no_load_speed_m_s: 3.5     # back-EMF: no driving force left at this speed; null = ideal
   encoder:
     resolution_m: 1.0e-6       # 1 um quadrature counts
     max_speed_m_s: 1.25        # PC-QUAD04 counter limit: fault above

@@ -9,7 +9,8 @@ it is off), base ``y_b, v_b``, tip ``y_t, v_t``::
     m_f a_f = −k_f x_f − c_f v_f − F
     m_b a_b =  F − k_t (y_b − y_t) − b_t (v_b − v_t)
     m_t a_t =      k_t (y_b − y_t) + b_t (v_b − v_t)
-    F = K_m·sat(u) − b_b·v_r − F_nl(v_r),   v_r = v_b − v_f (base speed on the track)
+    F = F_m − b_b·v_r − F_nl(v_r),   v_r = v_b − v_f (base speed on the track)
+    F_m = K_m·sat(u), its driving part capped at K_m·u_max·(1 − |v_r|/v_nl) (back-EMF)
 
 The linear part (everything but ``F_nl``) is discretised exactly (zero-order
 hold, :func:`scipy.linalg.expm`) per substep; ``F_nl`` (Coulomb, Stribeck
@@ -149,7 +150,8 @@ class SimPlant:
     base_velocity_m_s : float
         Ground truth base speed on the track [m/s].
     u_applied_v : float
-        The amplifier command after saturation [V] of the last step.
+        The amplifier command after saturation [V] of the last step (at speed
+        the force may be less than K_m·u: ``amplifier.no_load_speed_m_s``).
     ok, reason : bool, str
         Sensor health: ``"encoder over-speed"`` while the base is faster than the
         card's limit (the counts it missed stay missed until :meth:`reset`).
@@ -193,6 +195,7 @@ class SimPlant:
         self._v_s = fr.stribeck_velocity_m_s
         self._c_q = fr.viscous_quadratic_n_s2_m2
         self._u_max = self.sim.amplifier.limit_v
+        self._v_nl = self.sim.amplifier.no_load_speed_m_s
         enc = self.sim.encoder
         self._res = enc.resolution_m
         self._v_enc = enc.max_speed_m_s
@@ -229,6 +232,8 @@ class SimPlant:
             self._v_s,
             self._c_q,
             self.sim.substeps,
+            self.k_m * self._u_max,
+            1.0 / self._v_nl if self._v_nl else 0.0,
         )
 
     def set_tip_mass(self, tip_mass_kg: float) -> None:
@@ -339,13 +344,21 @@ class SimPlant:
             p40, p41, p42, p43, p44, p45,
             p50, p51, p52, p53, p54, p55,
             g0, g1, g2, g3, g4, g5,
-            k_t, b_t, f_s, f_c, v_s, c_q, substeps,
+            k_t, b_t, f_s, f_c, v_s, c_q, substeps, f_full, inv_v_nl,
         ) = self._consts  # fmt: skip
         stuck = self._stuck
         at = self._stuck_at
         xf, vf, yb, vb, yt, vt = self._x
+        f_cmd = f_m
         for _ in range(substeps):
             vr = vb - vf
+            if f_cmd * vr > 0.0 and inv_v_nl > 0.0:
+                # back-EMF eats the amplifier's headroom: less driving force at speed
+                cap = f_full * (1.0 - (vr if vr > 0.0 else -vr) * inv_v_nl)
+                cap = cap if cap > 0.0 else 0.0
+                f_m = cap if f_cmd > cap else (-cap if f_cmd < -cap else f_cmd)
+            else:
+                f_m = f_cmd
             if stuck:
                 # the track holds the base while the other forces on it stay below break-away
                 f_ext = f_m + k_t * (yt - yb) + b_t * (vt - vb)

@@ -151,10 +151,11 @@ class TestSimDriver(DriverContract):
             drv.inject_fault("bogus")
 
     def test_over_speed_shows_in_sensors(self):
-        from common.schemas import FrictionParams
+        from common.schemas import AmplifierParams, FrictionParams
 
         free = SimParams(
-            friction=FrictionParams(coulomb_n=0, stiction_n=0, viscous_quadratic_n_s2_m2=0)
+            friction=FrictionParams(coulomb_n=0, stiction_n=0, viscous_quadratic_n_s2_m2=0),
+            amplifier=AmplifierParams(no_load_speed_m_s=None),  # an ideal force source
         )
         with SimDriver(PlantFile(name="f", params=_TABLE2, sim=free)) as drv:
             drv.open(1000.0)
@@ -167,12 +168,19 @@ class TestSimDriver(DriverContract):
             assert drv.plant.base_velocity_m_s > 1.25  # the card's limit
 
     def test_default_stage_cannot_reach_the_encoder_limit_at_10_v(self, drv):
-        # terminal speed: 13·10 = 4 + 40 v + 60 v² gives v = 1.154 m/s < 1.25 m/s
+        # terminal speed where the force-speed line of the amplifier meets the friction:
+        # K_m·10·(1 − v/v_nl) = F_c + b_b·v + c_q·v²  (the defaults: v = 1.109 m/s)
+        sim = SimParams()
+        k_m, v_nl = _TABLE2["k_m"], sim.amplifier.no_load_speed_m_s
+        b_b, c_q, f_c = sim.true_params["b_b"], sim.friction.viscous_quadratic_n_s2_m2, 4.0
+        b = b_b + k_m * 10.0 / v_nl
+        v_term = (-b + math.sqrt(b * b + 4 * c_q * (k_m * 10.0 - f_c))) / (2 * c_q)
         drv.enable()
         for _ in range(3000):
             drv.write(10.0)
         assert drv.read().ok
-        assert drv.plant.base_velocity_m_s == pytest.approx(1.154, abs=0.005)
+        assert v_term < 1.25
+        assert drv.plant.base_velocity_m_s == pytest.approx(v_term, rel=2e-3)
         drv.inject_fault("over-speed")
         assert drv.read().reason == "encoder over-speed"
 

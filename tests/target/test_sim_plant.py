@@ -46,7 +46,7 @@ def _linear_plant(substeps: int) -> PlantFile:
         friction=NO_FRICTION,
         support=None,
         accelerometer=QUIET,
-        amplifier=AmplifierParams(limit_v=1e6),
+        amplifier=AmplifierParams(limit_v=1e6, no_load_speed_m_s=None),
         true_params={},
         tip_mass_kg=None,
     )
@@ -157,6 +157,31 @@ def test_amplifier_saturates_at_10_v():
     assert a.u_applied_v == -10.0
 
 
+def test_driving_force_falls_with_speed():
+    # back-EMF line: open loop at 10 V without friction, the terminal speed solves
+    # K_m·10·(1 − v/v_nl) = b_b·v; a braking force is not limited
+    amp = AmplifierParams(no_load_speed_m_s=2.0)
+    plant = SimPlant(_plant(friction=NO_FRICTION, support=None, amplifier=amp), 1000.0)
+    b_b, k_m = SimParams().true_params["b_b"], TABLE2["k_m"]
+    v = []
+    for _ in range(8000):
+        plant.step(10.0)
+        v.append(plant.base_velocity_m_s)
+    v_term = k_m * 10 / (b_b + k_m * 10 / 2.0)
+    assert np.mean(v[-2000:]) == pytest.approx(v_term, rel=1e-3)  # tip ripple averages out
+    state, v0 = plant._x, plant.base_velocity_m_s
+
+    def one_step(amplifier, u_v):
+        p = SimPlant(_plant(friction=NO_FRICTION, support=None, amplifier=amplifier), 1000.0)
+        p._x = state
+        p.step(u_v)
+        return p.base_velocity_m_s - v0
+
+    ideal = AmplifierParams(no_load_speed_m_s=None)
+    assert one_step(amp, -10.0) == one_step(ideal, -10.0)  # braking: the full force
+    assert one_step(amp, 10.0) < 0.5 * one_step(ideal, 10.0)  # driving: 41% of it left
+
+
 def test_encoder_quantises_at_1_um():
     # The lab's encoder: 50 lines/mm x 5 multiplier, quadrature = 1 µm resolution
     plant = SimPlant(_plant(support=None), 1000.0)
@@ -171,8 +196,9 @@ def test_encoder_quantises_at_1_um():
 
 
 def test_encoder_over_speed_fault_above_1_25_m_s():
-    # PC-QUAD04 card limit quoted in the seed: 1.25 m/s
-    plant = SimPlant(_plant(friction=NO_FRICTION, support=None), 1000.0)
+    # PC-QUAD04 card limit quoted in the seed: 1.25 m/s (an ideal amplifier gets there)
+    ideal = AmplifierParams(no_load_speed_m_s=None)
+    plant = SimPlant(_plant(friction=NO_FRICTION, support=None, amplifier=ideal), 1000.0)
     first_fault_v = None
     for _ in range(3000):
         v_before = plant.base_velocity_m_s
