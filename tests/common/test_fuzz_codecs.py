@@ -91,8 +91,8 @@ def test_decode_batch_only_raises_lsctl_errors(payload):
 def test_truncated_or_padded_batches_are_refused(n, cut, junk):
     good = wire.encode_batch(_zero_samples(n))
     bad = good[: max(0, len(good) - 1 - cut)] + junk
-    if bad == good:
-        return
+    if len(bad) == len(good):
+        return  # same length: a valid batch of other values
     try:
         wire.decode_batch(bad)
     except LsctlError:
