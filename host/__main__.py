@@ -53,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data-dir", help="registry, runs and reports live here")
     parser.add_argument("--host-id", help="id of this host's liveliness token")
     parser.add_argument("--log-level", help="debug | info | warning")
+    parser.add_argument("--zenoh-config", help="Zenoh JSON5 file to start from (TLS, ACL)")
     args = parser.parse_args(argv)
     try:
         settings = load_settings(
@@ -63,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
             data_dir=args.data_dir,
             host_id=args.host_id,
             log_level=args.log_level,
+            zenoh_config=args.zenoh_config,
         )
     except LsctlError as err:
         print(f"error: {err.message}", file=sys.stderr)

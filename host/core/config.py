@@ -71,6 +71,7 @@ class Settings(BaseSettings):
     run_wait_s: Annotated[float, Field(gt=0, le=600)] = 20.0
     telemetry_rate_hz: Annotated[float, Field(gt=0, le=1000)] = 50.0
     log_level: str = "info"
+    zenoh_config: Path | None = None  # Zenoh JSON5 file the session starts from (TLS, ACL)
 
     @field_validator("zenoh", mode="before")
     @classmethod
