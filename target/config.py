@@ -15,6 +15,7 @@ Example ``target.yaml`` (every key optional; unknown keys are errors)::
     rt_priority: 80          # SCHED_FIFO when permitted; reported when not
     cpus: [1]
     switch_interval_us: 50   # GIL hand-over interval (Python's default is 5000)
+    zenoh_config: /etc/lsctl/zenoh-target.json5   # TLS, access control (deploy/zenoh/)
 """
 
 from __future__ import annotations
@@ -50,9 +51,10 @@ class TargetConfig(BaseModel):
     plant: Path | None = None  # plant YAML for the simulated stage and the deployed model
     spin_us: Annotated[float, Field(ge=0, le=5000)] = 200.0
     # SCHED_FIFO of the loop thread (tried on real time, reported in status when not
-    # permitted; null: do not ask) and of the process's other threads.
+    # permitted; null: do not ask) and of the process's other threads (the lowest RT
+    # priority is enough to keep ordinary processes from preempting a GIL holder).
     rt_priority: Annotated[int, Field(ge=1, le=99)] | None = 80
-    rt_helper_priority: Annotated[int, Field(ge=1, le=99)] | None = 70
+    rt_helper_priority: Annotated[int, Field(ge=1, le=99)] | None = 1
     cpus: list[int] | None = None
     encoder_max_speed_m_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1.25
     telemetry_batch: Annotated[int, Field(ge=1, le=1000)] = 50
@@ -66,6 +68,9 @@ class TargetConfig(BaseModel):
     # How often another Python thread must hand the GIL back [µs]: the default 5 ms
     # would make the loop wait that long behind the publisher or the recorder.
     switch_interval_us: Annotated[float, Field(ge=10, le=5000)] = 50.0
+    # A Zenoh JSON5 config file the session starts from (TLS certificates, access
+    # control); mode, scouting, endpoints and lease above are set over it.
+    zenoh_config: Path | None = None
 
 
 def load_config(path: Path | None, overrides: dict[str, Any]) -> TargetConfig:
