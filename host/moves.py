@@ -18,11 +18,14 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import json
 import logging
 import math
+import os
 import secrets
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 from common.errors import LsctlError, NotFoundError, StateError
@@ -119,6 +122,7 @@ class MoveTracker:
         run_wait_s: float = 20.0,
         deploy_timeout_s: float = 30.0,
         keep: int = 1000,
+        store_dir: Path | None = None,
     ) -> None:
         self.zenoh = zenoh
         self.registry = registry
@@ -129,6 +133,10 @@ class MoveTracker:
         self._keep = keep
         self._tasks: set[asyncio.Task] = set()
         self._busy: dict[str, str] = {}  # stage -> id of the move being started or run
+        self.store_dir = Path(store_dir) if store_dir is not None else None
+        if self.store_dir is not None:
+            self.store_dir.mkdir(parents=True, exist_ok=True)
+            self._load()
         zenoh.subscribe("status", self._on_status)
         zenoh.subscribe("offline", self._on_offline)
         zenoh.subscribe("online", self._on_online)
@@ -272,6 +280,7 @@ class MoveTracker:
             if rec.run_id in pulled:
                 rec.run_stored = True
                 rec.run_error = ""
+                self._save(rec)
 
     def _move_ended(self, rec: MoveRecord, state: str, reason: str) -> None:
         rec.reason = reason
@@ -287,6 +296,29 @@ class MoveTracker:
         rec.phase = ""
         if self._busy.get(rec.target) == rec.id:
             del self._busy[rec.target]
+        self._save(rec)
+
+    def _save(self, rec: MoveRecord) -> None:
+        """Keep a finished move on disk (``<store_dir>/<id>.json``) for a restarted host."""
+        if self.store_dir is None:
+            return
+        path = self.store_dir / f"{rec.id}.json"
+        tmp = path.with_suffix(".tmp")
+        try:
+            tmp.write_text(json.dumps(rec.to_dict(), allow_nan=False))
+            os.replace(tmp, path)
+        except (OSError, ValueError) as err:
+            log.warning("move %s not saved: %s", rec.id, err)
+
+    def _load(self) -> None:
+        files = sorted(self.store_dir.glob("m*.json"), key=lambda p: p.stat().st_mtime)  # type: ignore[union-attr]
+        for path in files[-self._keep :]:
+            try:
+                rec = MoveRecord(**json.loads(path.read_text()))
+            except (OSError, ValueError, TypeError):
+                continue
+            if rec.state in _TERMINAL:
+                self.moves[rec.id] = rec
 
     def _spawn(self, coro: Any) -> None:
         task = asyncio.get_running_loop().create_task(coro)

@@ -114,6 +114,7 @@ def create_app(settings: Settings) -> FastAPI:
             runs,
             run_wait_s=settings.run_wait_s,
             deploy_timeout_s=settings.deploy_timeout_s,
+            store_dir=data_dir / "moves",
         )
         await zenoh.start()
         app.state.services = Services(settings, token, zenoh, registry, runs, moves, hub)

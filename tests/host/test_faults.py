@@ -93,4 +93,6 @@ def test_registry_and_runs_persist_across_a_host_restart(fresh_stack):
         assert len(shaper["impulses"]) == 6
         runs = [r["run_id"] for r in c.runs_list()]
         assert done["run_id"] in runs
+        again = c.get_move(done["id"])  # finished moves are kept on disk too
+        assert again["state"] == "done" and again["metrics"] == done["metrics"]
         assert c.deploy(controller="seed-pd", shaper="pickplace")["active"]["shaper"] == "pickplace"
