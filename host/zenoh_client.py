@@ -25,6 +25,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from common import wire
@@ -44,17 +45,20 @@ log = logging.getLogger("lsctl.host.zenoh")
 LEASE_MS = 1000
 
 
-def session_config(endpoints: list[str]) -> Any:
+def session_config(endpoints: list[str], base_file: str | Path | None = None) -> Any:
     """Zenoh config of the host: peer, no multicast scouting, connect with retry.
 
     Parameters
     ----------
     endpoints : list of str
         Endpoints to connect to (``tcp/127.0.0.1:7447``): targets or a router.
+    base_file : path, optional
+        Zenoh JSON5 config file to start from (TLS certificates, access control);
+        the settings above are set over it.
     """
     import zenoh
 
-    cfg = zenoh.Config()
+    cfg = zenoh.Config.from_file(str(base_file)) if base_file is not None else zenoh.Config()
     cfg.insert_json5("mode", '"peer"')
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "true")
@@ -121,6 +125,8 @@ class ZenohClient:
         A target whose status is older than this [s] is shown offline.
     command_timeout_s : float
         Default timeout of a command query [s].
+    zenoh_config : path, optional
+        Zenoh JSON5 config file the session starts from (TLS, access control).
     """
 
     def __init__(
@@ -130,8 +136,10 @@ class ZenohClient:
         *,
         offline_after_s: float = 1.5,
         command_timeout_s: float = 5.0,
+        zenoh_config: str | Path | None = None,
     ) -> None:
         self.endpoints = list(endpoints)
+        self.zenoh_config = zenoh_config
         self.host_id = wire.validate_stage_id(host_id)
         self.offline_after_s = float(offline_after_s)
         self.command_timeout_s = float(command_timeout_s)
@@ -165,7 +173,7 @@ class ZenohClient:
         import zenoh
 
         self._loop = asyncio.get_running_loop()
-        cfg = session_config(self.endpoints)
+        cfg = session_config(self.endpoints, self.zenoh_config)
         self._session = await asyncio.to_thread(zenoh.open, cfg)
         await asyncio.to_thread(self._declare)
         self._watch_task = asyncio.create_task(self._watch(), name="lsctl-target-watch")

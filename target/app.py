@@ -46,6 +46,12 @@ def parse_args(argv: list[str] | None = None) -> TargetConfig:
         help="tick as fast as the CPU allows during moves (simulation)",
     )
     p.add_argument("--plant", type=Path, help="plant YAML for the simulated stage and the model")
+    p.add_argument(
+        "--zenoh-config",
+        dest="zenoh_config",
+        type=Path,
+        help="Zenoh JSON5 config to start from (TLS, access control)",
+    )
     args = p.parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if k != "config"}
     return load_config(args.config, overrides)

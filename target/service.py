@@ -26,6 +26,7 @@ import queue
 import threading
 import time
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError as PydanticValidationError
@@ -62,7 +63,9 @@ _REC = FLAG_BITS["recording"]
 _REC_HIGH = 400  # recorder batches queued before the virtual clock is held back
 
 
-def zenoh_config(listen: str | None, connect: list[str], lease_ms: int = 1000):
+def zenoh_config(
+    listen: str | None, connect: list[str], lease_ms: int = 1000, base_file: Path | None = None
+):
     """A peer-mode Zenoh config with multicast scouting off and explicit endpoints.
 
     Parameters
@@ -73,10 +76,13 @@ def zenoh_config(listen: str | None, connect: list[str], lease_ms: int = 1000):
         Endpoints to connect to (a router or other peers).
     lease_ms : int
         Transport lease [ms]: how soon a hung peer's liveliness token disappears.
+    base_file : Path, optional
+        Zenoh JSON5 config file to start from (TLS, ``access_control``); the
+        settings above are set over it.
     """
     import zenoh
 
-    conf = zenoh.Config()
+    conf = zenoh.Config.from_file(str(base_file)) if base_file is not None else zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps([listen] if listen else []))
@@ -176,7 +182,9 @@ class TargetService:
         import zenoh
 
         cfg = self.cfg
-        self._session = zenoh.open(zenoh_config(cfg.listen, cfg.connect, cfg.lease_ms))
+        self._session = zenoh.open(
+            zenoh_config(cfg.listen, cfg.connect, cfg.lease_ms, cfg.zenoh_config)
+        )
         s = self._session
         self._telemetry_pub = s.declare_publisher(
             telemetry_key(self.stage_id), congestion_control=zenoh.CongestionControl.BLOCK

@@ -102,6 +102,7 @@ def create_app(settings: Settings) -> FastAPI:
             settings.host_id,
             offline_after_s=settings.offline_after_s,
             command_timeout_s=settings.command_timeout_s,
+            zenoh_config=settings.zenoh_config,
         )
         hub = TelemetryHub(settings.telemetry_rate_hz)
         hub.bind(asyncio.get_running_loop())
