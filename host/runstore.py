@@ -222,9 +222,15 @@ class RunStore:
             listing = {r["run_id"]: r for r in await self.target_runs(stage)}
             entry = listing.get(run_id)
             if entry is None:
-                raise NotFoundError(
-                    f"target {stage!r} does not list run {run_id!r}", field="run_id"
-                )
+                # The recorder thread may not have opened the file yet (a busy machine, a
+                # virtual-clock move shorter than the writer's queue): wait for it too.
+                if time.monotonic() >= deadline:
+                    raise NotFoundError(
+                        f"target {stage!r} does not list run {run_id!r}", field="run_id"
+                    )
+                await asyncio.sleep(delay_s)
+                delay_s = min(delay_s * 2, 0.5)
+                continue
             if entry.get("complete") and entry.get("sha256"):
                 return entry
             reason = str(entry.get("reason") or "")
