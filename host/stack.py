@@ -125,12 +125,32 @@ class LocalStack:
         ]
         self._spawn("host", args + list(cfg.host_args))
 
-    def start(self, timeout_s: float = 30.0) -> LocalStack:
-        """Start both processes and wait until the host lists the target online."""
-        self.start_target()
-        self.start_host()
-        self.wait_ready(timeout_s)
-        return self
+    def start(self, timeout_s: float = 30.0, attempts: int = 3) -> LocalStack:
+        """Start both processes and wait until the host lists the target online.
+
+        A process that exits during start-up (most often: a port picked free was
+        taken by someone else before it was bound) is retried on new free ports,
+        ``attempts`` times in all, unless the ports were given explicitly.
+        """
+        for attempt in range(attempts):
+            self.start_target()
+            self.start_host()
+            try:
+                self.wait_ready(timeout_s)
+                return self
+            except StateError:
+                self.stop()
+                explicit = self.config.http_port or self.config.zenoh_port
+                if explicit or attempt == attempts - 1:
+                    raise
+                self._repick_ports()
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def _repick_ports(self) -> None:
+        self.http_port = free_port()
+        self.zenoh_port = free_port()
+        self.base_url = f"http://127.0.0.1:{self.http_port}"
+        self.zenoh_endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
 
     def wait_ready(self, timeout_s: float = 30.0) -> None:
         """Block until ``GET /targets`` shows the stage online.

@@ -202,8 +202,9 @@ class _Session:
         rec = self.client.wait_move(started["id"], timeout_s=300.0)
         if rec["state"] != "done":
             raise StateError(f"move {label!r} ended {rec['state']}: {rec.get('reason', '')}")
-        if not rec.get("run_id"):
-            raise StateError(f"move {label!r} has no run")
+        if not rec.get("run_id") or not rec.get("run_stored", True):
+            why = rec.get("run_error") or "no run"
+            raise StateError(f"move {label!r} ended but its run is not in the host's store: {why}")
         path = self.client.runs_pull(rec["run_id"], self.runs_dir)
         self.runs.append(rec["run_id"])
         rec["path"] = str(path)
@@ -318,11 +319,13 @@ def _identify(s: _Session, run_id: str) -> dict[str, Any] | None:
 
     s.say("system ID of the flexible model (m_t fixed to 1.481 kg, as the appendix)")
     try:
-        result = identify_run(s.runs_dir / f"{run_id}.mcap", "flexible", fix={"m_t": 1.481})
+        result, info = identify_run(
+            s.runs_dir / f"{run_id}.mcap", "flexible", fix={"m_t": 1.481}, t_max_s=3.5
+        )
     except LsctlError as err:
         s.say(f"  system ID failed: {err.message}")
         return {"error": err.message}
-    out = result.to_dict() if hasattr(result, "to_dict") else dict(result)
+    out = {**result.as_dict(), "run_id": run_id, **info}
     params = out.get("params", {})
     s.say("  " + ", ".join(f"{k} {v:.4g}" for k, v in params.items()))
     return out
