@@ -159,6 +159,11 @@ class ZenohClient:
 
     # ------------------------------------------------------------------ lifecycle
 
+    @property
+    def is_open(self) -> bool:
+        """True while the session is open."""
+        return self._session is not None
+
     def subscribe(self, event: str, fn: Listener) -> None:
         """Call ``fn(stage_id, data)`` on the event loop for ``event``.
 

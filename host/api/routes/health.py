@@ -20,6 +20,6 @@ async def health(services: ServicesDep) -> HealthOut:
     return HealthOut(
         version=__version__,
         host_id=zenoh.host_id,
-        zenoh_open=zenoh._session is not None,
+        zenoh_open=zenoh.is_open,
         targets_online=sum(1 for t in zenoh.targets.values() if t.online),
     )
