@@ -82,6 +82,14 @@ def write_demo_report(
             f"<td>{load.shaped_vibration_m * 1e3:.2f}</td><td>{load.reduction_pct:.1f}</td>"
             f'<td><a href="{sub.name}/report.html">report</a></td></tr>'
         )
+    first = result.loads[0]
+    progress(f"report across tip loads (the seed's Figures 14-15) -> {Path(out_dir) / 'loads'}")
+    write_report(
+        runs / f"{first.shaped_run_id}.mcap",
+        baseline_path=runs / f"{first.unshaped_run_id}.mcap",
+        out_dir=Path(out_dir) / "loads",
+        load_paths=[runs / f"{load.shaped_run_id}.mcap" for load in result.loads[1:]],
+    )
     (Path(out_dir) / "summary.json").write_text(json.dumps(table, indent=2), encoding="utf-8")
     modes = "".join(
         f"<li>m_t {m['tip_mass_kg']:.3f} kg: f_d {m['damped_freq_hz']:.3f} Hz, "
@@ -95,6 +103,8 @@ def write_demo_report(
 <p>Shaper <b>{html.escape(result.shaper["name"])}</b>: {html.escape(result.shaper_explanation)}</p>
 <table><tr><th>tip mass [kg]</th><th>unshaped [mm]</th><th>shaped [mm]</th>
 <th>reduction [%]</th><th></th></tr>{"".join(rows)}</table>
+<p>Across tip loads, vibration as % of the unloaded unshaped baseline (the seed's
+Figure 15): <a href="loads/report.html">report</a>.</p>
 <p>Clock: {html.escape(str(table.get("clock")))}; elapsed {table.get("elapsed_s")} s.</p>
 </body></html>"""
     (Path(out_dir) / "index.html").write_text(page, encoding="utf-8")
