@@ -1,5 +1,8 @@
 """The services a request handler needs, and typed dependency aliases for them.
 
+Every dependency is ``async def``: FastAPI runs a plain ``def`` dependency in a
+worker thread, a hop that cost more than the rest of a request.
+
 ``create_app`` builds one :class:`Services` in its lifespan and keeps it in
 ``app.state.services``; handlers declare what they use
 (``def handler(zenoh: ZenohDep, ...)``) and never reach for globals.
@@ -47,7 +50,7 @@ class Services:
     hub: TelemetryHub
 
 
-def get_services(request: Request) -> Services:
+async def get_services(request: Request) -> Services:
     services = getattr(request.app.state, "services", None)
     if services is None:
         raise HTTPException(
@@ -59,7 +62,7 @@ def get_services(request: Request) -> Services:
 ServicesDep = Annotated[Services, Depends(get_services)]
 
 
-def require_token(request: Request, services: ServicesDep) -> None:
+async def require_token(request: Request, services: ServicesDep) -> None:
     """Dependency of every mutating endpoint: 401 without / 403 with a wrong token."""
     check_bearer(request, services.token)
 
@@ -67,27 +70,27 @@ def require_token(request: Request, services: ServicesDep) -> None:
 AuthDep = Annotated[None, Depends(require_token)]
 
 
-def _settings(s: ServicesDep) -> Settings:
+async def _settings(s: ServicesDep) -> Settings:
     return s.settings
 
 
-def _zenoh(s: ServicesDep) -> ZenohClient:
+async def _zenoh(s: ServicesDep) -> ZenohClient:
     return s.zenoh
 
 
-def _registry(s: ServicesDep) -> Registry:
+async def _registry(s: ServicesDep) -> Registry:
     return s.registry
 
 
-def _runs(s: ServicesDep) -> RunStore:
+async def _runs(s: ServicesDep) -> RunStore:
     return s.runs
 
 
-def _moves(s: ServicesDep) -> MoveTracker:
+async def _moves(s: ServicesDep) -> MoveTracker:
     return s.moves
 
 
-def _hub(s: ServicesDep) -> TelemetryHub:
+async def _hub(s: ServicesDep) -> TelemetryHub:
     return s.hub
 
 
