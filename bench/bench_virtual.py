@@ -1,7 +1,8 @@
 """Virtual clock: simulated seconds per wall second of the full loop path with recording.
 
 A ``python -m target --virtual-clock`` process (sim stage, seed PD and the
-seed's ZV*ZVD shaper deployed) runs the seed's shaped ramp move back and forth;
+seed's ZV*ZVD shaper deployed) runs shaped 1 m ramps back and forth, each
+~60 s of simulated time (long, so that status polling is a small error);
 each run is recorded to MCAP and streamed as telemetry to a subscriber here.
 Two figures per move: the loop's own (ticks of the move / wall time between
 its first and last tick, ``last_move.wall_s``) and end to end (simulated time /
@@ -22,7 +23,8 @@ from common.wire import telemetry_key
 __all__ = ["run"]
 
 REPO = Path(__file__).resolve().parents[1]
-MOVES = 6
+MOVES = 3
+VELOCITY_M_S = 1.0 / 56.0  # 56 s ramp + 0.747 s shaper + 3 s dwell: ~60 s simulated
 
 
 def _in_process_x(seconds: float = 20.0) -> dict:
@@ -78,9 +80,14 @@ def run() -> dict:
             t0 = time.monotonic()
             ts.call(
                 "move",
-                {"move_id": f"v{k}", "position_m": float((k + 1) % 2), "shaper": "pickplace"},
+                {
+                    "move_id": f"v{k}",
+                    "position_m": float((k + 1) % 2),
+                    "velocity_m_s": VELOCITY_M_S,
+                    "shaper": "pickplace",
+                },
             )
-            st = ts.wait_move(f"v{k}", poll_s=0.002)
+            st = ts.wait_move(f"v{k}", poll_s=0.02)
             wall = time.monotonic() - t0
             last = st["last_move"]
             loop_x.append(last["duration_s"] / last["wall_s"])

@@ -412,10 +412,22 @@ class TargetService:
 
     # ------------------------------------------------------------------ publisher thread
 
+    def _wait_s(self, period_s: float) -> float:
+        """How long to sleep for about ``period_s`` [s]. On real time the wake-up is put
+        30 % into a loop period, just after a tick, so this thread's GIL use falls
+        where the loop sleeps, not where it spins towards its next deadline."""
+        t0 = getattr(self.loop.clock, "t0_monotonic_s", None)
+        if self.loop.virtual or not t0:
+            return period_s
+        tick_s = self.loop.period_s
+        now = time.monotonic()
+        k = math.ceil((now + period_s - t0) / tick_s)
+        return max(0.0, t0 + (k + 0.3) * tick_s - now)
+
     def _publish_loop(self) -> None:
         next_status = 0.0
         period = self.cfg.telemetry_period_s
-        while not self._stop.wait(period):
+        while not self._stop.wait(self._wait_s(period)):
             try:
                 self._wait_for_recorder()
                 self._drain()
