@@ -146,6 +146,8 @@ class Recorder:
         self._samples_written = 0
         self._runs_completed = 0
         self._runs_failed = 0
+        # Why recent runs failed, kept in memory: a full disk cannot take their index entry.
+        self._failed: dict[str, str] = {}
         self._thread = threading.Thread(target=self._main, name="lsctl-recorder", daemon=True)
         self._thread.start()
 
@@ -244,6 +246,10 @@ class Recorder:
             "runs_completed": self._runs_completed,
             "runs_failed": self._runs_failed,
         }
+
+    def failed_runs(self) -> dict[str, str]:
+        """``{run_id: reason}`` of the (last 100) runs whose writing failed."""
+        return dict(self._failed)
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Write out everything queued, close an open run as incomplete, join. Idempotent."""
@@ -430,6 +436,9 @@ class Recorder:
         text = f"run {run.run_id}: {type(err).__name__}: {err}"
         self._error = text
         self._runs_failed += 1
+        self._failed[run.run_id] = text
+        while len(self._failed) > 100:
+            self._failed.pop(next(iter(self._failed)))
         if run.file is not None:
             with contextlib.suppress(Exception):
                 run.file.close()

@@ -365,7 +365,14 @@ class TargetService:
     def _cmd_runs(self, data: dict) -> dict:
         if self.run_index is None:
             return {"runs": []}
-        return {"runs": self.run_index.list()}
+        runs = self.run_index.list()
+        failed = self.recorder.failed_runs() if self.recorder is not None else {}
+        for entry in runs:
+            # A write that failed on a full disk left a .part without its index entry:
+            # say why it is incomplete (not "being written"), so nobody waits for it.
+            if not entry["complete"] and entry["run_id"] in failed:
+                entry["reason"] = failed[entry["run_id"]]
+        return {"runs": runs}
 
     def _cmd_ack(self, data: dict) -> dict:
         run_id = validate_run_id(str(data.get("run_id", "")))
