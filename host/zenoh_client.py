@@ -54,12 +54,14 @@ def session_config(endpoints: list[str], base_file: str | Path | None = None) ->
         Endpoints to connect to (``tcp/127.0.0.1:7447``): targets or a router.
     base_file : path, optional
         Zenoh JSON5 config file to start from (TLS certificates, access control);
-        the settings above are set over it.
+        the settings above are set over it, except ``mode``: the file's (peer
+        unless it says ``client``, as on a routed site).
     """
     import zenoh
 
     cfg = zenoh.Config.from_file(str(base_file)) if base_file is not None else zenoh.Config()
-    cfg.insert_json5("mode", '"peer"')
+    if base_file is None:  # a file may set mode "client" (routed site); else peer
+        cfg.insert_json5("mode", '"peer"')
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "true")
     cfg.insert_json5("listen/endpoints", "[]")

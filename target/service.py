@@ -78,12 +78,14 @@ def zenoh_config(
         Transport lease [ms]: how soon a hung peer's liveliness token disappears.
     base_file : Path, optional
         Zenoh JSON5 config file to start from (TLS, ``access_control``); the
-        settings above are set over it.
+        settings above are set over it, except ``mode``: the file's (peer unless
+        it says ``client``, as on a routed site, ``deploy/zenoh/client.json5``).
     """
     import zenoh
 
     conf = zenoh.Config.from_file(str(base_file)) if base_file is not None else zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
+    if base_file is None:  # a file may set mode "client" (routed site); else peer
+        conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps([listen] if listen else []))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))

@@ -17,6 +17,7 @@ from host.cli import (
     model_cmd,
     ops_cmd,
     pipeline_cmd,
+    router_cmd,
     shaper_cmd,
     sysid_cmd,
     target_cmd,
@@ -58,6 +59,7 @@ for _module in (
     pipeline_cmd,
     tune_cmd,
     demo_cmd,
+    router_cmd,
 ):
     _module.register(app)
 
