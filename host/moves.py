@@ -340,7 +340,9 @@ class MoveTracker:
                     path = str(self.runs.mcap_path(rec.run_id))
                     try:
                         rec.metrics = await asyncio.to_thread(compute_metrics, path)
-                        self.runs.update(rec.run_id, metrics=rec.metrics, move_id=rec.id)
+                        await asyncio.to_thread(
+                            self.runs.update, rec.run_id, metrics=rec.metrics, move_id=rec.id
+                        )
                     except Exception as err:  # the analysis is not the move: report, go on
                         log.warning("metrics of run %s failed: %s", rec.run_id, err)
                         rec.run_error = f"metrics failed: {type(err).__name__}: {err}"

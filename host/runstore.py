@@ -136,7 +136,7 @@ class RunStore:
         return sorted(n for n in REPORT_FILES.values() if (folder / n).is_file())
 
     def update(self, run_id: str, **fields: Any) -> None:
-        """Merge ``fields`` (e.g. ``metrics``) into a stored run's info."""
+        """Merge ``fields`` (e.g. ``metrics``) into a stored run's info (blocking: fsync)."""
         self.mcap_path(run_id)
         meta = self.runs_dir / f"{run_id}.json"
         data = json.loads(meta.read_text())
@@ -266,11 +266,10 @@ class RunStore:
                     if not chunk:
                         raise LsctlError(f"run {run_id!r}: empty chunk at offset {offset}")
                     _check_chunk(chunk, run_id, offset)
-                    f.write(chunk)
-                    digest.update(chunk)
+                    # Disk writes and hashing off the event loop (a chunk is up to 1 MiB).
+                    await asyncio.to_thread(_write_and_hash, f, digest, chunk)
                     offset += len(chunk)
-                f.flush()
-                os.fsync(f.fileno())
+                await asyncio.to_thread(_flush_and_sync, f)
             got = digest.hexdigest()
             if got != want:
                 raise _HashMismatchError(
@@ -289,8 +288,10 @@ class RunStore:
             "pulled_s": time.time(),
             "metrics": None,
         }
-        _atomic_write(
-            self.runs_dir / f"{run_id}.json", json.dumps(info, indent=1, allow_nan=False).encode()
+        await asyncio.to_thread(
+            _atomic_write,
+            self.runs_dir / f"{run_id}.json",
+            json.dumps(info, indent=1, allow_nan=False).encode(),
         )
 
 
@@ -303,6 +304,16 @@ def _check_chunk(chunk: bytes, run_id: str, offset: int) -> None:
     if chunk[:1] == b"{" and b'"ok":false' in chunk[:64].replace(b" ", b""):
         wire.decode_reply(chunk)  # raises the target's error
         raise LsctlError(f"run {run_id!r}: error reply at offset {offset}")
+
+
+def _write_and_hash(f: Any, digest: Any, chunk: bytes) -> None:
+    f.write(chunk)
+    digest.update(chunk)
+
+
+def _flush_and_sync(f: Any) -> None:
+    f.flush()
+    os.fsync(f.fileno())
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
