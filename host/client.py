@@ -322,9 +322,9 @@ class HostClient:
 
     # ------------------------------------------------------------------ runs
 
-    def runs_list(self) -> list[dict[str, Any]]:
-        """``GET /runs``: stored runs, newest first."""
-        return self._json("GET", "/runs")["runs"]
+    def runs_list(self, target: str | None = None) -> list[dict[str, Any]]:
+        """``GET /runs``: stored runs, newest first (only ``target``'s when given)."""
+        return self._json("GET", "/runs", params=self._target(target))["runs"]
 
     def run(self, run_id: str) -> dict[str, Any]:
         """``GET /runs/{id}``."""

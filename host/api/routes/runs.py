@@ -15,9 +15,10 @@ _ERRORS = {404: {"model": ErrorOut}, 422: {"model": ErrorOut}}
 
 
 @router.get("", response_model=RunsOut)
-async def list_runs(runs: RunsDep) -> RunsOut:
-    """Stored runs, newest first."""
-    return RunsOut(runs=[RunOut(**r) for r in runs.list()])
+async def list_runs(runs: RunsDep, target: str | None = None) -> RunsOut:
+    """Stored runs, newest first; ``?target=ID``: only that stage's."""
+    items = [r for r in runs.list() if target is None or r.get("stage_id") == target]
+    return RunsOut(runs=[RunOut(**r) for r in items])
 
 
 @router.get("/{run_id}", response_model=RunOut, responses=_ERRORS)
