@@ -26,11 +26,11 @@ TOKEN = "fleet-token-0123456789"
 STAGES = ["cell-a", "cell-b", "cell-c"]
 # One shaper per stage, each a different method at the seed's loaded mode
 # (Table 3: 1.829 Hz, zeta 0.0582); any three distinct valid shapers would do.
+_LOADED = {"damped_freq_hz": 1.829, "zeta": 0.0582}
 SHAPERS = {
-    "cell-a": {"name": "fleet-zv", "modes": [{"method": "zv", "damped_freq_hz": 1.829, "zeta": 0.0582}]},
-    "cell-b": {"name": "fleet-zvd", "modes": [{"method": "zvd", "damped_freq_hz": 1.829, "zeta": 0.0582}]},
-    "cell-c": {"name": "fleet-ei", "modes": [{"method": "ei", "damped_freq_hz": 1.829, "zeta": 0.0582}]},
-}  # fmt: skip
+    stage: {"name": f"fleet-{method}", "modes": [{"method": method, **_LOADED}]}
+    for stage, method in zip(STAGES, ("zv", "zvd", "ei"), strict=True)
+}
 # Slow enough that the three moves overlap in wall time on the virtual clock (0.3 m:
 # 15 s of target time, ~15 000 ticks), short enough to keep the test quick.
 MOVE = {"velocity_m_s": 0.02, "dwell_s": 0.3}
@@ -99,7 +99,7 @@ def test_router_carries_three_targets_concurrent_moves(fleet: LocalFleet, client
 
 
 def test_killed_target_goes_offline_others_carry_on(fleet: LocalFleet, client: HostClient):
-    for stage, shaper in SHAPERS.items():  # the test may run alone
+    for shaper in SHAPERS.values():  # the test may run alone
         client.upload("shaper", {"kind": "shaper", **shaper})
     fleet.kill("target-cell-c")
     t0 = time.monotonic()
