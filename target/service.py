@@ -54,10 +54,12 @@ from target.deployment import build_active
 from target.lifecycle import State
 from target.loop import Loop, MoveStart
 
-__all__ = ["MAX_CHUNK_BYTES", "TargetService", "make_run_id", "zenoh_config"]
+__all__ = ["MAX_CHUNK_BYTES", "MAX_COMMAND_BYTES", "TargetService", "make_run_id", "zenoh_config"]
 
 #: Largest run-file chunk served per query [bytes].
 MAX_CHUNK_BYTES = 1 << 20
+#: Largest command payload accepted [bytes] (the host's default ``max_body_bytes``).
+MAX_COMMAND_BYTES = 1 << 20
 
 _REC = FLAG_BITS["recording"]
 _REC_HIGH = 400  # recorder batches queued before the virtual clock is held back
@@ -230,6 +232,14 @@ class TargetService:
 
         def on_query(query: Any) -> None:
             try:
+                size = len(query.payload) if query.payload is not None else 0
+                if size > MAX_COMMAND_BYTES:
+                    # Refused before it is copied or parsed: megabytes of it would hold
+                    # the GIL long enough to make the loop late.
+                    raise ValidationError(
+                        f"{verb} payload of {size} bytes exceeds {MAX_COMMAND_BYTES} bytes",
+                        field="payload",
+                    )
                 raw = query.payload.to_bytes() if query.payload is not None else b""
                 data = decode_json(raw) if raw.strip() else {}
                 if not isinstance(data, dict):
@@ -386,8 +396,12 @@ class TargetService:
     def _on_run_chunk(self, query: Any) -> None:
         try:
             run_id = validate_run_id(str(query.key_expr).rsplit("/", 1)[-1])
+            if query.payload is not None and len(query.payload) > 4096:
+                raise ValidationError("run chunk payload over 4096 bytes", field="payload")
             raw = query.payload.to_bytes() if query.payload is not None else b""
             req = decode_json(raw) if raw.strip() else {}
+            if not isinstance(req, dict):
+                raise ValidationError("run chunk payload must be a JSON object", field="payload")
             offset = int(req.get("offset", 0))
             length = int(req.get("length", MAX_CHUNK_BYTES))
             if offset < 0 or not 0 < length <= MAX_CHUNK_BYTES:
@@ -400,8 +414,12 @@ class TargetService:
             query.reply(query.key_expr, self.run_index.read_chunk(run_id, offset, length))
         except LsctlError as err:
             query.reply_err(encode_reply_error(err))
-        except (TypeError, ValueError, OSError) as err:
+        except (TypeError, ValueError, ArithmeticError, OSError) as err:
             query.reply_err(encode_reply_error(ValidationError(f"run chunk: {err}")))
+        except Exception as err:  # a bug answers as an error, never as silence
+            query.reply_err(
+                encode_reply_error(LsctlError(f"internal error in run chunk: {type(err).__name__}"))
+            )
 
     def _on_host(self, sample: Any) -> None:
         import zenoh
