@@ -32,8 +32,9 @@ SHAPERS = {
     for stage, method in zip(STAGES, ("zv", "zvd", "ei"), strict=True)
 }
 # Slow enough that the three moves overlap in wall time on the virtual clock (0.3 m:
-# 15 s of target time, ~15 000 ticks), short enough to keep the test quick.
-MOVE = {"velocity_m_s": 0.02, "dwell_s": 0.3}
+# 30 s of target time, 30 000 ticks, ~0.5 s of wall time), short enough to keep the
+# test quick.
+MOVE = {"velocity_m_s": 0.01, "dwell_s": 0.3}
 
 
 @pytest.fixture(scope="module")
@@ -50,11 +51,16 @@ def client(fleet: LocalFleet) -> Iterator[HostClient]:
 
 
 def _moves(client: HostClient, stages: list[str], to_m: float) -> dict[str, dict]:
-    """Start one move per stage (all before waiting for any), then wait for each."""
-    started = {
-        s: client.start_move(to_m, target=s, shaper=SHAPERS[s]["name"], tag=s, **MOVE)
-        for s in stages
-    }
+    """Start one move per stage, all at once (one thread each), then wait for each."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def start(stage: str) -> dict:
+        return client.start_move(
+            to_m, target=stage, shaper=SHAPERS[stage]["name"], tag=stage, **MOVE
+        )
+
+    with ThreadPoolExecutor(len(stages)) as pool:
+        started = dict(zip(stages, pool.map(start, stages), strict=True))
     return {s: client.wait_move(m["id"], timeout_s=60.0) for s, m in started.items()}
 
 
