@@ -45,6 +45,7 @@ __all__ = [
     "host_alive_key",
     "run_key",
     "runs_prefix",
+    "sim_fault_key",
     "stage_id_from_key",
     "status_key",
     "telemetry_key",
@@ -144,6 +145,16 @@ def runs_prefix(stage_id: str) -> str:
 def run_key(stage_id: str, run_id: str) -> str:
     """Key expression of one run file's chunks."""
     return f"lsctl/{validate_stage_id(stage_id)}/runs/{validate_run_id(run_id)}"
+
+
+def sim_fault_key(stage_id: str) -> str:
+    """Key expression of the simulated stage's sensor-fault injection (tests only).
+
+    Served only by a target on the ``sim`` driver started with ``LSCTL_SIM_FAULTS=1``;
+    payload ``{"kind": "encoder-glitch"|"accel-stuck"|"nan"|"over-speed"|"clear",
+    "counts"?: int}``, reply as a command's.
+    """
+    return f"lsctl/{validate_stage_id(stage_id)}/sim/fault"
 
 
 def alive_key(stage_id: str = "*") -> str:

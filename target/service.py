@@ -22,6 +22,7 @@ import collections
 import contextlib
 import json
 import math
+import os
 import queue
 import threading
 import time
@@ -45,6 +46,7 @@ from common.wire import (
     encode_reply_ok,
     host_alive_key,
     runs_prefix,
+    sim_fault_key,
     status_key,
     telemetry_key,
     validate_run_id,
@@ -199,6 +201,10 @@ class TargetService:
                 s.declare_queryable(cmd_key(self.stage_id, verb), self._handler(verb))
             )
         self._decls.append(s.declare_queryable(runs_prefix(self.stage_id), self._on_run_chunk))
+        if os.environ.get("LSCTL_SIM_FAULTS") == "1" and hasattr(self.loop.driver, "inject_fault"):
+            # Test-only: sensor faults of the simulated stage injected from outside.
+            handler = self._handler("sim_fault", self._cmd_sim_fault)
+            self._decls.append(s.declare_queryable(sim_fault_key(self.stage_id), handler))
         self._decls.append(
             s.liveliness().declare_subscriber(host_alive_key("*"), self._on_host, history=True)
         )
@@ -227,8 +233,8 @@ class TargetService:
 
     # ------------------------------------------------------------------ queries
 
-    def _handler(self, verb: str):
-        fn = self._verbs[verb]
+    def _handler(self, verb: str, fn: Any = None):
+        fn = fn or self._verbs[verb]
 
         def on_query(query: Any) -> None:
             try:
@@ -385,6 +391,16 @@ class TargetService:
             if not entry["complete"] and entry["run_id"] in failed:
                 entry["reason"] = failed[entry["run_id"]]
         return {"runs": runs}
+
+    def _cmd_sim_fault(self, data: dict) -> dict:
+        kind = data.get("kind")
+        counts = data.get("counts", 1000)
+        if not isinstance(kind, str) or not isinstance(counts, int) or isinstance(counts, bool):
+            raise ValidationError("sim fault needs 'kind' (str) and 'counts' (int)", field="kind")
+        driver = self.loop.driver
+        # Between two ticks, on the loop's thread, as any command.
+        self.loop.call(lambda: driver.inject_fault(kind, counts=counts))
+        return {"injected": kind, "counts": counts, "t_s": self.loop.status().get("t_s")}
 
     def _cmd_ack(self, data: dict) -> dict:
         run_id = validate_run_id(str(data.get("run_id", "")))

@@ -13,6 +13,7 @@ import pytest
 from host.stack import LocalStack
 from tests.host.conftest import kill_stack, start_stack
 from tests.target.conftest import TargetClient, client_config
+from tests.target.conftest import target_factory as target_factory  # the fixture, shared
 
 #: A slow move: 0.5 m at 0.1 m/s, five seconds of motion, then 0.5 s of dwell.
 SLOW_MOVE = {"velocity_m_s": 0.1, "dwell_s": 0.5}

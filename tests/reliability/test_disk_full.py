@@ -12,10 +12,10 @@ as not stored instead of hanging.
 from __future__ import annotations
 
 import contextlib
-import time
 import os
 import shutil
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
