@@ -1,0 +1,79 @@
+"""``lsctl demo --fast``: the seed scenario end to end (issue 4, "Must show").
+
+Runs the real console script: a simulated target process and a uvicorn host
+process on loopback, the tune procedure over HTTP, the pipeline's analysis.
+The bar is the issue's: every load's shaped residual vibration is at most 10 %
+of its unshaped one (the seed's hardware result was at least 94 % removed).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, Path]:
+    out = tmp_path_factory.mktemp("demo")
+    lsctl = Path(sys.executable).with_name("lsctl")
+    proc = subprocess.run(
+        [str(lsctl), "demo", "--fast", "--json", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return json.loads(proc.stdout), out
+
+
+def test_every_load_keeps_at_most_ten_percent_of_its_vibration(demo):
+    table, _ = demo
+    assert len(table["loads"]) >= 3  # unloaded and at least two loads
+    for row in table["loads"]:
+        assert row["unshaped_vibration_m"] > 0.02, row  # the seed's baseline was 10.1 cm
+        assert row["shaped_vibration_m"] <= 0.10 * row["unshaped_vibration_m"], row
+        assert row["reduction_pct"] == pytest.approx(
+            100 * (1 - row["shaped_vibration_m"] / row["unshaped_vibration_m"])
+        )
+
+
+def test_json_has_the_design_shape(demo):
+    table, out = demo
+    assert set(table) >= {"loads", "shaper", "report_dir"}
+    for row in table["loads"]:
+        assert set(row) == {
+            "tip_mass_kg",
+            "unshaped_vibration_m",
+            "shaped_vibration_m",
+            "reduction_pct",
+        }
+    assert Path(table["report_dir"]) == out.resolve()
+    # ZV ⊗ ZVD: 2 x 3 impulses, as the seed's shaper
+    assert len(table["shaper"]["impulses"]) == 6
+    assert table["modes_source"] == "measured by free response"
+
+
+def test_measured_modes_are_near_the_seeds_table3(demo):
+    # Table 3: unloaded f_d 2.500 Hz, fully loaded 1.829 Hz (the simulated stage is
+    # calibrated to the lab's; docs/simulated-stage.md says how close it is).
+    table, _ = demo
+    unloaded, loaded = table["modes"][0], table["modes"][-1]
+    assert unloaded["damped_freq_hz"] == pytest.approx(2.5, rel=0.05)
+    assert loaded["damped_freq_hz"] == pytest.approx(1.829, rel=0.05)
+
+
+def test_report_directory_has_runs_reports_and_index(demo):
+    table, out = demo
+    assert (out / "index.html").stat().st_size > 500
+    assert json.loads((out / "summary.json").read_text())["loads"] == table["loads"]
+    runs = list((out / "runs").glob("*.mcap"))
+    assert len(runs) == 2 + 2 * len(table["loads"])  # free responses + verification moves
+    for row in table["loads"]:
+        sub = out / f"m_t-{row['tip_mass_kg']:.3f}"
+        assert (sub / "report.html").exists() and (sub / "report.json").exists()
