@@ -221,7 +221,7 @@ def test_move_deploys_its_shaper_first_and_acked_runs_leave_the_target(stack, cl
     assert client.status()["active"]["shaper"] is None
     pos = client.status()["position_m"]
     rec = client.move(pos + 0.05, shaper="pickplace", **SHORT_MOVE)
-    assert rec["state"] == "done" and rec["run_stored"], rec
+    assert rec["state"] == "done" and rec["run_stored"], rec["run_error"]
     assert client.status()["active"]["shaper"] == "pickplace"
     # The MCAP's move_start says the move ran through the shaper.
     path = stack.config.data_dir / "host" / "runs" / f"{rec['run_id']}.mcap"
