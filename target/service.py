@@ -334,6 +334,13 @@ class TargetService:
         start_m = loop.hold_m
         profile = make_profile(cmd, start_m, active.limits_file)
         run_id = make_run_id(self.stage_id, cmd.move_id)
+        if self.run_index is not None and any(self.run_index.run_dir.glob(f"{run_id}.*")):
+            # Never write over another run: the same move id within the same second.
+            raise StateError(
+                f"run {run_id!r} exists already: move id {cmd.move_id!r} was used within "
+                "the same second; send a new move id",
+                field="move_id",
+            )
         tip = (
             cmd.tip_mass_kg
             if cmd.tip_mass_kg is not None
