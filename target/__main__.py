@@ -4,4 +4,7 @@ import sys
 
 from target.app import main
 
-sys.exit(main())
+# Guarded: the recorder's child process is spawned and imports this module as
+# ``__mp_main__``; it must not start a second target.
+if __name__ == "__main__":
+    sys.exit(main())

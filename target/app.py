@@ -65,16 +65,39 @@ def _load_plant(path: Path | None):
     return load_document(Path(path).read_text(), "plant")
 
 
-def _recording(run_dir: Path, fsync: bool) -> tuple[Any, Any, list[str]]:
+def _recording(run_dir: Path, fsync: bool, own_process: bool) -> tuple[Any, Any, list[str]]:
     """Recorder, run index and the runs recovered at start-up (None if not installed)."""
     try:
         from target.recorder import Recorder
         from target.runstore import RunIndex
     except ImportError:
         return None, None, []
+    from target.recorder_proc import RecorderProcess, lock_run_dir
+
+    # Wait for whoever still writes here (the recorder process of a killed target
+    # closing its last run), then recover what a crash left.
+    lock = lock_run_dir(run_dir)
     index = RunIndex(run_dir)
     recovered = index.recover_incomplete()
-    return Recorder(run_dir, fsync=fsync), index, recovered
+    if own_process:
+        lock.close()  # the recorder process takes it
+        return RecorderProcess(run_dir, fsync=fsync), index, recovered
+    return _LockedRecorder(Recorder(run_dir, fsync=fsync), lock), index, recovered
+
+
+class _LockedRecorder:
+    """An in-process Recorder that holds the run directory's lock until closed."""
+
+    def __init__(self, recorder: Any, lock: Any) -> None:
+        self._rec = recorder
+        self._lock = lock
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._rec, name)
+
+    def close(self) -> None:
+        self._rec.close()
+        self._lock.close()
 
 
 def run(cfg: TargetConfig, stop: threading.Event | None = None) -> int:
@@ -115,7 +138,7 @@ def run(cfg: TargetConfig, stop: threading.Event | None = None) -> int:
         post_fault_record_s=cfg.post_fault_record_s,
     )
     fsync = cfg.record_fsync if cfg.record_fsync is not None else not cfg.virtual_clock
-    recorder, index, recovered = _recording(run_dir, fsync)
+    recorder, index, recovered = _recording(run_dir, fsync, cfg.recorder_process)
     info = {"recovered_runs": recovered, "driver": cfg.driver}
     service = TargetService(loop, cfg, recorder, index, info)
     try:

@@ -65,6 +65,9 @@ class TargetConfig(BaseModel):
     # fsync run files at each flush (survives a power cut, not only a crash of the
     # process); null: on real time, not on the virtual clock (a simulation).
     record_fsync: bool | None = None
+    # Run the recorder in a child process (its per-sample Python work then does not
+    # compete with the loop for the GIL); false: a thread of the target.
+    recorder_process: bool = True
     # How often another Python thread must hand the GIL back [µs]: the default 5 ms
     # would make the loop wait that long behind the publisher or the recorder.
     switch_interval_us: Annotated[float, Field(ge=10, le=5000)] = 50.0

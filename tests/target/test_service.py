@@ -203,13 +203,15 @@ def test_kill9_during_a_move_loses_at_most_the_last_second(tmp_path):
     recorded = got[(got["flags"] & REC) != 0]
     assert len(recorded) > 2000  # the loop really was in the move for > 2 s
 
-    # A restart recovers the truncated run at start-up and serves it.
+    # A restart serves the run: closed by the recorder's own process when the
+    # target's pipe broke, or (if that died too) recovered from disk at start-up.
     tp2 = start_target_process(data, virtual=True, stage_id="k9")
     session = zenoh.open(client_config(tp2.endpoint))
     try:
         wait_alive(session, "k9")
         client = TargetClient(session, "k9")
-        assert started["run_id"] in client.status()["recovered_runs"]
+        listing = {r["run_id"]: r for r in client.call("runs")["runs"]}
+        assert listing[started["run_id"]]["complete"] is True
         path = fetch_run(client, started["run_id"], tmp_path / "recovered.mcap")
     finally:
         session.close()

@@ -1,0 +1,233 @@
+"""The recorder in a process of its own, behind the :class:`target.recorder.Recorder` calls.
+
+The recorder does a lot of Python work per sample (one JSON message per tick
+for the viewable channel, MCAP record building). In the loop's process that
+work competes for the GIL with the 1 kHz loop and shows up as wake-up
+lateness; in a child process it runs on the other core with its own
+interpreter. The parent side only sends commands down a pipe (samples as raw
+:data:`SAMPLE_DTYPE` bytes), which also gives back-pressure: a full pipe
+blocks the publisher thread, never the loop.
+
+The child closes an open run when the pipe closes, so a target killed with
+SIGKILL still leaves a complete (not truncated) file of everything it sent;
+if the child dies too, the start-up recovery rewrites what is on disk. The
+child ignores SIGINT and SIGTERM: the parent decides when it ends.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import queue
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.wire import SAMPLE_DTYPE
+
+__all__ = ["LOCK_NAME", "RecorderProcess", "lock_run_dir"]
+
+_STATUS_PERIOD_S = 0.05
+
+
+class RecorderProcess:
+    """A :class:`target.recorder.Recorder` running in a spawned child process.
+
+    Parameters
+    ----------
+    run_dir : Path
+        Directory of the run files.
+    fsync : bool
+        Passed to the recorder (fsync at each flush).
+    flush_interval_s : float
+        Passed to the recorder (longest span of samples held in memory) [s].
+    """
+
+    def __init__(self, run_dir: Path, *, fsync: bool = True, flush_interval_s: float = 1.0):
+        ctx = multiprocessing.get_context("spawn")  # never fork a process with Zenoh in it
+        cmd_r, self._cmd = ctx.Pipe(duplex=False)
+        self._status_q = ctx.Queue()
+        self._proc = ctx.Process(
+            target=_child_main,
+            args=(cmd_r, self._status_q, str(run_dir), bool(fsync), float(flush_interval_s)),
+            name="lsctl-recorder",
+            daemon=False,
+        )
+        self._proc.start()
+        cmd_r.close()
+        self.run_dir = Path(run_dir)
+        self._lock = threading.Lock()
+        self._sent = 0
+        self._closed = False
+        self._status: dict[str, Any] = {
+            "ok": True,
+            "error": None,
+            "run_dir": str(self.run_dir),
+            "writing": False,
+            "run_id": None,
+            "queue_depth": 0,
+            "processed": 0,
+        }
+
+    def _send(self, item: tuple) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            try:
+                self._cmd.send(item)
+                self._sent += 1
+            except (OSError, ValueError) as err:
+                self._status.update(ok=False, error=f"recorder process gone: {err}")
+
+    def start_run(self, run_id: str, metadata: dict[str, Any], **kwargs: Any) -> None:
+        """Begin a run (see ``Recorder.start_run``)."""
+        self._send(("start", run_id, dict(metadata), kwargs))
+
+    def write(self, samples: np.ndarray) -> None:
+        """Send a batch of samples (:data:`SAMPLE_DTYPE`)."""
+        if len(samples):
+            self._send(("samples", np.ascontiguousarray(samples, dtype=SAMPLE_DTYPE).tobytes()))
+
+    def event(self, event: dict) -> None:
+        """Send one ``/events`` message."""
+        self._send(("event", dict(event)))
+
+    def finish_run(self, *, complete: bool = True, reason: str = "") -> None:
+        """Close the run (see ``Recorder.finish_run``)."""
+        self._send(("finish", bool(complete), str(reason)))
+
+    def status(self) -> dict:
+        """The child recorder's last reported status; ``queue_depth`` counts commands
+        sent but not yet handled by the child, plus the child recorder's own queue."""
+        with contextlib.suppress(queue.Empty, OSError, ValueError):
+            while True:
+                self._status.update(self._status_q.get_nowait())
+        out = dict(self._status)
+        in_flight = self._sent - int(out.get("processed", 0))
+        out["queue_depth"] = int(out.get("child_queue_depth", 0)) + max(0, in_flight)
+        if not self._proc.is_alive() and not self._closed:
+            out.update(ok=False, error=f"recorder process exited ({self._proc.exitcode})")
+        out["pid"] = self._proc.pid
+        return out
+
+    def failed_runs(self) -> dict[str, str]:
+        """``{run_id: reason}`` of the runs whose writing failed (as the child reported)."""
+        return dict(self.status().get("failed_runs") or {})
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Let the child write out everything, close an open run, exit. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            with contextlib.suppress(OSError, ValueError):
+                self._cmd.send(("close",))
+            self._closed = True
+            self._cmd.close()
+        self._proc.join(timeout_s)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(5)
+        self.status()
+
+    def __enter__(self) -> RecorderProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+#: Held (flock) by the process writing a run directory; a target starting on the
+#: same directory waits for it before recovering runs (a recorder child of a
+#: killed target may still be closing its last run).
+LOCK_NAME = ".recorder.lock"
+
+
+def lock_run_dir(run_dir: Path, timeout_s: float = 30.0):
+    """Take the run directory's writer lock; returns the open lock file (close = release).
+
+    Raises
+    ------
+    LsctlTimeoutError
+        Another process held it for ``timeout_s`` [s].
+    """
+    import fcntl
+
+    from common.errors import LsctlTimeoutError
+
+    Path(run_dir).mkdir(parents=True, exist_ok=True)
+    f = open(Path(run_dir) / LOCK_NAME, "a+b")  # noqa: SIM115 - returned to the caller
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return f
+        except BlockingIOError:
+            if time.monotonic() > deadline:
+                f.close()
+                raise LsctlTimeoutError(
+                    f"run directory {run_dir} is still being written by another process "
+                    f"after {timeout_s} s",
+                    field="data_dir",
+                ) from None
+            time.sleep(0.02)
+
+
+def _child_main(cmd_r, status_q, run_dir: str, fsync: bool, flush_interval_s: float) -> None:
+    """The child: forward every command to a Recorder; report status ~20 times a second."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
+    from target.recorder import Recorder
+
+    lock = lock_run_dir(Path(run_dir))  # released when this process exits
+
+    rec = Recorder(Path(run_dir), fsync=fsync, flush_interval_s=flush_interval_s)
+    processed = 0
+    last_report = 0.0
+
+    def report() -> None:
+        st = rec.status()
+        st["child_queue_depth"] = st.pop("queue_depth", 0)
+        st["processed"] = processed
+        st["failed_runs"] = rec.failed_runs()
+        status_q.put(st)
+
+    try:
+        while True:
+            if not cmd_r.poll(_STATUS_PERIOD_S):
+                report()
+                last_report = time.monotonic()
+                continue
+            try:
+                item = cmd_r.recv()
+            except (EOFError, OSError):
+                break  # the target died: close the open run with what it sent
+            kind = item[0]
+            if kind == "close":
+                break
+            try:
+                if kind == "samples":
+                    rec.write(np.frombuffer(item[1], dtype=SAMPLE_DTYPE))
+                elif kind == "event":
+                    rec.event(item[1])
+                elif kind == "start":
+                    rec.start_run(item[1], item[2], **item[3])
+                elif kind == "finish":
+                    rec.finish_run(complete=item[1], reason=item[2])
+            except Exception as err:  # report, keep serving
+                status_q.put({"ok": False, "error": f"{type(err).__name__}: {err}"})
+            processed += 1
+            now = time.monotonic()
+            if kind in ("start", "finish") or now - last_report >= _STATUS_PERIOD_S:
+                report()
+                last_report = now
+    finally:
+        rec.close()
+        with contextlib.suppress(Exception):
+            report()
+            status_q.close()
+            status_q.join_thread()
+        lock.close()
