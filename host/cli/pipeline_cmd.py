@@ -37,6 +37,14 @@ TimeoutOpt = Annotated[
     float, typer.Option("--timeout-s", help="Longest one analysis may take [s].")
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="One JSON object on stdout.")]
+ExecutorOpt = Annotated[
+    str,
+    typer.Option(
+        "--executor",
+        help="process (a local process pool) or dask://HOST:PORT (a Dask scheduler; "
+        "needs lsctl[dask] and the run store at the same path on the workers).",
+    ),
+]
 
 
 def _paths(runs: Path | None, out: Path | None) -> tuple[Path, Path]:
@@ -92,16 +100,20 @@ def run_once_cmd(
     zeta_tol_pct: ZetaTolOpt = 30.0,
     timeout_s: TimeoutOpt = 600.0,
     as_json: JsonOpt = False,
+    executor: ExecutorOpt = "process",
 ) -> None:
     """Analyse every run of the store not analysed yet, then exit."""
 
     def go() -> None:
         from pipelines.scheduler import run_once
+        from pipelines.scheduler_dask import executor_factory
 
         runs_dir, out_dir = _paths(runs, out)
+        factory = executor_factory(executor)
         result = run_once(
-            runs_dir, out_dir, config=_config(workers, freq_tol_pct, zeta_tol_pct, timeout_s)
-        )
+            runs_dir, out_dir, config=_config(workers, freq_tol_pct, zeta_tol_pct, timeout_s),
+            **({"executor_factory": factory} if factory is not None else {}),
+        )  # fmt: skip
         if as_json:
             table = str(out_dir / "runs.parquet")
             echo_json({**result.as_dict(), "out": str(out_dir), "runs_table": table})
