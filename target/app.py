@@ -112,6 +112,7 @@ def run(cfg: TargetConfig, stop: threading.Event | None = None) -> int:
     from target.deployment import default_active
     from target.drivers import get_driver
     from target.loop import Loop
+    from target.sdnotify import Watchdog, notify
     from target.service import TargetService
 
     stop = stop or threading.Event()
@@ -141,10 +142,13 @@ def run(cfg: TargetConfig, stop: threading.Event | None = None) -> int:
     recorder, index, recovered = _recording(run_dir, fsync, cfg.recorder_process)
     info = {"recovered_runs": recovered, "driver": cfg.driver}
     service = TargetService(loop, cfg, recorder, index, info)
+    # systemd WatchdogSec: pings while the loop's sample count advances (no-op outside systemd)
+    watchdog = Watchdog(lambda: None if cfg.virtual_clock else loop.written)
     try:
         loop.configure()
         loop.activate()
         service.open()
+        watchdog.start()
         # After every helper thread exists (they must not inherit the loop's priority).
         rt = {"sched_fifo": False, "notes": ["virtual clock"]}
         if not cfg.virtual_clock:
@@ -157,8 +161,11 @@ def run(cfg: TargetConfig, stop: threading.Event | None = None) -> int:
         freeze_gc()
         ready = {"stage_id": cfg.stage_id, "listen": cfg.listen, "virtual_clock": cfg.virtual_clock}
         print("lsctl-target ready " + json.dumps(ready), flush=True)
+        notify("READY=1\nSTATUS=serving " + cfg.stage_id)
         loop.run(stop)
     finally:
+        notify("STOPPING=1")
+        watchdog.stop()
         loop.shutdown()
         service.close()
         if recorder is not None:
