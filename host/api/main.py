@@ -78,6 +78,28 @@ def _request_error(err: RequestValidationError) -> dict:
     return {"type": "ValidationError", "message": "; ".join(parts), "field": first}
 
 
+def _document_body_errors(app: FastAPI) -> None:
+    """Say in the OpenAPI schema that every operation with a body may answer 400 (body
+    not parseable) and 413 (over ``max_body_bytes``), with the usual error body."""
+    base = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        spec = base()
+        error = {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorOut"}}}
+        for ops in spec.get("paths", {}).values():
+            for op in ops.values():
+                if not isinstance(op, dict) or "requestBody" not in op:
+                    continue
+                responses = op.setdefault("responses", {})
+                responses.setdefault("400", {"description": "Body not parseable", "content": error})
+                responses.setdefault("413", {"description": "Body too large", "content": error})
+        return spec
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
 def create_app(settings: Settings) -> FastAPI:
     """The host's ASGI app for ``settings`` (build a fresh one per server or test).
 
@@ -183,6 +205,7 @@ def create_app(settings: Settings) -> FastAPI:
 
     for router in (*ROUTERS, design.router):
         app.include_router(router)
+    _document_body_errors(app)
 
     @app.get("/", include_in_schema=False)
     async def index() -> FileResponse:
