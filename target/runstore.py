@@ -190,7 +190,10 @@ class RunIndex:
         reason = base.get("reason") or (
             "being written, or left by a crash"
             if "part" in files
-            else "finished file without an index entry"
+            # Transient while running: the recorder renames the file, then writes its
+            # entry (start-up recovery writes a missing one). "being written" tells a
+            # host to wait, not to give the run up.
+            else "being written: file closed, index entry not yet written"
         )
         return _listing(
             {
