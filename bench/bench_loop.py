@@ -67,7 +67,7 @@ def run() -> dict:
             "move",
             {"move_id": "b1", "position_m": 0.5, "velocity_m_s": velocity, "dwell_s": 0.0},
         )
-        st = ts.wait_move("b1", timeout_s=duration_s * 3 + 60)
+        st = ts.wait_move("b1", timeout_s=duration_s * 3 + 60, poll_s=0.1)
         time.sleep(0.3)
         sub.undeclare()
         samples, arrival_s = col.take()

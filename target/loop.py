@@ -623,8 +623,12 @@ class Loop:
         self.driver.close()
         self.lifecycle.shutdown()
 
-    def status(self) -> dict:
-        """A status snapshot (read from other threads; values may be one tick apart)."""
+    def status(self, timing: dict | None = None) -> dict:
+        """A status snapshot (read from other threads; values may be one tick apart).
+
+        ``timing``: a recent :meth:`TimingStats.summary` to use instead of computing
+        one (the percentile scan is the costly part).
+        """
         lc = self.lifecycle
         mv = self.move
         move = None
@@ -652,7 +656,7 @@ class Loop:
             "move": move,
             "last_move": dict(self.last_move) if self.last_move else None,
             "active": self.active.names(),
-            "timing": self.stats.summary(),
+            "timing": timing if timing is not None else self.stats.summary(),
             "rate_hz": self.rate_hz,
             "virtual_clock": self.virtual,
             "samples": self.written,

@@ -64,6 +64,7 @@ MAX_CHUNK_BYTES = 1 << 20
 MAX_COMMAND_BYTES = 1 << 20
 
 _REC = FLAG_BITS["recording"]
+_TIMING_MAX_AGE_S = 0.1  # timing percentiles in status are recomputed at most this often
 _REC_HIGH = 400  # recorder batches queued before the virtual clock is held back
 
 
@@ -167,6 +168,8 @@ class TargetService:
         self._run_open = False
         self._recent_events: collections.deque = collections.deque(maxlen=20)
         self._hosts: set[str] = set()  # hosts whose liveliness token is present
+        self._timing: dict | None = None
+        self._timing_at = -math.inf
         self.published = 0
         self.lost = 0
         self.batches = 0
@@ -246,6 +249,7 @@ class TargetService:
                         f"{verb} payload of {size} bytes exceeds {MAX_COMMAND_BYTES} bytes",
                         field="payload",
                     )
+                self._quiet_window()
                 raw = query.payload.to_bytes() if query.payload is not None else b""
                 data = decode_json(raw) if raw.strip() else {}
                 if not isinstance(data, dict):
@@ -263,7 +267,11 @@ class TargetService:
 
     def status(self) -> dict:
         """The status object: the loop's snapshot plus recorder, telemetry and start-up facts."""
-        st = self.loop.status()
+        now = time.monotonic()
+        if now - self._timing_at >= _TIMING_MAX_AGE_S:
+            self._timing_at = now
+            self._timing = self.loop.stats.summary()
+        st = self.loop.status(self._timing)
         rec = self.recorder.status() if self.recorder is not None else {}
         st["recorder"] = rec
         # True until the last run's file is closed and listed (a host waits for it).
@@ -473,6 +481,18 @@ class TargetService:
         now = time.monotonic()
         k = math.ceil((now + period_s - t0) / tick_s)
         return max(0.0, t0 + (k + 0.3) * tick_s - now)
+
+    def _quiet_window(self) -> None:
+        """Real time: if the loop is about to spin towards its next deadline, wait until
+        just after that tick (< 0.4 ms), so a query's Python work does not make it late."""
+        t0 = getattr(self.loop.clock, "t0_monotonic_s", None)
+        if self.loop.virtual or not t0:
+            return
+        tick_s = self.loop.period_s
+        now = time.monotonic()
+        phase = ((now - t0) / tick_s) % 1.0
+        if phase > 0.7:
+            time.sleep((1.3 - phase) * tick_s)
 
     def _publish_loop(self) -> None:
         next_status = 0.0
