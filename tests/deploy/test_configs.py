@@ -66,7 +66,7 @@ def test_every_zenoh_config_parses(path: Path):
 
 
 def test_every_zenoh_config_keeps_multicast_off_where_it_says_so():
-    for name in ("peer-local.json5", "router.json5", "router-tls.json5", "router-acl.json5"):
+    for name in ("peer.json5", "router.json5", "router-tls.json5", "router-acl.json5"):
         cfg = zenoh.Config.from_file(str(ZENOH / name))
         assert _get(cfg, "scouting/multicast/enabled") is False, name
 
