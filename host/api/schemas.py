@@ -64,6 +64,10 @@ class HealthOut(BaseModel):
     host_id: str
     zenoh_open: bool
     targets_online: int
+    telemetry_lost: dict[str, int] = Field(
+        default_factory=dict,
+        description="telemetry samples per stage the host never received (sequence gaps)",
+    )
 
 
 class TargetOut(_Out):

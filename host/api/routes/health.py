@@ -22,4 +22,5 @@ async def health(services: ServicesDep) -> HealthOut:
         host_id=zenoh.host_id,
         zenoh_open=zenoh.is_open,
         targets_online=sum(1 for t in zenoh.targets.values() if t.online),
+        telemetry_lost=dict(services.hub.gaps),
     )

@@ -1,0 +1,169 @@
+"""Fleet scaling: N real-time simulated targets through one router to one host.
+
+For N = 1, 4, 16, 32 a fresh site starts on loopback (``host.fleet.LocalFleet``):
+``python -m host.router`` (router mode), N ``python -m target`` on the **real
+clock at 1 kHz** (each publishes 1000 samples/s of telemetry in 50-sample
+batches and status at 10 Hz), Zenoh clients of the router with no listen
+endpoint of their own, and one ``python -m host``, also a client. For
+``DURATION_S`` the bench polls ``GET /status?target=`` round robin (the host
+asks the target through the router: status latency) and then reads:
+
+- host CPU (and router, targets): ``/proc/<pid>/stat`` user+system time over the
+  window, in % of one core;
+- status latency p50/p99 [ms] over the HTTP → host → router → target round trip;
+- telemetry samples lost: sequence gaps the host saw (``GET /health``
+  ``telemetry_lost``) over the samples the targets produced in the window; and
+  the targets' own overruns (ticks skipped because the process woke too late —
+  samples never produced, the sign of a saturated CPU).
+
+The in-run baseline is N = 1: every ratio is against it. The targets do not
+ask for SCHED_FIFO (``rt_priority: null``: 32 FIFO processes would starve this
+shared machine) and do not spin before deadlines (``spin_us: 0``): a simulated
+fleet on one box sleeps to each deadline.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+from bench._util import percentile
+
+__all__ = ["run"]
+
+NS = (1, 4, 16, 32)
+DURATION_S = 10.0
+POLL_S = 0.01  # one GET /status per 10 ms, round robin over the targets
+TARGET_YAML = "kind: target\nrt_priority: null\nrt_helper_priority: null\nspin_us: 0\n"
+_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU time of a process so far [s]."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) * _TICK_S
+
+
+def _cpu(fleet) -> dict[str, float]:
+    return {name: _cpu_s(p.pid) for name, p in fleet.procs.items()}
+
+
+def _statuses(client: httpx.Client, stages: list[str]) -> dict[str, dict]:
+    return {s: client.get("/status", params={"target": s}).json() for s in stages}
+
+
+def _produced(statuses: dict[str, dict]) -> tuple[int, int]:
+    """Samples produced (seq) and overruns, summed over the targets."""
+    seq = sum(int((st.get("telemetry") or {}).get("published", 0)) for st in statuses.values())
+    over = sum(int((st.get("timing") or {}).get("overruns", 0)) for st in statuses.values())
+    return seq, over
+
+
+def _one(n: int, tmp: Path) -> dict:
+    from host.fleet import FleetConfig, LocalFleet
+
+    stages = [f"f{i:02d}" for i in range(n)]
+    conf = tmp / f"target-{n}.yaml"
+    conf.write_text(TARGET_YAML)
+    fleet = LocalFleet(
+        FleetConfig(
+            tmp / f"n{n}",
+            stages,
+            virtual_clock=False,
+            token=secrets.token_urlsafe(16),
+            target_args=["--config", str(conf)],
+        )
+    )
+    t_start = time.monotonic()
+    with fleet, httpx.Client(base_url=fleet.base_url, timeout=10.0) as client:
+        startup_s = time.monotonic() - t_start
+        time.sleep(2.0)  # let start-up CPU (imports, JIT of nothing) settle
+        st0 = _statuses(client, stages)
+        lost0 = client.get("/health").json().get("telemetry_lost", {})
+        cpu0, w0 = _cpu(fleet), time.monotonic()
+        lat_ms, errors, i = [], 0, 0
+        while time.monotonic() - w0 < DURATION_S:
+            t0 = time.perf_counter()
+            reply = client.get("/status", params={"target": stages[i % n]})
+            if reply.status_code == 200:
+                lat_ms.append((time.perf_counter() - t0) * 1e3)
+            else:
+                errors += 1
+            i += 1
+            time.sleep(POLL_S)
+        cpu1, w1 = _cpu(fleet), time.monotonic()
+        lost1 = client.get("/health").json().get("telemetry_lost", {})
+        st1 = _statuses(client, stages)
+    window_s = w1 - w0
+    pct = {k: 100.0 * (cpu1[k] - cpu0[k]) / window_s for k in cpu0}
+    seq0, over0 = _produced(st0)
+    seq1, over1 = _produced(st1)
+    produced = seq1 - seq0
+    lost = sum(lost1.values()) - sum(lost0.values())
+    late_p99 = max(
+        float(((st.get("timing") or {}).get("lateness_us") or {}).get("p99") or 0.0)
+        for st in st1.values()
+    )
+    return {
+        "n_targets": n,
+        "startup_s": round(startup_s, 1),
+        "window_s": round(window_s, 2),
+        "host_cpu_pct": round(pct["host"], 1),
+        "router_cpu_pct": round(pct["router"], 1),
+        "targets_cpu_pct": round(sum(v for k, v in pct.items() if k.startswith("target-")), 1),
+        "status_requests": len(lat_ms),
+        "status_errors": errors,
+        "status_p50_ms": round(percentile(lat_ms, 50), 2),
+        "status_p99_ms": round(percentile(lat_ms, 99), 2),
+        "samples_expected": int(n * 1000 * window_s),
+        "samples_produced": produced,
+        "samples_lost_at_host": lost,
+        "lost_pct": round(100.0 * lost / produced, 3) if produced else None,
+        "overruns": over1 - over0,
+        "overrun_pct": round(100.0 * (over1 - over0) / (n * 1000 * window_s), 2),
+        "lateness_p99_us_worst": round(late_p99, 1),
+    }
+
+
+def run() -> dict:
+    """Measure every N; the table, ratios against N = 1, and a summary."""
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="lsctl-bench-fleet-") as tmp:
+        for n in NS:
+            rows.append(_one(n, Path(tmp)))
+    base = rows[0]
+    for r in rows:
+        r["host_cpu_per_target_pct"] = round(r["host_cpu_pct"] / r["n_targets"], 2)
+        r["host_cpu_ratio_vs_n1"] = round(r["host_cpu_pct"] / base["host_cpu_pct"], 2)
+        r["status_p99_ratio_vs_n1"] = round(r["status_p99_ms"] / base["status_p99_ms"], 2)
+    head = (
+        f"{'N':>3} {'host%':>6} {'router%':>8} {'targets%':>9} {'st p50':>7} {'st p99':>7} "
+        f"{'lost':>7} {'lost%':>6} {'overrun%':>9} {'late p99':>9}"
+    )
+    lines = [
+        "real clock 1 kHz per target, telemetry 50-sample batches, through one router "
+        f"({os.cpu_count()} cores)",
+        head,
+    ]
+    for r in rows:
+        lines.append(
+            f"{r['n_targets']:>3} {r['host_cpu_pct']:>6.1f} {r['router_cpu_pct']:>8.1f} "
+            f"{r['targets_cpu_pct']:>9.1f} {r['status_p50_ms']:>7.2f} {r['status_p99_ms']:>7.2f} "
+            f"{r['samples_lost_at_host']:>7d} {r['lost_pct'] or 0:>6.2f} "
+            f"{r['overrun_pct']:>9.2f} {r['lateness_p99_us_worst']:>9.0f}"
+        )
+    return {
+        "summary": "\n".join(lines),
+        "clock": "real time, 1 kHz",
+        "duration_s": DURATION_S,
+        "rows": rows,
+        "baseline": "n_targets=1 (ratios *_vs_n1)",
+    }
