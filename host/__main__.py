@@ -13,7 +13,30 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from host.core.config import Settings
 
-__all__ = ["main", "serve"]
+__all__ = ["main", "serve", "warm_up"]
+
+
+def warm_up() -> None:
+    """Import what requests will need, then move every object so far out of the
+    garbage collector's view (``gc.freeze``).
+
+    A full collection that walks pandas, numpy and pydantic's objects took 140 ms
+    in the middle of a move request; after this, collections see only what
+    requests allocate.
+    """
+    import gc
+    import importlib
+
+    for name in (
+        "common.models",
+        "common.profiles",
+        "common.shapers",
+        "pipelines.io",
+        "pipelines.metrics",
+    ):  # pipelines: pandas, for the metrics of every move
+        importlib.import_module(name)
+    gc.collect()
+    gc.freeze()
 
 
 def serve(settings: Settings) -> None:
@@ -30,8 +53,10 @@ def serve(settings: Settings) -> None:
     logging.basicConfig(
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    app = create_app(settings)
+    warm_up()
     uvicorn.run(
-        create_app(settings),
+        app,
         host=settings.bind_host,
         port=settings.port,
         log_level=settings.log_level,
