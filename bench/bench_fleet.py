@@ -83,6 +83,11 @@ def _one(n: int, tmp: Path) -> dict:
         )
     )
     t_start = time.monotonic()
+    try:
+        fleet.start(timeout_s=30.0 + 3.0 * n, stagger_s=0.5)
+    except Exception as err:  # that is a result too: the site did not come up
+        fleet.stop()
+        return {"n_targets": n, "error": f"{type(err).__name__}: {str(err)[:300]}"}
     with fleet, httpx.Client(base_url=fleet.base_url, timeout=10.0) as client:
         startup_s = time.monotonic() - t_start
         time.sleep(2.0)  # let start-up CPU (imports, JIT of nothing) settle
@@ -139,8 +144,9 @@ def run() -> dict:
     with tempfile.TemporaryDirectory(prefix="lsctl-bench-fleet-") as tmp:
         for n in NS:
             rows.append(_one(n, Path(tmp)))
-    base = rows[0]
-    for r in rows:
+    ok = [r for r in rows if "error" not in r]
+    base = ok[0] if ok else None
+    for r in ok:
         r["host_cpu_per_target_pct"] = round(r["host_cpu_pct"] / r["n_targets"], 2)
         r["host_cpu_ratio_vs_n1"] = round(r["host_cpu_pct"] / base["host_cpu_pct"], 2)
         r["status_p99_ratio_vs_n1"] = round(r["status_p99_ms"] / base["status_p99_ms"], 2)
@@ -150,10 +156,13 @@ def run() -> dict:
     )
     lines = [
         "real clock 1 kHz per target, telemetry 50-sample batches, through one router "
-        f"({os.cpu_count()} cores)",
+        f"({os.cpu_count()} cores; CPU in % of one core; status in ms; lateness in µs)",
         head,
     ]
     for r in rows:
+        if "error" in r:
+            lines.append(f"{r['n_targets']:>3} did not come up: {r['error'][:120]}")
+            continue
         lines.append(
             f"{r['n_targets']:>3} {r['host_cpu_pct']:>6.1f} {r['router_cpu_pct']:>8.1f} "
             f"{r['targets_cpu_pct']:>9.1f} {r['status_p50_ms']:>7.2f} {r['status_p99_ms']:>7.2f} "

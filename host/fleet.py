@@ -149,13 +149,19 @@ class LocalFleet:
         ]  # fmt: skip
         self._spawn("host", "host", args + list(self.config.host_args))
 
-    def start(self, timeout_s: float = 60.0) -> LocalFleet:
-        """Router first, then the targets and the host; wait for all online."""
+    def start(self, timeout_s: float = 60.0, stagger_s: float = 0.0) -> LocalFleet:
+        """Router, host, then the targets (``stagger_s`` apart); wait for all online.
+
+        Many Python processes importing numpy, scipy and zenoh at once contend for
+        the CPU: stagger them on a small machine (the bench starts 32).
+        """
         self.start_router()
         self._wait_listening(timeout_s)
+        self.start_host()
         for stage_id in self.config.stage_ids:
             self.start_target(stage_id)
-        self.start_host()
+            if stagger_s > 0:
+                time.sleep(stagger_s)
         self.wait_online(self.config.stage_ids, timeout_s)
         return self
 
@@ -240,6 +246,8 @@ class LocalFleet:
         self._logs.clear()
 
     def __enter__(self) -> LocalFleet:
+        if self.procs:  # started already (start() with its own timeouts)
+            return self
         try:
             return self.start()
         except BaseException:

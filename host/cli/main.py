@@ -44,8 +44,15 @@ def _root(
     version: bool = typer.Option(
         False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
     ),
+    target: str | None = typer.Option(
+        None, "--target", help="Stage id for the commands that take one (= LSCTL_TARGET)."
+    ),
 ) -> None:
     """lsctl: rapid control prototyping for flexible-load servo stages."""
+    if target:  # the commands' own --target reads LSCTL_TARGET when not given
+        import os
+
+        os.environ["LSCTL_TARGET"] = target
 
 
 for _module in (

@@ -30,7 +30,12 @@ _HOST_OPT = typer.Option(
 _TOKEN_OPT = typer.Option(
     None, "--token", envvar="LSCTL_TOKEN", help="Bearer token (default: the host's token file)."
 )
-_TARGET_OPT = typer.Option(None, "--target", help="Stage id (optional with one target online).")
+_TARGET_OPT = typer.Option(
+    None,
+    "--target",
+    envvar="LSCTL_TARGET",
+    help="Stage id (optional with one target online; also `lsctl --target ID ...`).",
+)
 _JSON_OPT = typer.Option(False, "--json", help="Print one JSON object.")
 
 

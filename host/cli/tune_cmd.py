@@ -15,7 +15,9 @@ def tune_cmd(
     host: Annotated[
         str | None, typer.Option("--host", envvar="LSCTL_HOST", help="Host URL.")
     ] = None,
-    target: Annotated[str | None, typer.Option("--target", help="Target id.")] = None,
+    target: Annotated[
+        str | None, typer.Option("--target", envvar="LSCTL_TARGET", help="Target id.")
+    ] = None,
     load: Annotated[
         list[float] | None,
         typer.Option(

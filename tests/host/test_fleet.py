@@ -104,6 +104,33 @@ def test_router_carries_three_targets_concurrent_moves(fleet: LocalFleet, client
     assert len(client.runs_list()) == 3
 
 
+def test_cli_selects_a_target_with_global_option(fleet: LocalFleet, monkeypatch):
+    """``lsctl --target ID status --json`` asks that stage; without it three are ambiguous."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from host.cli.main import app
+
+    monkeypatch.setenv("LSCTL_HOST", fleet.base_url)
+    monkeypatch.setenv("LSCTL_TOKEN", TOKEN)
+    monkeypatch.delenv("LSCTL_TARGET", raising=False)
+    for stage in STAGES:
+        result = CliRunner().invoke(app, ["--target", stage, "status", "--json"])
+        assert result.exit_code == 0, result.output
+        assert json.loads(result.stdout)["stage_id"] == stage
+    monkeypatch.delenv("LSCTL_TARGET", raising=False)  # set by the callback above
+    result = CliRunner().invoke(app, ["status", "--json"])
+    assert result.exit_code == 2 and "3 targets are online" in result.output
+
+
+def test_host_lost_no_telemetry_through_the_router(fleet: LocalFleet, client: HostClient):
+    # Virtual clocks publish only during moves; the moves above streamed ~30 000
+    # samples per stage through the router: the host saw no sequence gap.
+    lost = client.health()["telemetry_lost"]
+    assert all(lost.get(s, 0) == 0 for s in STAGES), lost
+
+
 def test_killed_target_goes_offline_others_carry_on(fleet: LocalFleet, client: HostClient):
     for shaper in SHAPERS.values():  # the test may run alone
         client.upload("shaper", {"kind": "shaper", **shaper})
