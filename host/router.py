@@ -9,10 +9,11 @@ off, so nothing reaches beyond the addresses it is given.
 
     python -m host.router [--listen tcp/127.0.0.1:7447] [--config router.json5]
 
-A config file (json5, the upstream format: ``deploy/zenoh/router-*.json5``) is
-loaded first; ``--listen`` then replaces its listen endpoints, and the mode is
-forced to ``router``. One line ``lsctl-router ready {json}`` on stdout tells a
-parent process the router is serving.
+A config file (json5, the upstream format: ``deploy/zenoh/router*.json5``) is
+loaded first; ``--listen`` then replaces its listen endpoints, the mode is
+forced to ``router`` and multicast scouting off. One line
+``lsctl-router ready {json}`` on stdout tells a parent process the router is
+serving.
 """
 
 from __future__ import annotations
@@ -62,8 +63,9 @@ def router_config(listen: list[str] | None = None, config_file: str | Path | Non
             raise ValidationError(f"router config {path}: {err}", field="config") from err
     else:
         cfg = zenoh.Config()
-        cfg.insert_json5("scouting/multicast/enabled", "false")
         listen = listen or [DEFAULT_LISTEN]
+    # never UDP multicast scouting: explicit endpoints only (zenohd if a site wants it)
+    cfg.insert_json5("scouting/multicast/enabled", "false")
     for ep in listen or []:
         if "/" not in ep:
             raise ValidationError(

@@ -42,7 +42,7 @@ ExecutorOpt = Annotated[
     typer.Option(
         "--executor",
         help="process (a local process pool) or dask://HOST:PORT (a Dask scheduler; "
-        "needs lsctl[dask] and the run store at the same path on the workers).",
+        "needs the dask extra, and the run store at the same path on the workers).",
     ),
 ]
 

@@ -19,7 +19,9 @@ __all__ = ["register"]
 def router(
     listen: Annotated[
         list[str] | None,
-        typer.Option("--listen", help="Endpoint to listen on, repeatable [tcp/127.0.0.1:7447]."),
+        typer.Option(
+            "--listen", help="Endpoint to listen on, repeatable (default tcp/127.0.0.1:7447)."
+        ),
     ] = None,
     config: Annotated[
         Path | None,

@@ -109,6 +109,11 @@ def test_router_config_refuses_bad_input(tmp_path: Path):
         router_config(None, bad)
     with pytest.raises(ValueError, match="listen"):
         router_config(["127.0.0.1:7447"])
+    loud = tmp_path / "loud.json5"
+    loud.write_text('{ mode: "peer", scouting: { multicast: { enabled: true } } }')
+    cfg = router_config(None, loud)  # lsctl router never scouts by multicast
+    assert _get(cfg, "mode") == "router"
+    assert _get(cfg, "scouting/multicast/enabled") is False
 
 
 @pytest.fixture
