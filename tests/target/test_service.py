@@ -31,6 +31,7 @@ def test_seed_move_end_to_end(target, tmp_path):
     _tp, client = target
     tel = client.subscribe_telemetry()
     time.sleep(0.5)  # let the subscription reach the target before it ticks
+    assert "pid" in client.status()["recorder"]  # the recorder runs in its own process
     deployed = client.call("deploy", example_docs("seed-pd.yaml", "pickplace.yaml"))
     assert deployed["active"]["shaper"] == "pickplace"
     assert deployed["active"]["controller"] == "seed-pd"
@@ -255,3 +256,20 @@ def test_lsctl_target_execs_python_m_target():
     out = subprocess.run([str(lsctl), "target", "--help"], capture_output=True, text=True)
     assert out.returncode == 0
     assert "python -m target" in out.stdout and "--virtual-clock" in out.stdout
+
+
+def test_recorder_as_a_thread_records_the_same(target_factory, tmp_path):
+    # recorder_process: false keeps the recorder in the target's process (a thread).
+    cfg = tmp_path / "target.yaml"
+    cfg.write_text("kind: target\nrecorder_process: false\n")
+    _tp, client = target_factory(extra=["--config", str(cfg)], name="thr")
+    assert "pid" not in client.status()["recorder"]  # not the child-process proxy
+    tel = client.subscribe_telemetry()
+    time.sleep(0.5)
+    started = client.call("move", {"move_id": "th1", "position_m": 0.2, "dwell_s": 0.3})
+    assert client.wait_move("th1")["state"] == "done"
+    time.sleep(0.3)
+    got = tel.samples()
+    rec = got[(got["flags"] & REC) != 0]
+    samples, *_ = read_run(fetch_run(client, started["run_id"], tmp_path / "th.mcap"))
+    assert len(samples) == 200 + 300 and samples.tobytes() == rec.tobytes()
