@@ -9,10 +9,12 @@ and forth, 0.4 s dwell), waiting for each to end. Reported (and written to
 ``bench/results/soak.json``):
 
 - RSS of the target and of the host process at the start (after a warm-up of
-  10 moves) and at the end [MB], and the growth;
+  150 s: the loop's sample ring fills in 131 s) and at the end [MB], and the growth;
 - the target's timing statistics (overruns, lateness p99) at the start and end;
 - telemetry lost: the target's own ``telemetry.lost`` counter (samples it could
-  not publish), and gaps in the SSE stream's ``seq`` beyond its 20 ms decimation;
+  not publish), the host's count of samples missing in what it received
+  (``GET /health`` ``telemetry_lost``), and gaps in the SSE stream's ``seq`` beyond
+  its 20 ms decimation;
 - moves sent / done / failed (a move whose state is not ``done``);
 - runs recorded (distinct run ids of the moves) vs transferred (``run_stored``
   on the move and listed in ``GET /runs`` with a SHA-256).
@@ -38,7 +40,10 @@ __all__ = ["main", "run_soak"]
 
 RESULTS = Path(__file__).resolve().parent / "results" / "soak.json"
 RSS_LIMIT_MB = 20.0
-WARMUP_MOVES = 10
+#: RSS is taken as the start after this long [s]: the loop's sample ring (2**17
+#: samples of Python floats, target/loop.py) fills in 131 s at 1 kHz, and the
+#: target's RSS grows by design until it has (~25 MB), then stays flat.
+WARMUP_S = 150.0
 
 
 def _rss_mb(pid: int) -> float:
@@ -113,13 +118,15 @@ def run_soak(minutes: float, period_s: float = 5.0, data_dir: Path | None = None
     stack.start(timeout_s=60.0)
     pids = {name: p.pid for name, p in stack._procs.items()}
     moves: list[dict] = []
+    rss_trace: list[dict] = []
     try:
         with HostClient(stack.base_url, token, timeout_s=30.0) as c:
             stage = stack.config.stage_id
             watch = _TelemetryWatch(HostClient(stack.base_url, token), stage)
             watch.start()
             home = c.status()["position_m"]
-            t_end = time.monotonic() + minutes * 60.0
+            t_start = time.monotonic()
+            t_end = t_start + minutes * 60.0
             start_snapshot: dict | None = None
             i = 0
             while time.monotonic() < t_end:
@@ -131,9 +138,12 @@ def run_soak(minutes: float, period_s: float = 5.0, data_dir: Path | None = None
                     rec = {"state": "error", "reason": f"{type(err).__name__}: {err}"}
                 moves.append(rec)
                 i += 1
-                if i == WARMUP_MOVES:
+                if start_snapshot is None and time.monotonic() - t_start >= WARMUP_S:
                     start_snapshot = _snapshot(c, pids, time.monotonic())
                 if i % 12 == 0:
+                    rss_trace.append(
+                        {"move": i, **{k: round(_rss_mb(v), 2) for k, v in pids.items()}}
+                    )
                     st = c.status()
                     print(
                         f"soak: {i} moves, {sum(m.get('state') != 'done' for m in moves)} "
@@ -147,7 +157,12 @@ def run_soak(minutes: float, period_s: float = 5.0, data_dir: Path | None = None
             end_snapshot = _snapshot(c, pids, time.monotonic())
             watch.stop()
             stored = {r["run_id"]: r for r in c.runs_list()}
+            host_lost = c.health().get("telemetry_lost", {})
             result = _result(minutes, period_s, moves, start_snapshot, end_snapshot, watch, stored)
+            result["rss_trace_mb"] = rss_trace
+            # Samples the host saw missing in the telemetry it received from Zenoh (seq
+            # gaps before decimation); SSE gaps beyond these are the stream's queue.
+            result["telemetry_host_input_lost"] = host_lost
     finally:
         for name in ("host", "target"):
             stack.kill(name, signal.SIGKILL)
@@ -184,6 +199,11 @@ def _result(minutes, period_s, moves, start, end, watch, stored) -> dict:
         "moves_done": len(moves) - len(failed),
         "moves_failed": len(failed),
         "failed_reasons": sorted({str(m.get("reason")) for m in failed})[:10],
+        "not_stored": [
+            {"run_id": m.get("run_id"), "run_error": m.get("run_error")}
+            for m in moves
+            if m.get("run_id") and not m.get("run_stored")
+        ][:20],
         "runs_recorded": len(set(run_ids)),
         "runs_transferred": len(set(transferred)),
         "rss_mb_start": start["rss_mb"],

@@ -38,9 +38,13 @@ from common.errors import (
 )
 from host.zenoh_client import ZenohClient
 
-__all__ = ["CHUNK_BYTES", "REPORT_FILES", "RunStore"]
+__all__ = ["CHUNK_BYTES", "REPORT_FILES", "SYNC_WAIT_S", "RunStore"]
 
 log = logging.getLogger("lsctl.host.runs")
+
+#: How long a sync waits for a run still being written when the target came (back)
+#: online, e.g. a move that went on while the host could not reach the target [s].
+SYNC_WAIT_S = 600.0
 
 #: Largest chunk asked for in one query [bytes] (the wire's limit).
 CHUNK_BYTES = 1 << 20
@@ -198,11 +202,15 @@ class RunStore:
             return self.info(run_id)
 
     async def sync(self, stage: str) -> list[str]:
-        """Pull every complete run ``stage`` lists that the store lacks; return their ids."""
+        """Pull every complete run ``stage`` lists that the store lacks, and (waiting up to
+        :data:`SYNC_WAIT_S`) every run it is still writing; return their ids."""
         pulled = []
+        writing: list[str] = []
         for entry in await self.target_runs(stage):
             run_id = str(entry["run_id"])
             if not entry.get("complete") or not entry.get("sha256"):
+                if str(entry.get("reason") or "").startswith("being written"):
+                    writing.append(run_id)  # a move still running when the target came back
                 continue
             if self.has(run_id):
                 with contextlib.suppress(LsctlError):  # our earlier ack was lost
@@ -213,6 +221,15 @@ class RunStore:
                 pulled.append(run_id)
             except LsctlError as err:
                 log.warning("sync of run %s from %s failed: %s", run_id, stage, err)
+        writing = [r for r in writing if not self.has(r)]
+        results = await asyncio.gather(
+            *(self.pull(stage, r, wait_s=SYNC_WAIT_S) for r in writing), return_exceptions=True
+        )
+        for run_id, result in zip(writing, results, strict=True):
+            if isinstance(result, BaseException):
+                log.warning("sync of run %s from %s failed: %s", run_id, stage, result)
+            else:
+                pulled.append(run_id)
         return pulled
 
     async def _wait_complete(self, stage: str, run_id: str, wait_s: float) -> dict[str, Any]:
