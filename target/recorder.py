@@ -37,11 +37,15 @@ from mcap.writer import CompressionType, Writer
 from common import runformat as rf
 from common.errors import ValidationError
 from common.wire import SAMPLE_DTYPE, SAMPLE_FIELDS, encode_batch, validate_run_id
+from target import mcap_chunks
 
 __all__ = ["Recorder", "write_index_entry"]
 
 _FLUSH_FILL = 0.8  # close a chunk at this fraction of flush_interval_s: margin for queueing
-_JSON_SLICE = 50  # samples formatted per slice (~0.5 ms); the GIL is offered between slices
+_JSON_SLICE = 100  # samples formatted per slice (~0.5 ms); the GIL is offered between slices
+# Log times are computed per slice of this many samples (a non-finite t_s at a slice's
+# start takes the last good time): kept from the per-message writer, for identical files.
+_TIME_SLICE = 50
 _SAMPLE_FMT = "{" + ",".join(f'"{name}":%s' for name in SAMPLE_FIELDS) + "}"
 
 
@@ -127,6 +131,7 @@ class Recorder:
         flush_interval_s: float = 1.0,
         max_queue: int = 4096,
         fsync: bool = True,
+        _per_message: bool = False,
     ) -> None:
         if not flush_interval_s > 0:
             raise ValidationError(
@@ -136,6 +141,8 @@ class Recorder:
         self.flush_interval_s = float(flush_interval_s)
         self._max_queue = int(max_queue)
         self._fsync = bool(fsync)
+        # The old /samples path (one Writer.add_message each), kept for benchmarks and tests.
+        self._per_message = bool(_per_message)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False
         self._close_lock = threading.Lock()
@@ -379,20 +386,14 @@ class Recorder:
         """Write the interval's /batch chunk, then its /samples chunk, then fsync."""
         assert run.writer is not None and run.file is not None
         run.writer.flush()  # the /batch (and /events) chunk
+        add = mcap_chunks.add_messages_each if self._per_message else mcap_chunks.add_messages
         samples_id = run.channels[rf.TOPIC_SAMPLES]
         for batch in run.pending:
             for start in range(0, len(batch), _JSON_SLICE):
                 part = batch[start : start + _JSON_SLICE]
                 times_ns = _log_times_ns(run, part["t_s"])
-                for log_ns, data in zip(times_ns, _samples_json(part), strict=True):
-                    run.writer.add_message(
-                        samples_id,
-                        log_time=log_ns,
-                        data=data,
-                        publish_time=log_ns,
-                        sequence=run.sample_seq,
-                    )
-                    run.sample_seq += 1
+                add(run.writer, samples_id, run.sample_seq, times_ns, _samples_json(part))
+                run.sample_seq += len(part)
                 time.sleep(0)  # offer the GIL to the real-time loop between slices
         run.writer.flush()  # the /samples chunk
         if self._fsync:
@@ -550,13 +551,18 @@ def _finite_json(obj: Any) -> Any:
     return obj
 
 
-def _log_times_ns(run: _Run, t_s: np.ndarray) -> list[int]:
-    first = run.log_time_ns(float(t_s[0]))  # anchors the origin if needed
-    assert run.origin_ns is not None
-    t = np.where(np.isfinite(t_s), t_s, t_s[0] if np.isfinite(t_s[0]) else 0.0)
-    times = np.round(t.astype(np.float64) * 1e9).astype(np.int64) + run.origin_ns
-    times[0] = first
-    return np.maximum(times, 0).tolist()
+def _log_times_ns(run: _Run, t_s: np.ndarray) -> np.ndarray:
+    """Log times [ns] (int64) of samples at ``t_s``, in slices of :data:`_TIME_SLICE`."""
+    out = np.empty(len(t_s), dtype=np.int64)
+    for start in range(0, len(t_s), _TIME_SLICE):
+        part = t_s[start : start + _TIME_SLICE]
+        first = run.log_time_ns(float(part[0]))  # anchors the origin if needed
+        assert run.origin_ns is not None
+        t = np.where(np.isfinite(part), part, part[0] if np.isfinite(part[0]) else 0.0)
+        times = np.round(t.astype(np.float64) * 1e9).astype(np.int64) + run.origin_ns
+        times[0] = first
+        out[start : start + len(part)] = np.maximum(times, 0)
+    return out
 
 
 def _samples_json(samples: np.ndarray) -> list[bytes]:

@@ -1,0 +1,227 @@
+"""Many MCAP messages of one channel added to an open ``mcap.writer.Writer`` at once.
+
+``Writer.add_message`` builds each Message record field by field in Python
+(~20 us a message on this machine); a run's ``/samples`` channel adds 1000 of
+them per simulated second. :func:`add_messages` builds the records of a whole
+batch with numpy (MCAP record: opcode u8, length u64; Message: channel_id u16,
+sequence u32, log_time u64, publish_time u64, data) and appends them to the
+writer's chunk in one write, updating the chunk's message index and the file's
+statistics exactly as ``add_message`` does, so the file written is byte for
+byte the one the per-message path writes (tested).
+
+The writer's chunk state is private to ``mcap`` (checked for ``mcap`` 1.x); if
+it is not found, :func:`add_messages` falls back to ``add_message`` per message.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Sequence
+
+import numpy as np
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
+from mcap.writer import Writer
+
+__all__ = ["MESSAGE_HEADER_BYTES", "add_messages", "add_messages_each", "message_records"]
+
+#: Bytes of a Message record before its data: opcode, record length, channel id,
+#: sequence, log time, publish time.
+MESSAGE_HEADER_BYTES = 1 + 8 + 2 + 4 + 8 + 8
+_HEADER_DTYPE = np.dtype(
+    [
+        ("opcode", "u1"),
+        ("length", "<u8"),
+        ("channel_id", "<u2"),
+        ("sequence", "<u4"),
+        ("log_time", "<u8"),
+        ("publish_time", "<u8"),
+    ]
+)
+assert _HEADER_DTYPE.itemsize == MESSAGE_HEADER_BYTES
+
+
+def message_records(
+    channel_id: int, first_sequence: int, log_times_ns: np.ndarray, data: Sequence[bytes]
+) -> tuple[bytes, np.ndarray]:
+    """The MCAP Message records of ``data`` (publish time = log time), concatenated.
+
+    Parameters
+    ----------
+    channel_id : int
+        Channel of every message.
+    first_sequence : int
+        Sequence number of the first message; the next ones count up (mod 2**32).
+    log_times_ns : ndarray of int
+        Log time [ns] of each message (also its publish time), >= 0.
+    data : sequence of bytes
+        Message payloads, one per log time.
+
+    Returns
+    -------
+    records : bytes
+        The records back to back.
+    record_bytes : ndarray of int64
+        Length [bytes] of each record, header included.
+    """
+    n = len(data)
+    if len(log_times_ns) != n:
+        raise ValueError(f"{len(log_times_ns)} log times for {n} messages")
+    data_bytes = np.fromiter(map(len, data), dtype=np.int64, count=n)
+    head = np.empty(n, dtype=_HEADER_DTYPE)
+    head["opcode"] = int(Opcode.MESSAGE)
+    head["length"] = data_bytes + (MESSAGE_HEADER_BYTES - 9)
+    head["channel_id"] = channel_id
+    head["sequence"] = (first_sequence + np.arange(n, dtype=np.uint64)) & 0xFFFFFFFF
+    times = np.asarray(log_times_ns, dtype=np.int64).astype(np.uint64)
+    head["log_time"] = times
+    head["publish_time"] = times
+    raw = head.tobytes()
+    h = MESSAGE_HEADER_BYTES
+    parts: list[bytes] = [b""] * (2 * n)
+    parts[0::2] = [raw[i : i + h] for i in range(0, n * h, h)]
+    parts[1::2] = data
+    return b"".join(parts), data_bytes + h
+
+
+def add_messages_each(
+    writer: Writer,
+    channel_id: int,
+    first_sequence: int,
+    log_times_ns: Sequence[int],
+    data: Sequence[bytes],
+) -> None:
+    """Reference path: one ``Writer.add_message`` per message (what :func:`add_messages` does)."""
+    for k, (log_ns, payload) in enumerate(zip(log_times_ns, data, strict=True)):
+        writer.add_message(
+            channel_id,
+            log_time=int(log_ns),
+            data=payload,
+            publish_time=int(log_ns),
+            sequence=(first_sequence + k) & 0xFFFFFFFF,
+        )
+
+
+def add_messages(
+    writer: Writer,
+    channel_id: int,
+    first_sequence: int,
+    log_times_ns: np.ndarray,
+    data: Sequence[bytes],
+) -> None:
+    """Add messages to the writer's open chunk as ``add_message`` would, in one write.
+
+    Parameters
+    ----------
+    writer : mcap.writer.Writer
+        A started, chunked writer.
+    channel_id : int
+        Registered channel of every message.
+    first_sequence : int
+        Sequence number of the first message; the next ones count up.
+    log_times_ns : ndarray of int
+        Log time [ns] of each message (also its publish time), >= 0.
+    data : sequence of bytes
+        Message payloads.
+
+    Notes
+    -----
+    A chunk is closed after the message that takes it past the writer's
+    ``chunk_size``, as ``add_message`` does.
+    """
+    n = len(data)
+    if n == 0:
+        return
+    state = _writer_state(writer)
+    if state is None:
+        add_messages_each(writer, channel_id, first_sequence, np.asarray(log_times_ns), data)
+        return
+    builder, stats, chunk_size, finalize = state
+    times = np.asarray(log_times_ns, dtype=np.int64)
+    records, record_bytes = message_records(channel_id, first_sequence, times, data)
+    ends = np.cumsum(record_bytes)
+    done = 0  # messages appended
+    done_bytes = 0
+    while done < n:
+        base = builder.count
+        # The first message after which the chunk is past chunk_size closes it.
+        over = np.flatnonzero(base + (ends[done:] - done_bytes) > chunk_size)
+        stop = n if over.size == 0 else done + int(over[0]) + 1
+        stop_bytes = int(ends[stop - 1])
+        part_times = times[done:stop]
+        offsets = base + np.concatenate(([0], ends[done : stop - 1] - done_bytes))
+        _note_messages(builder, stats, channel_id, part_times, offsets)
+        builder.record_writer.write(records[done_bytes:stop_bytes])
+        done, done_bytes = stop, stop_bytes
+        if builder.count > chunk_size:
+            finalize()
+
+
+class _PackedMessageIndex(MessageIndex):
+    """A MessageIndex whose entries are kept as arrays and written in one piece.
+
+    Entries added one at a time (``records``, by ``add_message``) are merged in by
+    their offset, which is the order they were added in.
+    """
+
+    def __init__(self, channel_id: int) -> None:
+        super().__init__(channel_id=channel_id, records=[])
+        self.packed: list[np.ndarray] = []  # (k, 2) uint64: log time, offset
+
+    def write(self, stream) -> None:
+        parts = list(self.packed)
+        if self.records:
+            parts.append(np.asarray(self.records, dtype=np.uint64).reshape(-1, 2))
+        entries = np.concatenate(parts) if parts else np.empty((0, 2), np.uint64)
+        if len(parts) > 1:
+            entries = entries[np.argsort(entries[:, 1], kind="stable")]
+        body = entries.astype("<u8").tobytes()
+        stream.write(
+            struct.pack(
+                "<BQHI", int(Opcode.MESSAGE_INDEX), 2 + 4 + len(body), self.channel_id, len(body)
+            )
+        )
+        stream.write(body)
+
+
+def _note_messages(builder, stats, channel_id: int, times: np.ndarray, offsets: np.ndarray) -> None:
+    """Message index entries, chunk time range and file statistics of appended messages."""
+    t_min, t_max = int(times.min()), int(times.max())
+    if builder.num_messages == 0:
+        builder.message_start_time = t_min
+    else:
+        builder.message_start_time = min(builder.message_start_time, t_min)
+    builder.message_end_time = max(builder.message_end_time, t_max)
+    index = builder.message_indices.get(channel_id)
+    entries = np.stack([times.astype(np.uint64), offsets.astype(np.uint64)], axis=1)
+    if isinstance(index, _PackedMessageIndex):
+        index.packed.append(entries)
+    elif index:  # started by add_message: keep its kind
+        index.records.extend(map(tuple, entries.tolist()))
+    else:
+        index = builder.message_indices[channel_id] = _PackedMessageIndex(channel_id)
+        index.packed.append(entries)
+    builder.num_messages += len(times)
+    if stats.message_count == 0:
+        stats.message_start_time = t_min
+    else:
+        stats.message_start_time = min(stats.message_start_time, t_min)
+    stats.message_end_time = max(stats.message_end_time, t_max)
+    stats.channel_message_counts[channel_id] += len(times)
+    stats.message_count += len(times)
+
+
+def _writer_state(writer: Writer):
+    """``(chunk builder, statistics, chunk_size, finalize_chunk)`` of a chunked writer, or None."""
+    builder = getattr(writer, "_Writer__chunk_builder", None)
+    stats = getattr(writer, "_Writer__statistics", None)
+    chunk_size = getattr(writer, "_Writer__chunk_size", None)
+    finalize = getattr(writer, "_Writer__finalize_chunk", None)
+    if builder is None or stats is None or chunk_size is None or finalize is None:
+        return None
+    needed = ("record_writer", "message_indices", "num_messages", "message_start_time")
+    if not all(hasattr(builder, name) for name in needed):
+        return None
+    if not hasattr(stats, "channel_message_counts"):
+        return None
+    return builder, stats, int(chunk_size), finalize
