@@ -89,7 +89,7 @@ def test_run_directory_full_during_a_move(tmp_path, tiny_fs):
             assert "errno 28" in rec["run_error"].lower() or "space" in rec["run_error"].lower()
             assert mv["run_id"] not in [r["run_id"] for r in c.runs_list()]
             # Still commandable: a short move (its recording fails too) completes.
-            again = c.move(goal - 0.05, velocity_m_s=1.0, dwell_s=0.1)
+            again = c.move(goal - 0.05, velocity_m_s=1.0, dwell_s=0.6)
             assert again["state"] in ("done", "failed") and not again.get("run_stored")
             assert abs(c.status()["position_m"] - (goal - 0.05)) < ARRIVED_M
     finally:
