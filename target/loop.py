@@ -90,6 +90,8 @@ class MoveStart:
     metadata: dict[str, str]
     hold_generation: int
     host_alive: bool = True  # False: the watchdog counts from the start of the move
+    # Driver.prepare_run of the move's tip knobs, done off the loop; None: done at start.
+    prepared_run: Any = None
 
 
 @dataclass
@@ -290,7 +292,9 @@ class Loop:
         if ms.hold_generation != self.hold_generation:
             raise StateError("move refused: the stage moved since it was planned; retry")
         cmd = ms.cmd
-        if cmd.tip_mass_kg is not None or cmd.tip_offset_m is not None:
+        if ms.prepared_run is not None:
+            self.driver.configure_run(ms.prepared_run)  # O(1): prepared by the command handler
+        elif cmd.tip_mass_kg is not None or cmd.tip_offset_m is not None:
             self.driver.configure_run(tip_mass_kg=cmd.tip_mass_kg, tip_offset_m=cmd.tip_offset_m)
         shaped = cmd.shaper is not None and self.active.shaper is not None
         if shaped:

@@ -349,6 +349,12 @@ class TargetService:
                 "the same second; send a new move id",
                 field="move_id",
             )
+        prepared = None
+        if cmd.tip_mass_kg is not None or cmd.tip_offset_m is not None:
+            # Validated and discretised here, so the loop's thread only swaps it in.
+            prepared = loop.driver.prepare_run(
+                tip_mass_kg=cmd.tip_mass_kg, tip_offset_m=cmd.tip_offset_m
+            )
         tip = (
             cmd.tip_mass_kg
             if cmd.tip_mass_kg is not None
@@ -378,6 +384,7 @@ class TargetService:
             metadata=metadata,
             hold_generation=generation,
             host_alive=cmd.host_id is None or cmd.host_id in self._hosts,
+            prepared_run=prepared,
         )
         return loop.call(lambda: loop.start_move(ms))
 

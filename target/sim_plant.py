@@ -23,6 +23,7 @@ sampled at the end of each period. See docs/simulated-stage.md.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import expm
@@ -34,6 +35,7 @@ __all__ = [
     "FAULT_KINDS",
     "UNLOADED_TIP_MASS_KG",
     "SimPlant",
+    "TipMass",
     "continuous_matrices",
     "default_plant",
 ]
@@ -124,6 +126,15 @@ def _zoh(A: np.ndarray, B: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndar
     M[:n, n:] = B
     E = expm(M * dt_s)
     return E[:n, :n], E[:n, n:]
+
+
+@dataclass(frozen=True)
+class TipMass:
+    """A tip mass [kg] with the plant's per-tick constants discretised for it."""
+
+    tip_mass_kg: float
+    consts: tuple = field(repr=False)
+    plant: SimPlant | None = field(default=None, repr=False, compare=False)  # computed for
 
 
 class SimPlant:
@@ -217,12 +228,16 @@ class SimPlant:
     # ------------------------------------------------------------------ configuration
 
     def _discretise(self) -> None:
+        self._consts = self._consts_for(self.tip_mass_kg)
+
+    def _consts_for(self, tip_mass_kg: float) -> tuple:
+        """The per-tick constants with tip mass ``tip_mass_kg`` [kg]; reads no state."""
         A, B = continuous_matrices(
-            self.m_b, self.tip_mass_kg, self.b_b, self.b_t, self.k_t, self._support
+            self.m_b, tip_mass_kg, self.b_b, self.b_t, self.k_t, self._support
         )
         phi, gamma = _zoh(A, B, self.dt_s / self.sim.substeps)
         # one tuple, unpacked once per tick into locals (attribute loads are slow)
-        self._consts = (
+        return (
             *(float(v) for v in phi.ravel()),
             *(float(v) for v in gamma.ravel()),
             self.k_t,
@@ -236,8 +251,11 @@ class SimPlant:
             1.0 / self._v_nl if self._v_nl else 0.0,
         )
 
-    def set_tip_mass(self, tip_mass_kg: float) -> None:
-        """Change the true tip mass [kg] (a load picked up); the state is kept.
+    def prepare_tip_mass(self, tip_mass_kg: float) -> TipMass:
+        """Discretise the plant with tip mass ``tip_mass_kg`` [kg], for :meth:`apply_tip_mass`.
+
+        Pure (reads only the plant's fixed parameters): call it on any thread, e.g.
+        the command handler, so the loop's thread only swaps the result in.
 
         Raises
         ------
@@ -247,8 +265,27 @@ class SimPlant:
         m = float(tip_mass_kg)
         if not (math.isfinite(m) and m > 0):
             raise ValidationError(f"tip_mass_kg = {tip_mass_kg} must be > 0", field="tip_mass_kg")
-        self.tip_mass_kg = m
-        self._discretise()
+        return TipMass(tip_mass_kg=m, consts=self._consts_for(m), plant=self)
+
+    def apply_tip_mass(self, prepared: TipMass) -> None:
+        """Swap in a tip mass from :meth:`prepare_tip_mass` (O(1)); the state is kept.
+
+        One prepared for another plant object is recomputed for this one.
+        """
+        if prepared.plant is not self:
+            prepared = self.prepare_tip_mass(prepared.tip_mass_kg)
+        self.tip_mass_kg = prepared.tip_mass_kg
+        self._consts = prepared.consts
+
+    def set_tip_mass(self, tip_mass_kg: float) -> None:
+        """Change the true tip mass [kg] (a load picked up); the state is kept.
+
+        Raises
+        ------
+        ValidationError
+            ``tip_mass_kg`` is not a positive finite number.
+        """
+        self.apply_tip_mass(self.prepare_tip_mass(tip_mass_kg))
 
     def reset(self, *, base_m: float = 0.0, tip_offset_m: float = 0.0) -> None:
         """Put the stage at rest at ``base_m`` [m] with the tip displaced by ``tip_offset_m`` [m].

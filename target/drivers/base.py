@@ -17,9 +17,28 @@ from types import TracebackType
 
 from common.errors import StateError, ValidationError
 
-__all__ = ["Driver", "Sensors"]
+__all__ = ["Driver", "PreparedRun", "Sensors"]
 
 _INF = math.inf
+
+
+@dataclass(frozen=True)
+class PreparedRun:
+    """Per-run knobs validated by :meth:`Driver.prepare_run`, with the driver's precomputation.
+
+    Attributes
+    ----------
+    tip_mass_kg : float or None
+        True tip mass [kg] for the run.
+    tip_offset_m : float or None
+        Initial tip displacement relative to the base [m].
+    data : object
+        What the driver computed for them (e.g. the discretised plant), or None.
+    """
+
+    tip_mass_kg: float | None = None
+    tip_offset_m: float | None = None
+    data: object = None
 
 
 @dataclass(slots=True)
@@ -161,10 +180,14 @@ class Driver(abc.ABC):
                 self.sensors.ok = False
                 self.sensors.reason = f"driver error: {type(err).__name__}: {err}"
 
-    def configure_run(
+    def prepare_run(
         self, *, tip_mass_kg: float | None = None, tip_offset_m: float | None = None
-    ) -> None:
-        """Per-run knobs of a simulated stage; hardware refuses them.
+    ) -> PreparedRun:
+        """Validate per-run knobs of a simulated stage and do their heavy work, off the loop.
+
+        Pure (the stage is not changed): call it on any thread, e.g. the command
+        handler that accepts the move; the loop's thread then applies the result
+        with :meth:`configure_run` in O(1). Hardware refuses the knobs.
 
         Parameters
         ----------
@@ -172,6 +195,11 @@ class Driver(abc.ABC):
             True tip mass [kg] for the next run (unloaded 1.481 kg).
         tip_offset_m : float, optional
             Initial tip displacement relative to the base [m], base at rest.
+
+        Returns
+        -------
+        PreparedRun
+            For :meth:`configure_run`.
 
         Raises
         ------
@@ -185,6 +213,41 @@ class Driver(abc.ABC):
                     "cannot change it (simulated stage only)",
                     field=field,
                 )
+        return PreparedRun(tip_mass_kg=tip_mass_kg, tip_offset_m=tip_offset_m)
+
+    def configure_run(
+        self,
+        prepared: PreparedRun | None = None,
+        *,
+        tip_mass_kg: float | None = None,
+        tip_offset_m: float | None = None,
+    ) -> None:
+        """Apply per-run knobs of a simulated stage, on the loop's thread between ticks.
+
+        Parameters
+        ----------
+        prepared : PreparedRun, optional
+            From :meth:`prepare_run` (then applying it is O(1)); when absent, the
+            keyword knobs are prepared here.
+        tip_mass_kg : float, optional
+            True tip mass [kg] for the next run (without ``prepared``).
+        tip_offset_m : float, optional
+            Initial tip displacement relative to the base [m] (without ``prepared``).
+
+        Raises
+        ------
+        ValidationError
+            This driver cannot change them (any non-None value on hardware).
+        """
+        if prepared is None:
+            prepared = self.prepare_run(tip_mass_kg=tip_mass_kg, tip_offset_m=tip_offset_m)
+        self._apply_run(prepared)
+
+    def _apply_run(self, prepared: PreparedRun) -> None:
+        """Apply prepared knobs (O(1)); hardware has none to apply."""
+        Driver.prepare_run(
+            self, tip_mass_kg=prepared.tip_mass_kg, tip_offset_m=prepared.tip_offset_m
+        )
 
     def close(self) -> None:
         """Disable the amplifier and release the stage. Idempotent, never raises."""

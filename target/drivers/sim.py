@@ -14,8 +14,8 @@ from pathlib import Path
 
 from common.errors import ValidationError
 from common.schemas import PlantFile, load_document
-from target.drivers.base import Driver, Sensors
-from target.sim_plant import FAULT_KINDS, SimPlant, default_plant
+from target.drivers.base import Driver, PreparedRun, Sensors
+from target.sim_plant import FAULT_KINDS, SimPlant, TipMass, default_plant
 
 __all__ = ["FAULT_KINDS", "SimDriver"]
 
@@ -57,14 +57,13 @@ class SimDriver(Driver):
 
     # ------------------------------------------------------------------ sim-only knobs
 
-    def configure_run(
+    def prepare_run(
         self, *, tip_mass_kg: float | None = None, tip_offset_m: float | None = None
-    ) -> None:
-        """Set the true tip mass [kg] and/or displace the tip [m] with the base at rest.
+    ) -> PreparedRun:
+        """Validate the knobs and discretise the plant for ``tip_mass_kg`` [kg] (any thread).
 
-        ``tip_offset_m`` holds the base where it is, stops it and the tip, and
-        displaces the tip relative to the base (the seed's free-response tests).
-        ``tip_mass_kg`` keeps the state. Call between ticks, not during a move.
+        The expensive part of a tip mass change (the matrix exponential) is done
+        here, so :meth:`configure_run` on the loop's thread only swaps it in.
 
         Raises
         ------
@@ -72,10 +71,24 @@ class SimDriver(Driver):
             A non-positive mass; the driver is not open.
         """
         plant = self._require_plant()
-        if tip_mass_kg is not None:
-            plant.set_tip_mass(tip_mass_kg)
-        if tip_offset_m is not None:
-            plant.displace_tip(tip_offset_m)
+        data = plant.prepare_tip_mass(tip_mass_kg) if tip_mass_kg is not None else None
+        return PreparedRun(tip_mass_kg=tip_mass_kg, tip_offset_m=tip_offset_m, data=data)
+
+    def _apply_run(self, prepared: PreparedRun) -> None:
+        """Set the true tip mass and/or displace the tip with the base at rest (O(1)).
+
+        ``tip_offset_m`` holds the base where it is, stops it and the tip, and
+        displaces the tip relative to the base (the seed's free-response tests).
+        ``tip_mass_kg`` keeps the state. Call between ticks, not during a move.
+        """
+        plant = self._require_plant()
+        if prepared.tip_mass_kg is not None:
+            tip = prepared.data
+            if not isinstance(tip, TipMass):
+                tip = plant.prepare_tip_mass(prepared.tip_mass_kg)
+            plant.apply_tip_mass(tip)
+        if prepared.tip_offset_m is not None:
+            plant.displace_tip(prepared.tip_offset_m)
         self._copy_out(self.sensors)
 
     def inject_fault(self, kind: str, *, counts: int = 1000) -> None:
