@@ -8,7 +8,8 @@ Two figures per move: the loop's own (ticks of the move / wall time between
 its first and last tick, ``last_move.wall_s``) and end to end (simulated time /
 wall time from the move command until its run file is closed). For scale, the
 same loop in-process without Zenoh or recording, and the sim driver alone.
-Goal: >= 200x real time.
+Goal: >= 200x real time. Also the recorder alone, per sample, with the bulk
+``/samples`` writer against the old one-``add_message``-per-sample path (same run).
 """
 
 from __future__ import annotations
@@ -65,6 +66,74 @@ def _in_process_x(seconds: float = 20.0) -> dict:
     return {"loop_only_x": loop_x, "sim_driver_us_per_tick": sim_us}
 
 
+def _recorder_us_per_sample(n: int = 20000, repeats: int = 5) -> dict:
+    """The Recorder alone (no fsync): wall us per sample, bulk /samples vs add_message each.
+
+    The two paths alternate in the same run; also the JSON formatting alone and the
+    MCAP part alone (``mcap_chunks.add_messages`` vs one ``Writer.add_message`` each).
+    """
+    import io
+    import tempfile
+
+    import numpy as np
+    from mcap.writer import CompressionType, Writer
+
+    from common.wire import SAMPLE_DTYPE, SAMPLE_FIELDS
+    from target import mcap_chunks
+    from target.recorder import Recorder, _samples_json, _samples_json_repr
+
+    rng = np.random.default_rng(0)
+    samples = np.zeros(n, SAMPLE_DTYPE)
+    samples["seq"] = np.arange(n)
+    samples["t_s"] = samples["seq"] / 1000.0
+    for name in SAMPLE_FIELDS:
+        if name not in ("seq", "t_s", "flags"):
+            samples[name] = rng.standard_normal(n)  # full-precision values, as the sim's
+    samples["flags"] = 1
+    per = {"bulk": [], "per_message": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(repeats):
+            for mode in per:
+                t0 = time.perf_counter()
+                with Recorder(Path(tmp), fsync=False, _per_message=mode == "per_message") as rec:
+                    rec.start_run(f"b{k}-{mode}", {}, time_origin_ns=10**18)
+                    for i in range(0, n, 50):
+                        rec.write(samples[i : i + 50])
+                    rec.finish_run()
+                per[mode].append((time.perf_counter() - t0) / n * 1e6)
+    part = samples[:800]
+    data = _samples_json(part)
+    times = np.arange(len(part), dtype=np.int64) * 1_000_000 + 10**18
+    json_us, mcap_us = {"bulk": [], "per_message": []}, {"bulk": [], "per_message": []}
+    for _ in range(repeats):
+        for mode, to_json in (("bulk", _samples_json), ("per_message", _samples_json_repr)):
+            t0 = time.perf_counter()
+            to_json(part)
+            json_us[mode].append((time.perf_counter() - t0) / len(part) * 1e6)
+        for mode, add in (
+            ("bulk", mcap_chunks.add_messages),
+            ("per_message", mcap_chunks.add_messages_each),
+        ):
+            w = Writer(io.BytesIO(), compression=CompressionType.ZSTD)
+            w.start()
+            ch = w.register_channel("/samples", "json", w.register_schema("s", "jsonschema", b"{}"))
+            t0 = time.perf_counter()
+            add(w, ch, 0, times, data)
+            w.flush()  # the chunk: zstd compression and the message index included
+            mcap_us[mode].append((time.perf_counter() - t0) / len(part) * 1e6)
+    med = statistics.median
+    return {
+        "recorder_us_per_sample": med(per["bulk"]),
+        "recorder_baseline_per_message_us_per_sample": med(per["per_message"]),
+        "recorder_speedup": med(per["per_message"]) / med(per["bulk"]),
+        "samples_json_us_per_sample": med(json_us["bulk"]),
+        "samples_json_baseline_repr_us_per_sample": med(json_us["per_message"]),
+        "samples_mcap_us_per_sample": med(mcap_us["bulk"]),
+        "samples_mcap_baseline_per_message_us_per_sample": med(mcap_us["per_message"]),
+        "samples_mcap_speedup": med(mcap_us["per_message"]) / med(mcap_us["bulk"]),
+    }
+
+
 def run() -> dict:
     """Simulated seconds per wall second, loop and end to end, with recording."""
     loop_x, e2e_x = [], []
@@ -97,6 +166,7 @@ def run() -> dict:
         samples, _ = col.take()
         recorder = st["recorder"]
     inproc = _in_process_x()
+    rec = _recorder_us_per_sample()
     result = {
         "moves": MOVES,
         "simulated_s_per_move": last["duration_s"],
@@ -108,6 +178,7 @@ def run() -> dict:
         "recorder_samples_written": recorder.get("samples_written"),
         "recorder_dropped": recorder.get("dropped_samples"),
         **inproc,
+        **rec,
         "goal_200x": statistics.median(e2e_x) >= 200.0,
     }
     result["summary"] = (
@@ -115,6 +186,10 @@ def run() -> dict:
         f"{result['loop_x_median']:.0f}x, end to end {result['end_to_end_x_median']:.0f}x real "
         f"time (median of {MOVES}); in-process loop without Zenoh/recording "
         f"{inproc['loop_only_x']:.0f}x; sim driver alone {inproc['sim_driver_us_per_tick']:.1f} "
-        f"us/tick"
+        f"us/tick; recorder alone {rec['recorder_us_per_sample']:.1f} us/sample vs "
+        f"{rec['recorder_baseline_per_message_us_per_sample']:.1f} with add_message each "
+        f"({rec['recorder_speedup']:.1f}x; /samples MCAP part {rec['samples_mcap_speedup']:.1f}x, "
+        f"JSON {rec['samples_json_us_per_sample']:.1f} vs "
+        f"{rec['samples_json_baseline_repr_us_per_sample']:.1f} us/sample)"
     )
     return result

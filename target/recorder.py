@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 from mcap.writer import CompressionType, Writer
 
 from common import runformat as rf
@@ -47,6 +48,7 @@ _JSON_SLICE = 100  # samples formatted per slice (~0.5 ms); the GIL is offered b
 # start takes the last good time): kept from the per-message writer, for identical files.
 _TIME_SLICE = 50
 _SAMPLE_FMT = "{" + ",".join(f'"{name}":%s' for name in SAMPLE_FIELDS) + "}"
+_SAMPLE_FMT_BYTES = _SAMPLE_FMT.encode()
 
 
 class _HashingFile:
@@ -141,7 +143,7 @@ class Recorder:
         self.flush_interval_s = float(flush_interval_s)
         self._max_queue = int(max_queue)
         self._fsync = bool(fsync)
-        # The old /samples path (one Writer.add_message each), kept for benchmarks and tests.
+        # The old /samples path (repr JSON, one Writer.add_message each): benchmarks and tests.
         self._per_message = bool(_per_message)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False
@@ -386,13 +388,16 @@ class Recorder:
         """Write the interval's /batch chunk, then its /samples chunk, then fsync."""
         assert run.writer is not None and run.file is not None
         run.writer.flush()  # the /batch (and /events) chunk
-        add = mcap_chunks.add_messages_each if self._per_message else mcap_chunks.add_messages
+        if self._per_message:
+            add, to_json = mcap_chunks.add_messages_each, _samples_json_repr
+        else:
+            add, to_json = mcap_chunks.add_messages, _samples_json
         samples_id = run.channels[rf.TOPIC_SAMPLES]
         for batch in run.pending:
             for start in range(0, len(batch), _JSON_SLICE):
                 part = batch[start : start + _JSON_SLICE]
                 times_ns = _log_times_ns(run, part["t_s"])
-                add(run.writer, samples_id, run.sample_seq, times_ns, _samples_json(part))
+                add(run.writer, samples_id, run.sample_seq, times_ns, to_json(part))
                 run.sample_seq += len(part)
                 time.sleep(0)  # offer the GIL to the real-time loop between slices
         run.writer.flush()  # the /samples chunk
@@ -566,7 +571,17 @@ def _log_times_ns(run: _Run, t_s: np.ndarray) -> np.ndarray:
 
 
 def _samples_json(samples: np.ndarray) -> list[bytes]:
-    """One compact JSON object per sample; non-finite values become ``null``."""
+    """One compact JSON object per sample; non-finite values become ``null``.
+
+    Numbers by ``orjson`` (shortest round-trip floats, ~10x faster than ``repr``),
+    a column at a time; then one template per sample.
+    """
+    columns = [orjson.dumps(samples[name].tolist())[1:-1].split(b",") for name in SAMPLE_FIELDS]
+    return [_SAMPLE_FMT_BYTES % row for row in zip(*columns, strict=True)]
+
+
+def _samples_json_repr(samples: np.ndarray) -> list[bytes]:
+    """The old formatting (``repr`` per value), for the per-message baseline path."""
     columns = []
     for name in SAMPLE_FIELDS:
         col = samples[name]

@@ -7,14 +7,16 @@ writing the same messages, and ``mcap.reader`` reading them back.
 from __future__ import annotations
 
 import io
+import json
 
 import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
+from common.wire import SAMPLE_FIELDS
 from target import mcap_chunks
-from target.recorder import Recorder
+from target.recorder import Recorder, _samples_json
 from tests._runfiles import METADATA, make_samples
 
 ORIGIN_NS = 1_700_000_000_000_000_000
@@ -93,9 +95,19 @@ def test_without_the_writer_internals_it_falls_back_to_add_message():
     assert [c[1]["sequence"] for c in plain.calls] == [7, 8]
 
 
-def test_recorder_file_is_identical_to_the_per_message_recorder(tmp_path):
+def _read(path):
+    with open(path, "rb") as f:
+        return [
+            (c.topic, m.sequence, m.log_time, m.publish_time, m.data)
+            for _, c, m in make_reader(f).iter_messages(log_time_order=False)
+        ]
+
+
+def test_recorder_writes_the_same_messages_as_the_per_message_recorder(tmp_path):
+    """The old path (repr JSON, add_message each) as reference: same records, and the
+    same numbers in every /samples JSON (orjson's float text may differ, e.g. 1e-05)."""
     samples = make_samples(2500)  # NaN/Inf values, float32 fields, many decades
-    files = []
+    runs = []
     for per_message in (True, False):
         run_dir = tmp_path / str(per_message)
         with Recorder(run_dir, fsync=False, _per_message=per_message) as rec:
@@ -104,5 +116,29 @@ def test_recorder_file_is_identical_to_the_per_message_recorder(tmp_path):
             for i in range(0, len(samples), 70):
                 rec.write(samples[i : i + 70])
             rec.finish_run()
-        files.append((run_dir / "r-bulk.mcap").read_bytes())
-    assert files[0] == files[1]
+        runs.append(_read(run_dir / "r-bulk.mcap"))
+    old, new = runs
+    assert len(old) == len(new) > len(samples)
+    n_samples = 0
+    for a, b in zip(old, new, strict=True):
+        assert a[:4] == b[:4]
+        if a[0] == "/samples":
+            n_samples += 1
+            assert json.loads(a[4]) == json.loads(b[4])
+            assert list(json.loads(b[4])) == list(SAMPLE_FIELDS)
+        else:
+            assert a[4] == b[4]
+    assert n_samples == len(samples)
+
+
+def test_samples_json_numbers_round_trip_to_the_same_bits():
+    """Every finite value parses back to the recorded float (float32 fields widened)."""
+    samples = make_samples(3000, seed=3)
+    for text, row in zip(_samples_json(samples), samples, strict=True):
+        obj = json.loads(text)
+        for name in SAMPLE_FIELDS:
+            want = float(row[name]) if samples.dtype[name].kind == "f" else int(row[name])
+            if isinstance(want, float) and not np.isfinite(want):
+                assert obj[name] is None, name
+            else:
+                assert obj[name] == want and type(obj[name]) is type(want), name
