@@ -114,7 +114,10 @@ def test_cli_selects_a_target_with_global_option(fleet: LocalFleet, monkeypatch)
 
     monkeypatch.setenv("LSCTL_HOST", fleet.base_url)
     monkeypatch.setenv("LSCTL_TOKEN", TOKEN)
-    monkeypatch.delenv("LSCTL_TARGET", raising=False)
+    # The --target callback sets LSCTL_TARGET in this process: setenv first so that
+    # monkeypatch restores the variable's original state (unset) after the test.
+    monkeypatch.setenv("LSCTL_TARGET", "")
+    monkeypatch.delenv("LSCTL_TARGET")
     for stage in STAGES:
         result = CliRunner().invoke(app, ["--target", stage, "status", "--json"])
         assert result.exit_code == 0, result.output

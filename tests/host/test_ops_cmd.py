@@ -134,7 +134,8 @@ def test_runs_recover_rewrites_a_truncated_file(run, stack, tmp_path):
     from mcap.reader import make_reader
 
     with open(out, "rb") as f:
-        n = sum(1 for _ in make_reader(f).iter_messages(topics=["/samples"]))
+        # a short run's /samples chunk may lie in the cut third: count the sample channels
+        n = sum(1 for _ in make_reader(f).iter_messages(topics=["/samples", "/batch"]))
     assert n > 0
 
 
