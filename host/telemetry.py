@@ -126,7 +126,9 @@ class TelemetryHub:
             return
         seq0 = int(batch["seq"][0])
         prev = self._last_seq.get(stage)
-        if prev is not None and seq0 > prev + 1:
+        if prev is None:
+            self.gaps[stage] += 0  # a stage heard from is listed, with 0 lost
+        elif seq0 > prev + 1:
             self.gaps[stage] += seq0 - prev - 1
         self._last_seq[stage] = int(batch["seq"][-1])
         kept, self._last_t[stage] = decimate(
