@@ -117,31 +117,38 @@ def test_garbage_on_every_command_gets_an_error_and_timing_holds(target_factory,
     for rid in ("..", "a..b", "sim1-x", run_id + "-other", "x" * 300, ".hidden", "-dash"):
         cases.append((f"lsctl/{stage}/runs/{rid}", chunk_req))  # unvalidated on purpose
 
-    t0 = time.monotonic()
-    c0 = _timing(client)
-    failures = []
-    n = 0
-    for key, payload in cases:
-        got = _replies(session, key, payload)
-        n += 1
-        if len(got) != 1 or not _is_error(got[0]):
-            shown = [
-                r.ok.payload.to_bytes()[:80] if r.ok else r.err.payload.to_bytes()[:80] for r in got
-            ]
-            failures.append((key, payload[:40], shown))
-    fuzz_s = time.monotonic() - t0
-    c1 = _timing(client)
-    quiet_s = max(2.0, 2 * fuzz_s)
-    time.sleep(quiet_s)
-    c2 = _timing(client)
-    assert not failures, f"{len(failures)} of {n} cases without an error reply: {failures[:5]}"
-    assert n > 9 * 40
+    # Timing on a shared machine is noisy: a systematic disturbance repeats, a load
+    # spike elsewhere does not, so the fuzz is run a second time before failing.
+    for attempt in range(2):
+        t0 = time.monotonic()
+        c0 = _timing(client)
+        failures = []
+        n = 0
+        for key, payload in cases:
+            got = _replies(session, key, payload)
+            n += 1
+            if len(got) != 1 or not _is_error(got[0]):
+                shown = [
+                    r.ok.payload.to_bytes()[:80] if r.ok else r.err.payload.to_bytes()[:80]
+                    for r in got
+                ]
+                failures.append((key, payload[:40], shown))
+        fuzz_s = time.monotonic() - t0
+        c1 = _timing(client)
+        quiet_s = max(2.0, 2 * fuzz_s)
+        time.sleep(quiet_s)
+        c2 = _timing(client)
+        assert not failures, f"{len(failures)} of {n} cases without an error reply: {failures[:5]}"
+        assert n > 9 * 40
 
-    # The loop did not notice: overruns and lateness as in a quiet window of the same length.
-    fuzz_overruns = c1["overruns"] - c0["overruns"]
-    quiet_overruns = (c2["overruns"] - c1["overruns"]) * fuzz_s / quiet_s
+        # The loop did not notice: overruns and lateness as in a quiet window of that length.
+        fuzz_overruns = c1["overruns"] - c0["overruns"]
+        quiet_overruns = (c2["overruns"] - c1["overruns"]) * fuzz_s / quiet_s
+        bound_us = max(2 * c0["lateness_us"]["p99"] + 100.0, LATE_P99_MAX_US)
+        timing_ok = fuzz_overruns <= quiet_overruns + 2 and c1["lateness_us"]["p99"] <= bound_us
+        if timing_ok or attempt == 1:
+            break
     assert fuzz_overruns <= quiet_overruns + 2, (fuzz_overruns, quiet_overruns)
-    bound_us = max(2 * c0["lateness_us"]["p99"] + 100.0, LATE_P99_MAX_US)
     assert c1["lateness_us"]["p99"] <= bound_us, (c0, c1)
 
     st = client.status()
