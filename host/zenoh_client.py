@@ -114,6 +114,15 @@ class _Pending:
 Listener = Callable[[str, Any], None]
 
 
+#: How long a query that reached no queryable is retried before the target counts
+#: as unreachable [s] (well inside the 2 s in which an outage must show).
+UNREACHABLE_GRACE_S = 0.5
+
+#: How long a withdrawn liveliness token may take to come back before the target
+#: counts as offline [s] (a SIGKILLed target still shows offline within ~0.3 s).
+LIVELINESS_GRACE_S = 0.25
+
+
 class ZenohClient:
     """One Zenoh session of the host and the target table built from it.
 
@@ -268,6 +277,12 @@ class ZenohClient:
             info.status_rx_s = None
             self._set_online(info, True, "")
         else:
+            # A token withdrawn and declared again within milliseconds (a link being
+            # re-established) is not an outage; a killed target stays gone.
+            asyncio.get_running_loop().call_later(LIVELINESS_GRACE_S, self._alive_lost, info)
+
+    def _alive_lost(self, info: TargetInfo) -> None:
+        if not info.alive:
             self._set_online(info, False, "liveliness token lost (target exited or unreachable)")
 
     def _status_received(self, key: str, payload: bytes) -> None:
@@ -387,7 +402,22 @@ class ZenohClient:
         return wire.decode_reply(raw)
 
     async def query(self, key: str, payload: bytes, timeout_s: float | None = None) -> bytes:
-        """One Zenoh query resolved into bytes without blocking the loop."""
+        """One Zenoh query resolved into bytes without blocking the loop.
+
+        A query that no queryable took (the target never saw it) is sent again for up
+        to :data:`UNREACHABLE_GRACE_S`: routes are re-announced when a link is
+        re-established, and a command sent in that moment must not fail.
+        """
+        deadline = time.monotonic() + UNREACHABLE_GRACE_S
+        while True:
+            try:
+                return await self._query_once(key, payload, timeout_s)
+            except StateError:
+                if time.monotonic() >= deadline or self._session is None:
+                    raise
+                await asyncio.sleep(0.05)
+
+    async def _query_once(self, key: str, payload: bytes, timeout_s: float | None) -> bytes:
         import zenoh
 
         session = self._session
