@@ -25,7 +25,7 @@ from pathlib import Path
 import httpx
 
 from common.errors import LsctlTimeoutError, StateError
-from host.stack import free_port
+from host.stack import free_port, reap
 
 __all__ = ["CLIENT_CONFIG", "FleetConfig", "LocalFleet"]
 
@@ -234,13 +234,8 @@ class LocalFleet:
                 proc.send_signal(signal.SIGINT)
         for name in order:
             proc = self.procs.get(name)
-            if proc is None:
-                continue
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
+            if proc is not None:
+                reap(proc)
         for log in self._logs:
             log.close()
         self._logs.clear()

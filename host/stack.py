@@ -21,7 +21,7 @@ import httpx
 
 from common.errors import LsctlTimeoutError, StateError
 
-__all__ = ["LocalStack", "StackConfig", "free_port"]
+__all__ = ["LocalStack", "StackConfig", "free_port", "reap"]
 
 
 def free_port() -> int:
@@ -133,9 +133,9 @@ class LocalStack:
         ``attempts`` times in all, unless the ports were given explicitly.
         """
         for attempt in range(attempts):
-            self.start_target()
-            self.start_host()
             try:
+                self.start_target()
+                self.start_host()
                 self.wait_ready(timeout_s)
                 return self
             except StateError:
@@ -144,6 +144,9 @@ class LocalStack:
                 if explicit or attempt == attempts - 1:
                     raise
                 self._repick_ports()
+            except BaseException:  # not ready in time, Ctrl-C: leave no process behind
+                self.stop()
+                raise
         raise AssertionError("unreachable")  # pragma: no cover
 
     def _repick_ports(self) -> None:
@@ -194,11 +197,7 @@ class LocalStack:
             if proc is None or proc.poll() is not None:
                 continue
             proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
+            reap(proc)
         for log in self._logs:
             log.close()
         self._logs.clear()
@@ -208,6 +207,15 @@ class LocalStack:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def reap(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
+    """Wait for a process asked to stop; SIGKILL it after ``timeout_s`` [s]."""
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=timeout_s)
 
 
 def _online(targets: object, stage_id: str) -> bool:
