@@ -172,7 +172,9 @@ class MoveTracker:
         move_id = f"m{secrets.token_hex(6)}"
         self._busy[stage] = move_id
         try:
-            status = await self._status(stage)
+            # A shaped move decides on the deployed shaper: that must not come from a
+            # published status older than a deploy that just changed it.
+            status = await self._status(stage, fresh=req.shaper is not None)
             _check_state(stage, status)
             # The move starts from the position the loop holds (else the measured one).
             start_m = status.get("hold_m", status.get("position_m"))
@@ -212,14 +214,14 @@ class MoveTracker:
         self._remember(rec)
         return rec
 
-    async def _status(self, stage: str) -> dict[str, Any]:
+    async def _status(self, stage: str, *, fresh: bool = False) -> dict[str, Any]:
         """The target's status: the last published one when fresh and idle, else asked for.
 
         The published status (~10 Hz) spares a round trip on the way to ``cmd/move``;
         anything that would refuse the move is confirmed by a fresh query first. The
         target checks the move against its own state and limits again in any case.
         """
-        info = self.zenoh.targets.get(stage)
+        info = None if fresh else self.zenoh.targets.get(stage)
         if info is not None and info.status is not None and info.status_rx_s is not None:
             fresh = time.monotonic() - info.status_rx_s < _FRESH_STATUS_S
             status = info.status
