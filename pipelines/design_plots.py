@@ -15,6 +15,8 @@ import numpy as np
 from common.controllers import DiscreteTF
 from common.design import DesignReport, Margins, RootLocus, loop_response, predict_move
 from common.models import PlantParams, StateSpaceModel, simulate_closed_loop
+from pipelines.figures import pyplot as _pyplot
+from pipelines.figures import save_figure as _save
 
 __all__ = [
     "plot_bode",
@@ -23,23 +25,6 @@ __all__ = [
     "plot_root_locus",
     "write_design_plots",
 ]
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
-    return plt
-
-
-def _save(fig, path: str | Path) -> Path:
-    path = Path(path)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    _pyplot().close(fig)
-    return path
 
 
 def _locus_panel(ax, locus: RootLocus, chosen: np.ndarray, limits=None) -> None:

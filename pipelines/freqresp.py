@@ -272,12 +272,9 @@ def plot_bode(
     Path
         The file written.
     """
-    import matplotlib
+    from pipelines.figures import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
-    path = Path(path)
+    plt = pyplot()
     keep = (fr.freq_hz > 0) & (fr.freq_hz <= f_max_hz)
     fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     for name in fr.h:
@@ -299,7 +296,4 @@ def plot_bode(
     for ax in axes:
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_title(f"Frequency response (H1, {fr.segment_s:.3g} s segments)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

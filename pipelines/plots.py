@@ -12,6 +12,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from pipelines.figures import pyplot as _pyplot
+from pipelines.figures import save_figure as _save
+
 __all__ = [
     "plot_frequency_sensitivity",
     "plot_positions",
@@ -20,23 +23,6 @@ __all__ = [
 ]
 
 Series = list[tuple[str, pd.DataFrame]]
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
-    return plt
-
-
-def _save(fig, path: str | Path) -> Path:
-    path = Path(path)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    _pyplot().close(fig)
-    return path
 
 
 def _finite(df: pd.DataFrame, name: str) -> np.ndarray | None:

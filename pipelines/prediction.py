@@ -287,11 +287,9 @@ def _length(x_m: float) -> str:
 
 def plot_prediction(pred: Prediction, path: str | Path) -> Path:
     """Three stacked panels (position, voltage, tip deflection), measured vs predicted; PNG."""
-    import matplotlib
+    from pipelines.figures import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
+    plt = pyplot()
     t = pred.t_s
     fig, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
     ax = axes[0]
@@ -325,8 +323,4 @@ def plot_prediction(pred: Prediction, path: str | Path) -> Path:
     ax.legend(loc="upper right", fontsize=8)
     for a in axes:
         a.grid(True, alpha=0.4)
-    path = Path(path)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
