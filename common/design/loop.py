@@ -9,14 +9,13 @@ expanded polynomial loses most of its digits.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from scipy.linalg import eigvals
 
 from common.controllers import DiscreteTF
 from common.errors import ValidationError
 from common.models import StateSpaceModel
+from common.models.closed_loop import check_same_rate
 
 __all__ = ["base_channel", "controller_response", "loop_response", "plant_response", "plant_zeros"]
 
@@ -93,7 +92,7 @@ def loop_response(plant_d: StateSpaceModel, controller: DiscreteTF, freq_rad_s: 
     numpy.ndarray of complex
         Loop gain [dimensionless: V/m · m/V].
     """
-    _check_rates(plant_d, controller)
+    check_same_rate(plant_d, controller)
     w = np.atleast_1d(np.asarray(freq_rad_s, dtype=float))
     z = np.exp(1j * w * plant_d.dt_s)
     return controller_response(controller, z) * plant_response(plant_d, z)
@@ -115,15 +114,3 @@ def plant_zeros(plant_d: StateSpaceModel) -> np.ndarray:
     vals = eigvals(pencil_a, pencil_b)
     finite = vals[np.isfinite(vals)]
     return np.sort_complex(finite[np.abs(finite) < 1e8].astype(complex))
-
-
-def _check_rates(plant_d: StateSpaceModel, controller: DiscreteTF) -> None:
-    if not plant_d.is_discrete:
-        raise ValidationError("the plant model must be discrete", field="plant")
-    rate = 1.0 / plant_d.dt_s  # type: ignore[operator]
-    if not math.isclose(rate, controller.sample_rate_hz, rel_tol=1e-9):
-        raise ValidationError(
-            f"controller sample_rate_hz {controller.sample_rate_hz:g} does not match the "
-            f"plant model's {rate:g} Hz",
-            field="sample_rate_hz",
-        )

@@ -23,6 +23,7 @@ from common.schemas import ControllerFile, PlantFile
 
 __all__ = [
     "ClosedLoopResponse",
+    "check_same_rate",
     "closed_loop",
     "closed_loop_modes",
     "closed_loop_tfs",
@@ -30,7 +31,8 @@ __all__ = [
 ]
 
 
-def _check_same_rate(model: StateSpaceModel, controller: DiscreteTF) -> None:
+def check_same_rate(model: StateSpaceModel, controller: DiscreteTF) -> None:
+    """Raise ValidationError unless ``model`` is discrete at the controller's rate [Hz]."""
     if not model.is_discrete:
         raise ValidationError("plant model must be discrete; discretize it first", field="plant")
     plant_rate = 1.0 / model.dt_s  # type: ignore[operator]
@@ -63,7 +65,7 @@ def closed_loop(plant_d: StateSpaceModel, controller: DiscreteTF) -> StateSpaceM
     ValidationError
         Sample rates differ, or the loop is algebraically singular (1 + D_c D_p = 0).
     """
-    _check_same_rate(plant_d, controller)
+    check_same_rate(plant_d, controller)
     A, B, C, D = plant_d.A, plant_d.B, plant_d.C, plant_d.D
     Ac, Bc, Cc, Dc = controller.as_ss()
     n, nc = A.shape[0], Ac.shape[0]
