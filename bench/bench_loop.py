@@ -12,7 +12,10 @@ jitter. ``LSCTL_BENCH_LOOP_S`` sets the duration (default 60).
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -96,6 +99,15 @@ def run() -> dict:
         "recorder": {k: st["recorder"].get(k) for k in ("samples_written", "dropped_samples")},
     }
     naive = _naive(duration_s)
+    floor = _floor(duration_s)
+    ratios = {
+        "lateness_p99_vs_floor": target["lateness_us"]["p99"]
+        / max(floor["lateness_us"]["p99"], 1e-3),
+        "lateness_p99.9_vs_floor": target["lateness_us"]["p99.9"]
+        / max(floor["lateness_us"]["p99.9"], 1e-3),
+        "overruns_per_minute_vs_floor_missed": target["overruns_per_minute"]
+        / max(floor["missed_per_minute"], 1e-3),
+    }
     goals = {
         "lateness_p99_le_20us": target["lateness_us"]["p99"] <= 20.0,
         "tet_p99_le_100us": target["tet_us"]["p99"] <= 100.0,
@@ -110,7 +122,22 @@ def run() -> dict:
         f"schedule drift {target['schedule_drift_ppm']:+.2f} ppm\n"
         f"naive sleep(0.001): mean period {naive['mean_period_us']:.1f} us "
         f"(drift {naive['drift_pct']:+.1f}%, {naive['behind_schedule_ms_at_end']:.0f} ms behind "
-        f"after {duration_s:.0f} s), jitter p99 {naive['period_jitter_us']['p99']:.0f} us"
+        f"after {duration_s:.0f} s), jitter p99 {naive['period_jitter_us']['p99']:.0f} us\n"
+        f"machine floor (the same wait, no work): lateness p50/p99/p99.9/max "
+        f"{floor['lateness_us']['p50']:.1f}/{floor['lateness_us']['p99']:.1f}/"
+        f"{floor['lateness_us']['p99.9']:.1f}/{floor['lateness_us']['max']:.0f} us, "
+        f"{floor['missed_per_minute']:.1f} missed ticks/min; target/floor: lateness p99 "
+        f"{ratios['lateness_p99_vs_floor']:.1f}x, overruns "
+        f"{ratios['overruns_per_minute_vs_floor_missed']:.1f}x"
     )
-    return {"duration_s": duration_s, "target": target, "naive": naive, "goals": goals,
-            "summary": summary}  # fmt: skip
+    return {"duration_s": duration_s, "target": target, "naive": naive, "floor": floor,
+            "ratios": ratios, "goals": goals, "summary": summary}  # fmt: skip
+
+
+def _floor(duration_s: float) -> dict:
+    """The machine's floor, in a process of its own (see :mod:`bench._floor`)."""
+    out = subprocess.run(
+        [sys.executable, "-m", "bench._floor", str(duration_s)],
+        capture_output=True, text=True, check=True, timeout=duration_s * 3 + 30,
+    )  # fmt: skip
+    return json.loads(out.stdout)

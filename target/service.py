@@ -41,7 +41,7 @@ from common.wire import (
     cmd_key,
     decode_json,
     encode_batch,
-    encode_json,
+    encode_json_lenient,
     encode_reply_error,
     encode_reply_ok,
     host_alive_key,
@@ -511,13 +511,13 @@ class TargetService:
                 now = time.monotonic()
                 if now >= next_status:
                     next_status = now + self.cfg.status_period_s
-                    self._status_pub.put(encode_json(self.status()))
+                    self._status_pub.put(encode_json_lenient(self.status()))
             except Exception as err:  # keep publishing; report in status
                 self.info["publisher_error"] = f"{type(err).__name__}: {err}"
         # Final drain after the loop stopped: the last samples and the run's end.
         try:
             self._drain()
-            self._status_pub.put(encode_json(self.status()))
+            self._status_pub.put(encode_json_lenient(self.status()))
         except Exception as err:
             self.info["publisher_error"] = f"{type(err).__name__}: {err}"
 
