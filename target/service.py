@@ -33,6 +33,7 @@ from typing import Any
 from pydantic import ValidationError as PydanticValidationError
 
 from common import __version__
+from common import runformat as rf
 from common.errors import LsctlError, NotFoundError, StateError, ValidationError
 from common.schemas import DeployCommand, MoveCommand, dump_yaml
 from common.wire import (
@@ -170,6 +171,7 @@ class TargetService:
         self._hosts: set[str] = set()  # hosts whose liveliness token is present
         self._timing: dict | None = None
         self._timing_at = -math.inf
+        self._files_yaml: tuple[Any, dict[str, str]] | None = None  # (Active, its YAML)
         self.published = 0
         self.lost = 0
         self.batches = 0
@@ -306,7 +308,25 @@ class TargetService:
         if loop.move is not None:
             raise StateError("deploy refused: a move is in progress", field="state")
         active = build_active(loop.active, cmd, loop.rate_hz)
-        return loop.call(lambda: loop.apply_active(active))
+        result = loop.call(lambda: loop.apply_active(active))
+        self._active_yaml(active)  # now, so that the next move does not wait for it
+        return result
+
+    def _active_yaml(self, active: Any) -> dict[str, str]:
+        """The YAML of ``active``'s files for run metadata, dumped once per deployment.
+
+        Dumping four files takes ~1.5 ms; a move waits for none of it.
+        """
+        cached = self._files_yaml
+        if cached is None or cached[0] is not active:
+            files = {
+                "plant": dump_yaml(active.plant_file),
+                "controller": dump_yaml(active.controller_file),
+                "shaper": dump_yaml(active.shaper_file) if active.shaper_file is not None else "",
+                "limits": dump_yaml(active.limits_file),
+            }
+            cached = self._files_yaml = (active, files)
+        return cached[1]
 
     def _cmd_move(self, data: dict) -> dict:
         from common.profiles import make_profile
@@ -342,7 +362,7 @@ class TargetService:
         start_m = loop.hold_m
         profile = make_profile(cmd, start_m, active.limits_file)
         run_id = make_run_id(self.stage_id, cmd.move_id)
-        if self.run_index is not None and any(self.run_index.run_dir.glob(f"{run_id}.*")):
+        if self.run_index is not None and self._run_exists(run_id):
             # Never write over another run: the same move id within the same second.
             raise StateError(
                 f"run {run_id!r} exists already: move id {cmd.move_id!r} was used within "
@@ -360,6 +380,7 @@ class TargetService:
             if cmd.tip_mass_kg is not None
             else getattr(loop.driver, "tip_mass_kg", None)
         )
+        files = self._active_yaml(active)
         metadata = {
             "run_id": run_id,
             "stage_id": self.stage_id,
@@ -368,10 +389,10 @@ class TargetService:
             "sample_rate_hz": repr(loop.rate_hz),
             "software_version": __version__,
             "tip_mass_kg": "" if tip is None else repr(float(tip)),
-            "plant": dump_yaml(active.plant_file),
-            "controller": dump_yaml(active.controller_file),
-            "shaper": dump_yaml(active.shaper_file) if cmd.shaper is not None else "",
-            "limits": dump_yaml(active.limits_file),
+            "plant": files["plant"],
+            "controller": files["controller"],
+            "shaper": files["shaper"] if cmd.shaper is not None else "",
+            "limits": files["limits"],
             "move": cmd.model_dump_json(),
             "driver": self.cfg.driver,
             "virtual_clock": "true" if loop.virtual else "false",
@@ -387,6 +408,14 @@ class TargetService:
             prepared_run=prepared,
         )
         return loop.call(lambda: loop.start_move(ms))
+
+    def _run_exists(self, run_id: str) -> bool:
+        """Whether any file of run ``run_id`` is on disk (three stats, no directory scan)."""
+        run_dir = self.run_index.run_dir
+        return any(
+            (run_dir / f"{run_id}{suffix}").exists()
+            for suffix in (rf.RUN_SUFFIX, rf.PART_SUFFIX, rf.INDEX_SUFFIX)
+        )
 
     def _cmd_stop(self, data: dict) -> dict:
         return self.loop.call(self.loop.stop_move)

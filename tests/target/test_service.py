@@ -62,6 +62,37 @@ def test_seed_move_end_to_end(target, tmp_path):
     assert samples["base_m"][-1] == pytest.approx(1.0, abs=0.01)
 
 
+def test_run_metadata_follows_each_deployment(target, tmp_path):
+    """The files' YAML in run metadata is dumped once per deployment (target/service.py
+    ``_active_yaml``): every move's run must still carry the files active for it."""
+    _tp, client = target
+    docs = example_docs("seed-pd.yaml", "pickplace.yaml")
+    client.call("deploy", docs)
+    gains = []
+    for k, gain in enumerate((2750.0, 2000.0)):
+        ctl = {**docs["controller"], "name": f"pd{k}", "num": [gain, -0.95 * gain]}
+        client.call("deploy", {"controller": ctl})
+        for shaped in (False, True):
+            move_id = f"md{k}{int(shaped)}"
+            goal = 0.01 * (2 * k + int(shaped) + 1)
+            move = {"position_m": goal, "velocity_m_s": 1.0, "dwell_s": 0.0, "move_id": move_id}
+            started = client.call("move", {**move, "shaper": "pickplace" if shaped else None})
+            assert client.wait_move(move_id)["state"] == "done"
+            *_, meta, _n = read_run(
+                fetch_run(client, started["run_id"], tmp_path / f"{move_id}.mcap")
+            )
+            gains.append((meta["controller"], meta["shaper"]))
+    for (ctl_yaml, shaper_yaml), name, gain, shaped in zip(
+        gains,
+        ("pd0", "pd0", "pd1", "pd1"),
+        (2750.0, 2750.0, 2000.0, 2000.0),
+        (False, True, False, True),
+        strict=True,
+    ):
+        assert f"name: {name}" in ctl_yaml and str(gain) in ctl_yaml
+        assert ("pickplace" in shaper_yaml) is shaped
+
+
 @pytest.mark.slow
 def test_real_time_move_has_every_sample(target_factory, tmp_path):
     _tp, client = target_factory(virtual=False, name="rt")
