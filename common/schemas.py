@@ -323,6 +323,10 @@ class LimitsFile(FileModel):
     accel_max_m_s2: PositiveFloat = 20.0
     output_limit_v: PositiveFloat = 10.0
     following_error_max_m: PositiveFloat = 0.25
+    # A live accelerometer is never bit-identical for long (noise, motion): during a
+    # move, this long an unchanged reading trips ``sensor_stuck``; 0 turns the check
+    # off (a stage without a tip accelerometer) [s].
+    accel_stuck_s: Annotated[float, Field(ge=0, le=60, allow_inf_nan=False)] = 0.2
     watchdog: WatchdogParams = WatchdogParams()
 
     @model_validator(mode="after")

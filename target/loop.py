@@ -301,6 +301,7 @@ class Loop:
             self.active.shaper.reset(self.hold_m)
         arrive = float(ms.profile.duration_s) + (self.active.shaper_duration_s if shaped else 0.0)
         start_tick = self.written
+        self.safety.rest_accel()
         self.move = _Move(
             start=ms,
             start_tick=start_tick,
@@ -495,6 +496,8 @@ class Loop:
                 flags |= _F_SAT
             if not code:
                 code = safety.check_following(err)
+                if not code and mv is not None:
+                    code = safety.check_accel(s.accel_v)
             if not code and u != u:
                 code, safety.message = "internal", f"controller output {u_c} is not finite"
             if code:

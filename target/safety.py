@@ -19,6 +19,7 @@ __all__ = ["TRIP_CODES", "Safety"]
 TRIP_CODES = (
     "sensor_nan",  # NaN/Inf from a sensor
     "sensor_fault",  # the driver reports a fault other than over-speed
+    "sensor_stuck",  # the accelerometer repeats one reading for accel_stuck_s during a move
     "encoder_overspeed",  # the encoder card's speed limit (driver report or measured)
     "velocity_limit",  # measured base speed above LimitsFile.velocity_max_m_s
     "travel_limit",  # base outside [travel_min_m, travel_max_m]
@@ -43,6 +44,9 @@ class Safety:
     """
 
     __slots__ = (
+        "_accel_prev",
+        "_accel_same",
+        "_accel_same_max",
         "_f_max",
         "_prev_base_m",
         "_t_max",
@@ -64,6 +68,8 @@ class Safety:
         self._prev_base_m = math.nan
         self.velocity_m_s = 0.0
         self.message = ""
+        self._accel_prev = math.nan
+        self._accel_same = 0
 
     def set_limits(self, limits: LimitsFile) -> None:
         """Use new limits from the next tick on (called between moves)."""
@@ -72,6 +78,8 @@ class Safety:
         self._v_max = limits.velocity_max_m_s
         self._u_max = limits.output_limit_v
         self._f_max = limits.following_error_max_m
+        ticks = round(limits.accel_stuck_s * self.inv_period)
+        self._accel_same_max = ticks if ticks > 0 else -1  # -1: off
 
     def rebase(self, base_m: float) -> None:
         """Restart the velocity estimate from ``base_m`` [m] (after a reset)."""
@@ -124,6 +132,31 @@ class Safety:
             )
             return "following_error"
         return ""
+
+    def check_accel(self, accel_v: float) -> str:
+        """The stuck-accelerometer check (only during a move; see :meth:`rest_accel`).
+
+        ``accel_stuck_s`` of bit-identical readings [V] in a row trip ``sensor_stuck``.
+        """
+        if accel_v != self._accel_prev:
+            self._accel_prev = accel_v
+            self._accel_same = 0
+            return ""
+        n = self._accel_same + 1
+        self._accel_same = n
+        if n == self._accel_same_max:
+            self.message = (
+                f"accelerometer reading {accel_v!r} V unchanged for {n} ticks during a move "
+                f"(accel_stuck_s {n / self.inv_period:g} s)"
+            )
+            return "sensor_stuck"
+        return ""
+
+    def rest_accel(self) -> None:
+        """Forget the accelerometer's history (between moves: a stage at rest may
+        legitimately read the same value)."""
+        self._accel_prev = math.nan
+        self._accel_same = 0
 
     def clamp(self, u_v: float) -> float:
         """Saturate the output to ±``output_limit_v`` [V]."""

@@ -12,10 +12,11 @@ a move:
   the output 0 and the amplifier off from that tick on, the move ``failed`` with
   the reason, the fault in the status and in the run's ``/events``, the run
   complete (it holds the samples up to and past the trip).
-- ``accel-stuck``: no trip, by design — the accelerometer is not in the loop
-  (feedback is on the encoder) and DESIGN.md's safety list has no check for it; the
-  move completes and the recording shows the frozen signal (constant ``accel_v``),
-  for the pipeline to see. Reported in docs/reliability.md.
+- ``accel-stuck`` (the accelerometer repeats its last reading) trips
+  ``sensor_stuck`` once the reading has stayed bit-identical for
+  ``LimitsFile.accel_stuck_s`` (0.2 s) during the move: the accelerometer is not
+  in the loop (feedback is on the encoder), but a run with a dead tip sensor is
+  a lost measurement, and a live analog sensor never repeats itself that long.
 
 The in-process tick-exact versions of the NaN and over-speed trips are
 tests/target/test_safety.py::test_sensor_fault_trips_in_the_same_tick.
@@ -104,17 +105,28 @@ def test_sensor_fault_trips_with_the_reason_recorded(sim_target, tmp_path, kind,
     assert client.status()["state"] == "ACTIVE"
 
 
-def test_stuck_accelerometer_does_not_trip_and_is_visible_in_the_run(sim_target, tmp_path):
+def test_stuck_accelerometer_trips_after_accel_stuck_s(sim_target, tmp_path):
     _tp, client = sim_target
     ack, t_inject_s = _move_then_inject(client, "accel-stuck", 0, "a1")
     last = client.wait_move("a1", 30.0)
-    assert last["state"] == "done", last
-    assert client.status()["state"] == "ACTIVE"
+    assert last["state"] == "failed" and "sensor_stuck" in last["reason"], last
+    st = client.status()
+    assert st["state"] == "FAULT" and st["fault"]["code"] == "sensor_stuck"
+    assert "unchanged for 200 ticks" in st["fault"]["message"]
+    assert not st["amp_enabled"] and st["u_v"] == 0.0
     samples, events, _meta, _n = read_run(fetch_run(client, ack["run_id"], tmp_path / "a.mcap"))
-    assert not any(e["type"] == "fault" for e in events)
-    after = samples["t_s"] > t_inject_s + 0.002
+    assert [e["code"] for e in events if e["type"] == "fault"] == ["sensor_stuck"]
+    k = int(np.flatnonzero(samples["flags"] & FAULT)[0])
+    # LimitsFile.accel_stuck_s = 0.2 s (the default) at 1 kHz: the 200th repeat of the
+    # reading frozen at the injection trips; output 0 and amplifier off in that tick.
+    assert samples["t_s"][k] - t_inject_s == pytest.approx(0.200, abs=0.002 + 1e-9)
+    assert samples["u_v"][k] == 0.0 and not samples["flags"][k] & AMP
+    assert samples["flags"][k - 1] & AMP
+    frozen = (samples["t_s"] > t_inject_s + 0.002) & (samples["t_s"] <= samples["t_s"][k])
     before = samples["t_s"] < t_inject_s - 0.002
-    assert after.sum() > 500 and before.sum() > 300
-    assert np.ptp(samples["accel_v"][after]) == 0.0  # frozen
+    assert frozen.sum() >= 195 and before.sum() > 300
+    assert np.ptp(samples["accel_v"][frozen]) == 0.0  # frozen
     assert np.ptp(samples["accel_v"][before]) > 0.0  # alive (noise and motion) before
     inject(client, "clear")
+    client.call("reset")
+    assert client.status()["state"] == "ACTIVE"

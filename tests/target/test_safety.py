@@ -173,6 +173,20 @@ def test_safety_unit_checks():
     assert s.clamp(12.0) == 10.0 and s.clamp(-12.0) == -10.0 and s.clamp(3.0) == 3.0
 
 
+def test_stuck_accelerometer_check_counts_identical_readings():
+    # accel_stuck_s = 0.005 s at 1 kHz: the 5th repeat of one reading trips, a change
+    # restarts the count, rest_accel forgets it, 0 turns the check off.
+    s = Safety(LimitsFile(name="d", accel_stuck_s=0.005), 1e-3)
+    assert [s.check_accel(0.25) for _ in range(5)] == [""] * 5  # first + 4 repeats
+    assert s.check_accel(0.25) == "sensor_stuck"
+    assert "0.25 V unchanged for 5 ticks" in s.message
+    s.rest_accel()
+    readings = [0.1, 0.1, 0.1, 0.1, 0.2, 0.2, 0.2, 0.2, 0.2]  # never 5 repeats in a row
+    assert all(s.check_accel(v) == "" for v in readings)
+    off = Safety(LimitsFile(name="d", accel_stuck_s=0.0), 1e-3)
+    assert all(off.check_accel(0.0) == "" for _ in range(10_000))
+
+
 def test_move_from_an_unseen_host_starts_the_watchdog_at_once(sim_loop):
     # The host's token never reached the target (or is already gone): the move
     # runs on the watchdog's grace time from its first tick.
