@@ -16,6 +16,7 @@ Example
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -369,39 +370,92 @@ class HostClient:
     # ------------------------------------------------------------------ telemetry
 
     def telemetry(
-        self, target: str | None = None, timeout_s: float | None = None
+        self,
+        target: str | None = None,
+        timeout_s: float | None = None,
+        *,
+        last_event_id: str | None = None,
+        reconnect: bool = False,
     ) -> Iterator[dict[str, Any]]:
-        """Yield the stream's events ``{"target", "points": [...]}`` (``GET /telemetry/stream``).
+        """Yield the events of ``GET /telemetry/stream``: ``{"target", "points", "id"}``.
+
+        ``id`` is the SSE event id (``stage:seq[,...]``); an ``event: gap`` (points the
+        host could not deliver) is yielded as ``{"target", "points": [], "gap": {...},
+        "id"}``.
 
         Parameters
         ----------
         timeout_s : float, optional
             Stop after this long [s]; None: until the caller stops iterating.
+        last_event_id : str, optional
+            Resume after this event id (an earlier event's ``id``): sent as ``Last-Event-ID``.
+        reconnect : bool
+            When the connection drops, reconnect after the stream's ``retry:`` delay,
+            sending the last event id, so nothing still in the host's history is lost.
         """
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        state: dict[str, Any] = {"id": last_event_id, "retry_s": 1.0}
+        while True:
+            try:
+                if (yield from self._telemetry_once(target, deadline, state)):
+                    return
+                err: LsctlError | None = None
+            except LsctlError as e:
+                if getattr(e, "status_code", 500) < 500:
+                    raise
+                err = e
+            if not reconnect:
+                if err is not None:
+                    raise err
+                return
+            if deadline is not None and time.monotonic() + state["retry_s"] > deadline:
+                return
+            time.sleep(state["retry_s"])
+
+    def _telemetry_once(
+        self, target: str | None, deadline: float | None, state: dict[str, Any]
+    ) -> Iterator[dict[str, Any]]:
+        """One connection of :meth:`telemetry`; returns True when the deadline ended it."""
         params = self._target(target)
+        headers = {"Last-Event-ID": state["id"]} if state["id"] else {}
         timeout = httpx.Timeout(5.0, read=5.0)
         try:
             with self._http.stream(
-                "GET", "/telemetry/stream", params=params, timeout=timeout
+                "GET", "/telemetry/stream", params=params, headers=headers, timeout=timeout
             ) as reply:
                 if reply.status_code >= 400:
                     reply.read()
                     raise _error(reply)
-                event, data = "", []
+                event, data, event_id = "", [], None
                 for line in reply.iter_lines():
                     if deadline is not None and time.monotonic() > deadline:
-                        return
+                        return True
                     if line.startswith("event:"):
                         event = line[6:].strip()
                     elif line.startswith("data:"):
                         data.append(line[5:].strip())
+                    elif line.startswith("id:"):
+                        event_id = line[3:].strip()
+                    elif line.startswith("retry:"):
+                        with contextlib.suppress(ValueError):
+                            state["retry_s"] = int(line[6:].strip()) / 1000.0
                     elif line == "":
+                        if event_id is not None:
+                            state["id"] = event_id
                         if event == "telemetry" and data:
-                            yield json.loads("\n".join(data))
-                        event, data = "", []
+                            yield {**json.loads("\n".join(data)), "id": state["id"]}
+                        elif event == "gap" and data:
+                            gap = json.loads("\n".join(data))
+                            yield {
+                                "target": gap.get("target"),
+                                "points": [],
+                                "gap": gap,
+                                "id": state["id"],
+                            }
+                        event, data, event_id = "", [], None
         except httpx.HTTPError as err:
             raise LsctlError(f"telemetry stream from {self.base_url} failed: {err}") from err
+        return False
 
 
 def _error(reply: httpx.Response) -> LsctlError:

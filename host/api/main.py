@@ -126,7 +126,11 @@ def create_app(settings: Settings) -> FastAPI:
             command_timeout_s=settings.command_timeout_s,
             zenoh_config=settings.zenoh_config,
         )
-        hub = TelemetryHub(settings.telemetry_rate_hz)
+        hub = TelemetryHub(
+            settings.telemetry_rate_hz,
+            buffer_s=settings.telemetry_buffer_s,
+            replay_s=settings.telemetry_replay_s,
+        )
         hub.bind(asyncio.get_running_loop())
         zenoh.subscribe("telemetry", hub.on_batch)
         registry = Registry(data_dir / "registry")

@@ -70,6 +70,8 @@ class Settings(BaseSettings):
     offline_after_s: Annotated[float, Field(gt=0, le=60)] = 1.5
     run_wait_s: Annotated[float, Field(gt=0, le=600)] = 20.0
     telemetry_rate_hz: Annotated[float, Field(gt=0, le=1000)] = 50.0
+    telemetry_buffer_s: Annotated[float, Field(gt=0, le=600)] = 60.0  # per SSE client, per stage
+    telemetry_replay_s: Annotated[float, Field(ge=0, le=600)] = 30.0  # history for Last-Event-ID
     log_level: str = "info"
     zenoh_config: Path | None = None  # Zenoh JSON5 file the session starts from (TLS, ACL)
 
