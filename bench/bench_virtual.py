@@ -95,7 +95,11 @@ def _recorder_us_per_sample(n: int = 20000, repeats: int = 5) -> dict:
         for k in range(repeats):
             for mode in per:
                 t0 = time.perf_counter()
-                with Recorder(Path(tmp), fsync=False, _per_message=mode == "per_message") as rec:
+                # share_gil=False: as in the recorder's own process (target.recorder_proc,
+                # the target's default); the baseline is the old path in the same mode.
+                with Recorder(
+                    Path(tmp), fsync=False, share_gil=False, _per_message=mode == "per_message"
+                ) as rec:
                     rec.start_run(f"b{k}-{mode}", {}, time_origin_ns=10**18)
                     for i in range(0, n, 50):
                         rec.write(samples[i : i + 50])

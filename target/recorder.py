@@ -44,6 +44,7 @@ __all__ = ["Recorder", "write_index_entry"]
 
 _FLUSH_FILL = 0.8  # close a chunk at this fraction of flush_interval_s: margin for queueing
 _JSON_SLICE = 100  # samples formatted per slice (~0.5 ms); the GIL is offered between slices
+_JSON_SLICE_ALONE = 1000  # the same in a process of its own: no GIL to offer
 # Log times are computed per slice of this many samples (a non-finite t_s at a slice's
 # start takes the last good time): kept from the per-message writer, for identical files.
 _TIME_SLICE = 50
@@ -124,6 +125,10 @@ class Recorder:
         dropped (counted in ``status()["dropped_samples"]``), never blocking the caller.
     fsync : bool
         fsync the file after each flush (survives a power cut, not only a crash).
+    share_gil : bool
+        True in the real-time loop's process: the per-sample JSON is formatted in
+        small slices with the GIL offered between them. False in a process of its
+        own (:mod:`target.recorder_proc`), where that only costs time.
     """
 
     def __init__(
@@ -133,6 +138,7 @@ class Recorder:
         flush_interval_s: float = 1.0,
         max_queue: int = 4096,
         fsync: bool = True,
+        share_gil: bool = True,
         _per_message: bool = False,
     ) -> None:
         if not flush_interval_s > 0:
@@ -143,6 +149,10 @@ class Recorder:
         self.flush_interval_s = float(flush_interval_s)
         self._max_queue = int(max_queue)
         self._fsync = bool(fsync)
+        # In the loop's process: format in small slices and offer the GIL between them.
+        # In a process of its own (target.recorder_proc): nobody to offer it to.
+        self._slice = _JSON_SLICE if share_gil else _JSON_SLICE_ALONE
+        self._share_gil = bool(share_gil)
         # The old /samples path (repr JSON, one Writer.add_message each): benchmarks and tests.
         self._per_message = bool(_per_message)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
@@ -393,13 +403,15 @@ class Recorder:
         else:
             add, to_json = mcap_chunks.add_messages, _samples_json
         samples_id = run.channels[rf.TOPIC_SAMPLES]
+        step = self._slice
         for batch in run.pending:
-            for start in range(0, len(batch), _JSON_SLICE):
-                part = batch[start : start + _JSON_SLICE]
+            for start in range(0, len(batch), step):
+                part = batch[start : start + step]
                 times_ns = _log_times_ns(run, part["t_s"])
                 add(run.writer, samples_id, run.sample_seq, times_ns, to_json(part))
                 run.sample_seq += len(part)
-                time.sleep(0)  # offer the GIL to the real-time loop between slices
+                if self._share_gil:
+                    time.sleep(0)  # offer the GIL to the real-time loop between slices
         run.writer.flush()  # the /samples chunk
         if self._fsync:
             run.file.sync()

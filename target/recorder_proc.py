@@ -184,7 +184,7 @@ def _child_main(cmd_r, status_q, run_dir: str, fsync: bool, flush_interval_s: fl
 
     lock = lock_run_dir(Path(run_dir))  # released when this process exits
 
-    rec = Recorder(Path(run_dir), fsync=fsync, flush_interval_s=flush_interval_s)
+    rec = Recorder(Path(run_dir), fsync=fsync, flush_interval_s=flush_interval_s, share_gil=False)
     processed = 0
     last_report = 0.0
 
