@@ -10,6 +10,18 @@ the move with the reason. A finished move's run is pulled into the run store
 and its metrics computed by the pipeline before the move shows ``done`` (while
 that happens ``phase`` says ``transferring`` / ``analyzing``).
 
+A target that goes offline may only be unreachable (a network cut) and finish
+the move all the same. Such a move is ``failed`` at once (the host cannot know
+better) with ``outcome_pending``; when the target is back online the host
+reconciles it with the target's own record: its status ``last_move`` (after
+the move has ended, if it was still running), else the run's ``move_end`` event
+(or its ``run_end`` metadata). The move then takes the target's outcome
+(``done`` with its metrics from the pulled run, or ``aborted``/``failed`` with
+the target's reason), and ``outage`` says when the target was unreachable and
+where the outcome came from. A target with no record of the move (killed and
+restarted) leaves it ``failed``. Pending moves are kept on disk, so a restarted
+host reconciles them too.
+
 States: ``queued`` (accepted by the host, not yet by the target), ``running``,
 ``done``, ``failed``, ``aborted``.
 """
@@ -28,7 +40,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from common.errors import LsctlError, NotFoundError, StateError
+from common.errors import LsctlError, LsctlTimeoutError, NotFoundError, StateError
 from common.schemas import MoveCommand, MoveRequest
 from host.deploy import deploy, known_limits
 from host.registry import Registry
@@ -42,6 +54,8 @@ log = logging.getLogger("lsctl.host.moves")
 MOVE_STATES = ("queued", "running", "done", "failed", "aborted")
 _TERMINAL = ("done", "failed", "aborted")
 _FRESH_STATUS_S = 0.3  # a published status younger than this [s] stands for a query
+_RECONCILE_POLL_S = 0.25  # status poll while a reconciled move is still running [s]
+_RECONCILE_MARGIN_S = 60.0  # wait for a still-running move: its duration and this [s]
 
 
 @dataclass
@@ -63,6 +77,9 @@ class MoveRecord:
     metrics: dict[str, Any] | None = None
     run_stored: bool = False
     run_error: str = ""
+    offline_s: float | None = None  # the target went unreachable during the move [s, epoch]
+    outcome_pending: bool = False  # failed by an outage, to be checked with the target
+    outage: str = ""  # when the target was unreachable, and where the outcome came from
 
     def to_dict(self) -> dict[str, Any]:
         """JSON form of ``GET /moves/{id}``."""
@@ -133,6 +150,7 @@ class MoveTracker:
         self._keep = keep
         self._tasks: set[asyncio.Task] = set()
         self._busy: dict[str, str] = {}  # stage -> id of the move being started or run
+        self._reconciling: set[str] = set()  # ids of moves being reconciled
         self.store_dir = Path(store_dir) if store_dir is not None else None
         if self.store_dir is not None:
             self.store_dir.mkdir(parents=True, exist_ok=True)
@@ -265,11 +283,23 @@ class MoveTracker:
     def _on_offline(self, stage: str, reason: str) -> None:
         for rec in self._running_on(stage):
             rec.run_error = "the target went offline before the run was transferred"
+            rec.offline_s = time.time()
+            rec.outcome_pending = True
+            rec.outage = (
+                f"target unreachable from {_utc(rec.offline_s)} ({reason}); "
+                "outcome pending: checked with the target's record when it is back"
+            )
             self._finish(rec, "failed", f"target {stage!r} went offline during the move: {reason}")
 
     def _on_online(self, stage: str, _reason: str) -> None:
         # Runs a crash or an outage left on the target come over when it is back.
         self._spawn(self._sync(stage))
+        # Moves failed by the outage take the target's own outcome.
+        online_s = time.time()
+        for rec in list(self.moves.values()):
+            if rec.target == stage and rec.outcome_pending and rec.id not in self._reconciling:
+                self._reconciling.add(rec.id)
+                self._spawn(self._reconcile(rec, online_s))
 
     async def _sync(self, stage: str) -> None:
         await asyncio.sleep(0.5)
@@ -333,12 +363,22 @@ class MoveTracker:
         if self._busy.get(rec.target) == rec.id:
             del self._busy[rec.target]
         try:
+            await self._store_run(rec, state)
+        finally:
+            if rec.state == "running":
+                self._finish(rec, state)
+
+    async def _store_run(self, rec: MoveRecord, state: str, *, analyze: bool = True) -> None:
+        """Pull the move's run and (``done``) compute its metrics; errors go to ``run_error``."""
+        try:
             if rec.run_id:
                 wait_s = self.run_wait_s if state == "done" else min(self.run_wait_s, 5.0)
                 await self.runs.pull(rec.target, rec.run_id, wait_s=wait_s)
                 rec.run_stored = True
-                if state == "done":
-                    rec.phase = "analyzing"
+                rec.run_error = ""
+                if state == "done" and analyze:
+                    if rec.state == "running":
+                        rec.phase = "analyzing"
                     path = str(self.runs.mcap_path(rec.run_id))
                     try:
                         rec.metrics = await asyncio.to_thread(compute_metrics, path)
@@ -349,19 +389,132 @@ class MoveTracker:
                         log.warning("metrics of run %s failed: %s", rec.run_id, err)
                         rec.run_error = f"metrics failed: {type(err).__name__}: {err}"
         except LsctlError as err:
-            rec.run_error = f"run not transferred: {err.message}"
+            self._not_stored(rec, f"run not transferred: {err.message}")
         except Exception as err:
             log.exception("collecting run %s failed", rec.run_id)
-            rec.run_error = f"run not transferred: {type(err).__name__}: {err}"
+            self._not_stored(rec, f"run not transferred: {type(err).__name__}: {err}")
+
+    def _not_stored(self, rec: MoveRecord, error: str) -> None:
+        if rec.run_id and self.runs.has(rec.run_id):  # a sync pulled it meanwhile
+            rec.run_stored = True
+        else:
+            rec.run_error = error
+
+    # ------------------------------------------------------------------ reconciliation
+
+    async def _reconcile(self, rec: MoveRecord, online_s: float) -> None:
+        """A move failed by an outage takes the target's outcome, now that it is back."""
+        try:
+            try:
+                outcome = await self._target_outcome(rec)
+            except LsctlError as err:  # offline again, or no answer: the next online retries
+                log.info("move %s: not reconciled yet: %s", rec.id, err)
+                return
+            span = f"target unreachable from {_utc(rec.offline_s)} to {_utc(online_s)}"
+            if outcome is None:
+                rec.outcome_pending = False
+                rec.outage = f"{span}; the target has no record of the move (restarted?)"
+                self._save(rec)
+                return
+            state, reason, source, wall_s = outcome
+            await self._store_run(rec, state)
+            # One step (no await in between): a reader sees pending, or the outcome.
+            rec.outcome_pending = False
+            rec.state = state
+            rec.reason = reason
+            rec.outage = f"{span}; outcome from the target's record ({source})"
+            if wall_s is not None and rec.started_s is not None:
+                rec.ended_s = rec.started_s + wall_s
+            log.info("move %s reconciled after an outage: %s (%s)", rec.id, state, source)
+            self._save(rec)
         finally:
-            if rec.state == "running":
-                self._finish(rec, state)
+            self._reconciling.discard(rec.id)
+
+    async def _target_outcome(self, rec: MoveRecord) -> tuple[str, str, str, float | None] | None:
+        """``(state, reason, source, wall_s)`` of the move as the target recorded it.
+
+        Waits for the end of a move the target is still running. None when the
+        target has no record of the move.
+        """
+        deadline = time.monotonic() + (rec.duration_s or 0.0) + _RECONCILE_MARGIN_S
+        while True:
+            status = await self.zenoh.status(rec.target)
+            running = (status.get("move") or {}).get("move_id") == rec.id
+            if not running:
+                break
+            if time.monotonic() > deadline:
+                raise LsctlTimeoutError(f"move {rec.id!r} still running on {rec.target!r}")
+            await asyncio.sleep(_RECONCILE_POLL_S)
+        last = status.get("last_move") or {}
+        if last.get("move_id") == rec.id:
+            wall = last.get("wall_s")
+            wall_s = float(wall) if isinstance(wall, (int, float)) else None
+            return (
+                _terminal(last.get("state")),
+                str(last.get("reason") or ""),
+                "status last_move",
+                wall_s,
+            )
+        if not rec.run_id:
+            return None
+        # Not the target's last move (another came after, or it restarted): the run.
+        await self._store_run(rec, "failed", analyze=False)
+        if not rec.run_stored:
+            return None
+        found = await asyncio.to_thread(
+            _outcome_from_run, str(self.runs.mcap_path(rec.run_id)), rec.id
+        )
+        if found is None:
+            return None
+        return (*found, None)
 
     async def close(self) -> None:
         """Cancel the background collections (at shutdown)."""
         for task in list(self._tasks):
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
+
+
+def _utc(epoch_s: float | None) -> str:
+    """ISO 8601 UTC time of ``epoch_s`` [s] to the millisecond ("?" when unknown)."""
+    if epoch_s is None:
+        return "?"
+    import datetime
+
+    t = datetime.datetime.fromtimestamp(epoch_s, tz=datetime.UTC)
+    return t.isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def _terminal(state: Any) -> str:
+    return str(state) if state in _TERMINAL else "failed"
+
+
+def _outcome_from_run(path: str, move_id: str) -> tuple[str, str, str] | None:
+    """``(state, reason, source)`` of ``move_id`` from its run file, None if it has none.
+
+    The ``move_end`` event of the move, else the run's ``run_end`` metadata
+    (complete: the move was done). A run the target recovered after a crash has
+    neither.
+    """
+    from pipelines.io import load_any
+
+    try:
+        run = load_any(path)
+    except LsctlError as err:
+        log.warning("run %s unreadable for reconciliation: %s", path, err)
+        return None
+    if run.metadata.get("move_id") not in ("", None, move_id):
+        return None
+    events = run.events
+    if "type" in events and "move_id" in events:
+        ends = events[(events["type"] == "move_end") & (events["move_id"] == move_id)]
+        if len(ends):
+            end = ends.iloc[-1]
+            reason = end.get("reason")
+            return _terminal(end.get("state")), str(reason or ""), "run move_end event"
+    if run.metadata.get("move_id") == move_id and run.end.get("complete") == "true":
+        return "done", str(run.end.get("reason") or ""), "run run_end metadata"
+    return None
 
 
 def _check_state(stage: str, status: dict[str, Any]) -> None:

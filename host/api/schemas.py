@@ -179,6 +179,16 @@ class MoveOut(BaseModel):
     )
     run_stored: bool
     run_error: str
+    offline_s: float | None = Field(
+        None, description="when the target went unreachable during the move [s, epoch]"
+    )
+    outcome_pending: bool = Field(
+        False,
+        description="failed by an outage; reconciled with the target's record when it is back",
+    )
+    outage: str = Field(
+        "", description="when the target was unreachable and where the outcome came from"
+    )
 
 
 class RunOut(_Out):

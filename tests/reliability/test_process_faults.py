@@ -156,14 +156,25 @@ def test_network_cut_for_five_seconds_during_a_move(tmp_path):
             mid = obs.status()
             assert mid["move"] is not None and mid["state"] == "ACTIVE"
             assert mid["recorder"]["writing"] and mid["recorder"]["ok"]
+            # The host failed the move while the target was unreachable (it could not
+            # know better), with the outcome pending until the target is back ...
+            rec = c.wait_move(mv["id"], timeout_s=5.0)
+            assert rec["state"] == "failed" and rec["outcome_pending"], rec
+            assert "went offline" in rec["reason"] and "unreachable from" in rec["outage"]
             time.sleep(max(0.0, 5.0 - (time.monotonic() - t_cut)))
             relay.restore()
-            # The host's move failed while offline (it could not know the outcome) ...
-            rec = c.wait_move(mv["id"], timeout_s=10.0)
-            assert rec["state"] in ("failed", "done"), rec
             # ... it reconnects by itself ...
             t_back = wait_for(lambda: c.targets()[0]["online"], 15.0, 0.1)
             assert t_back < 15.0
+            # ... and reconciles the move with the target's record: done, with the
+            # metrics of its run, and a note of the outage.
+            wait_for(lambda: not c.get_move(mv["id"])["outcome_pending"], 30.0, 0.1)
+            rec = c.get_move(mv["id"])
+            assert rec["state"] == "done" and rec["reason"] == "", rec
+            assert rec["run_stored"] and rec["run_error"] == "", rec
+            assert "unreachable from" in rec["outage"] and " to " in rec["outage"], rec
+            assert "outcome from the target's record" in rec["outage"], rec
+            assert rec["metrics"] is not None and rec["metrics"]["rise_time_s"] is not None
             # ... and the run is transferred afterwards, complete, verified.
             st = obs.wait_status(lambda s: move_ended(s, mv["run_id"]), 15.0)
             assert st["last_move"]["state"] == "done", st["last_move"]
@@ -187,6 +198,13 @@ def test_network_cut_for_five_seconds_during_a_move(tmp_path):
             seq = data.samples["seq"].to_numpy()
             assert seq[0] < seq_before and (seq[1:] - seq[:-1] == 1).all()
             assert seq[-1] - seq[0] + 1 == len(seq) > 5000
+            # The reconciled metrics are those of this run (the pipeline on the copy).
+            from host.moves import compute_metrics
+
+            assert rec["metrics"] == compute_metrics(
+                str(tmp_path / "pulled" / f"{mv['run_id']}.mcap")
+            )
+            assert c.run(mv["run_id"])["metrics"] == rec["metrics"]
             assert relay.refused >= 0 and relay.accepted >= 2  # it did reconnect via the relay
             done = c.move(goal - 0.1, velocity_m_s=1.0, dwell_s=0.2)
             assert done["state"] == "done" and done["run_stored"], done
