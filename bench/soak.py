@@ -14,7 +14,8 @@ and forth, 0.4 s dwell), waiting for each to end. Reported (and written to
 - telemetry lost: the target's own ``telemetry.lost`` counter (samples it could
   not publish), the host's count of samples missing in what it received
   (``GET /health`` ``telemetry_lost``), and gaps in the SSE stream's ``seq`` beyond
-  its 20 ms decimation;
+  its 20 ms decimation (the stream is reopened every 5 s with ``Last-Event-ID``, so
+  the chain goes on; duplicates and host-reported ``event: gap`` counted too);
 - moves sent / done / failed (a move whose state is not ``done``);
 - runs recorded (distinct run ids of the moves) vs transferred (``run_stored``
   on the move and listed in ``GET /runs`` with a SHA-256).
@@ -55,7 +56,13 @@ def _rss_mb(pid: int) -> float:
 
 
 class _TelemetryWatch:
-    """Consume the SSE stream; count points and gaps of ``seq`` beyond the decimation."""
+    """Consume the SSE stream; count points and gaps of ``seq`` beyond the decimation.
+
+    The stream is reopened every 5 s (and after an error) with ``Last-Event-ID``, so
+    the ``seq`` chain goes on across connections: a resume that lost or repeated a
+    point shows as a gap or a duplicate. Gaps the host reported (``event: gap``) are
+    counted apart.
+    """
 
     def __init__(self, client, target: str) -> None:
         self.client = client
@@ -64,8 +71,13 @@ class _TelemetryWatch:
         self.events = 0
         self.gaps = 0
         self.lost_est = 0
+        self.duplicates = 0
+        self.gap_events = 0
+        self.reported_lost = 0
+        self.connections = 0
         self.errors: list[str] = []
         self.last_seq: int | None = None
+        self.last_id: str | None = None
         self.step = 20  # samples per SSE point at 1 kHz (one per 20 ms of target time)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="soak-sse", daemon=True)
@@ -79,24 +91,33 @@ class _TelemetryWatch:
 
     def _run(self) -> None:
         while not self._stop.is_set():
+            self.connections += 1
             try:
-                for event in self.client.telemetry(self.target, timeout_s=5.0):
+                for event in self.client.telemetry(
+                    self.target, timeout_s=5.0, last_event_id=self.last_id
+                ):
                     self.events += 1
+                    self.last_id = event.get("id") or self.last_id
+                    gap = event.get("gap")
+                    if gap:
+                        self.gap_events += 1
+                        self.reported_lost += int(gap["lost_points"])
                     for p in event.get("points", []):
                         self._point(int(p["seq"]))
                     if self._stop.is_set():
                         return
-            except Exception as err:  # a stream error is counted, then reconnected
+            except Exception as err:  # a stream error is counted, then resumed
                 self.errors.append(f"{type(err).__name__}: {err}")
                 time.sleep(0.5)
-            # A reconnect restarts the seq chain: points in between are not "lost".
-            self.last_seq = None
 
     def _point(self, seq: int) -> None:
         self.points += 1
         last = self.last_seq
+        if last is not None and seq <= last:
+            self.duplicates += 1
+            return
         self.last_seq = seq
-        if last is None or seq <= last:
+        if last is None:
             return
         delta = seq - last
         if delta > 1.5 * self.step:
@@ -219,12 +240,17 @@ def _result(minutes, period_s, moves, start, end, watch, stored) -> dict:
         "sse_points": watch.points,
         "sse_gaps": watch.gaps,
         "sse_points_lost_est": watch.lost_est,
+        "sse_duplicates": watch.duplicates,
+        "sse_gap_events": watch.gap_events,
+        "sse_points_reported_lost": watch.reported_lost,
+        "sse_connections": watch.connections,
         "sse_errors": watch.errors[:5],
     }
     res["pass"] = bool(
         max(growth.values()) <= RSS_LIMIT_MB
         and tel_lost == 0
         and watch.lost_est == 0
+        and watch.duplicates == 0
         and not failed
         and res["runs_transferred"] == res["runs_recorded"]
     )
