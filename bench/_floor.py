@@ -1,11 +1,12 @@
 """The machine's floor for a 1 kHz loop: sleep-then-spin on absolute deadlines, no work.
 
-Run as ``python -m bench._floor SECONDS [SPIN_US]`` in a process of its own (no other
+Run as ``python -m bench._floor SECONDS [SPIN_US] [RAW.npy]`` in a process of its own (no other
 Python threads, so no GIL sharing): SCHED_FIFO 80 when permitted, the target's
 default 200 µs spin, nothing done per tick but the wait. What it measures is what
 the kernel and the hypervisor give any user-space loop on this machine: the
 lateness no loop can beat and the ticks a loop loses however little it does.
-Prints one JSON object.
+Prints one JSON object; with ``RAW.npy`` also saves every tick's lateness [µs]
+there (to pool runs made before and after another measurement).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 __all__ = ["measure"]
 
 
-def measure(duration_s: float, spin_s: float = 200e-6) -> dict:
+def measure(duration_s: float, spin_s: float = 200e-6, raw_path: str | None = None) -> dict:
     """Wait for ``duration_s * 1000`` deadlines 1 ms apart; report lateness and misses.
 
     Parameters
@@ -29,6 +30,8 @@ def measure(duration_s: float, spin_s: float = 200e-6) -> dict:
         Length of the run [s].
     spin_s : float
         How long before each deadline the sleep ends and the spin begins [s].
+    raw_path : str, optional
+        Where to save the per-tick lateness [µs] as ``.npy``.
 
     Returns
     -------
@@ -67,6 +70,8 @@ def measure(duration_s: float, spin_s: float = 200e-6) -> dict:
         late[i] = (now - deadline) * 1e6
         i += 1
     elapsed_s = mono() - t0
+    if raw_path:
+        np.save(raw_path, late)
     pct = np.percentile(late, [50, 99, 99.9, 100])
     return {
         "sched_fifo": fifo,
@@ -74,9 +79,11 @@ def measure(duration_s: float, spin_s: float = 200e-6) -> dict:
         "lateness_us": dict(zip(("p50", "p99", "p99.9", "max"), map(float, pct), strict=True)),
         "missed": missed,
         "missed_per_minute": missed / elapsed_s * 60.0,
+        "elapsed_s": elapsed_s,
     }
 
 
 if __name__ == "__main__":
     spin = float(sys.argv[2]) * 1e-6 if len(sys.argv) > 2 else 200e-6
-    print(json.dumps(measure(float(sys.argv[1]), spin)))
+    raw = sys.argv[3] if len(sys.argv) > 3 else None
+    print(json.dumps(measure(float(sys.argv[1]), spin, raw)))

@@ -16,6 +16,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -60,7 +61,10 @@ def run() -> dict:
     """Measure the target's loop (telemetry + recording on) and the naive baseline."""
     duration_s = float(os.environ.get("LSCTL_BENCH_LOOP_S", "60"))
     rec_flag = FLAG_BITS["recording"]
-    with target_session(virtual=False, stage_id="benchloop") as ts:
+    floor_before = _floor(duration_s / 2)  # the machine changes by the minute: half
+    config = os.environ.get("LSCTL_BENCH_LOOP_CONFIG")  # a target YAML to try settings
+    extra = ["--config", config] if config else None
+    with target_session(virtual=False, stage_id="benchloop", extra=extra) as ts:
         col = Collector()
         sub = ts.subscribe(telemetry_key(ts.stage_id), col)
         time.sleep(0.5)
@@ -99,7 +103,7 @@ def run() -> dict:
         "recorder": {k: st["recorder"].get(k) for k in ("samples_written", "dropped_samples")},
     }
     naive = _naive(duration_s)
-    floor = _floor(duration_s)
+    floor = _pool(floor_before, _floor(duration_s / 2))  # ... before, half after
     ratios = {
         "lateness_p99_vs_floor": target["lateness_us"]["p99"]
         / max(floor["lateness_us"]["p99"], 1e-3),
@@ -134,10 +138,28 @@ def run() -> dict:
             "ratios": ratios, "goals": goals, "summary": summary}  # fmt: skip
 
 
-def _floor(duration_s: float) -> dict:
-    """The machine's floor, in a process of its own (see :mod:`bench._floor`)."""
-    out = subprocess.run(
-        [sys.executable, "-m", "bench._floor", str(duration_s)],
-        capture_output=True, text=True, check=True, timeout=duration_s * 3 + 30,
-    )  # fmt: skip
-    return json.loads(out.stdout)
+def _floor(duration_s: float) -> tuple[dict, np.ndarray]:
+    """The machine's floor, in a process of its own (see :mod:`bench._floor`):
+    its summary and every tick's lateness [µs]."""
+    with tempfile.TemporaryDirectory(prefix="lsctl-floor-") as tmp:
+        raw = os.path.join(tmp, "late.npy")
+        out = subprocess.run(
+            [sys.executable, "-m", "bench._floor", str(duration_s), "200", raw],
+            capture_output=True, text=True, check=True, timeout=duration_s * 3 + 30,
+        )  # fmt: skip
+        return json.loads(out.stdout), np.load(raw)
+
+
+def _pool(*runs: tuple[dict, np.ndarray]) -> dict:
+    """One floor from runs made at different times: lateness pooled, misses summed."""
+    late = np.concatenate([r[1] for r in runs])
+    missed = sum(r[0]["missed"] for r in runs)
+    elapsed_s = sum(r[0]["elapsed_s"] for r in runs)
+    return {
+        "sched_fifo": all(r[0]["sched_fifo"] for r in runs),
+        "ticks": len(late),
+        "lateness_us": _pcts(late),
+        "missed": missed,
+        "missed_per_minute": missed / elapsed_s * 60.0,
+        "runs": [r[0] for r in runs],
+    }
