@@ -55,6 +55,7 @@ def serve(settings: Settings) -> None:
     )
     app = create_app(settings)
     warm_up()
+    sys.setswitchinterval(settings.switch_interval_us * 1e-6)
     uvicorn.run(
         app,
         host=settings.bind_host,

@@ -15,3 +15,4 @@ offline_after_s: 1.5
 run_wait_s: 20
 telemetry_rate_hz: 50
 log_level: info
+switch_interval_us: 500   # GIL hand-over to the event loop (Python default 5000)

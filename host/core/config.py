@@ -73,6 +73,10 @@ class Settings(BaseSettings):
     telemetry_buffer_s: Annotated[float, Field(gt=0, le=600)] = 60.0  # per SSE client, per stage
     telemetry_replay_s: Annotated[float, Field(ge=0, le=600)] = 30.0  # history for Last-Event-ID
     log_level: str = "info"
+    # How long another thread may hold the GIL before the event loop gets it [µs].
+    # Python's 5 ms default put that much on a request's latency whenever the
+    # telemetry worker or a metrics thread held it.
+    switch_interval_us: Annotated[float, Field(ge=10, le=5000)] = 500.0
     zenoh_config: Path | None = None  # Zenoh JSON5 file the session starts from (TLS, ACL)
 
     @field_validator("zenoh", mode="before")
