@@ -262,7 +262,12 @@ def register(app: typer.Typer) -> None:
         token: str | None = _TOKEN_OPT,
         as_json: bool = typer.Option(False, "--json", help="One JSON object per line."),
     ) -> None:
-        """Live telemetry lines (~50 Hz): t, reference, position, tip deflection, u."""
+        """Live telemetry lines (~50 Hz): t, reference, position, tip deflection, u.
+
+        A dropped connection is resumed where it stopped (SSE ``Last-Event-ID``);
+        points the host could not deliver are reported on stderr, never skipped
+        silently.
+        """
         import json
 
         def _run() -> None:
@@ -273,7 +278,14 @@ def register(app: typer.Typer) -> None:
                         f"{'target':10s} {'t_s':>10s} {'ref_m':>10s} {'base_m':>10s} "
                         f"{'defl_mm':>9s} {'u_v':>7s}"
                     )
-                for event in c.telemetry(target):
+                for event in c.telemetry(target, reconnect=True):
+                    gap = event.get("gap")
+                    if gap:
+                        typer.echo(
+                            f"{event['target']}: {gap.get('lost_points')} points lost "
+                            f"(seq {gap.get('from_seq')}..{gap.get('to_seq')})",
+                            err=True,
+                        )
                     for p in event["points"]:
                         if as_json:
                             typer.echo(json.dumps({"target": event["target"], **p}))

@@ -100,11 +100,19 @@ function draw() {
   requestAnimationFrame(draw);
 }
 
+let lost = 0;
+
 function connect() {
   const url = "/telemetry/stream" + (wanted ? "?target=" + encodeURIComponent(wanted) : "");
   const es = new EventSource(url);
   source = es;
   es.addEventListener("telemetry", onTelemetry);
+  // Points the host could not deliver (this page fell too far behind): counted, not hidden.
+  es.addEventListener("gap", (ev) => {
+    const gap = JSON.parse(ev.data);
+    lost += gap.lost_points || 0;
+    document.getElementById("lost").textContent = String(lost);
+  });
   es.onopen = () => { document.getElementById("state").textContent = "live"; };
   es.onerror = () => { document.getElementById("state").textContent = "reconnecting"; };
 }
