@@ -392,9 +392,10 @@ class HostClient:
         reconnect : bool
             When the connection drops, reconnect after the stream's ``retry:`` delay,
             sending the last event id, so nothing still in the host's history is lost.
+            A host that cannot be reached at the first attempt is an error all the same.
         """
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        state: dict[str, Any] = {"id": last_event_id, "retry_s": 1.0}
+        state: dict[str, Any] = {"id": last_event_id, "retry_s": 1.0, "connected": False}
         while True:
             try:
                 if (yield from self._telemetry_once(target, deadline, state)):
@@ -404,7 +405,7 @@ class HostClient:
                 if getattr(e, "status_code", 500) < 500:
                     raise
                 err = e
-            if not reconnect:
+            if not reconnect or not state["connected"]:
                 if err is not None:
                     raise err
                 return
@@ -426,6 +427,7 @@ class HostClient:
                 if reply.status_code >= 400:
                     reply.read()
                     raise _error(reply)
+                state["connected"] = True
                 event, data, event_id = "", [], None
                 for line in reply.iter_lines():
                     if deadline is not None and time.monotonic() > deadline:

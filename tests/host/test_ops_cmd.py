@@ -101,6 +101,14 @@ def test_tail_prints_telemetry_lines(run):
     assert len(lines) == 5 and all(x["target"] == "sim1" for x in lines)
 
 
+def test_tail_without_a_host_fails_instead_of_waiting():
+    # tail reconnects a stream that dropped; a host that was never reached is an error
+    # (exit 1, as every command), not an endless retry.
+    r = CliRunner().invoke(app, ["tail", "--count", "1"], env={"LSCTL_HOST": "http://127.0.0.1:9"})
+    assert r.exit_code == EXIT_CODES["error"], r.output
+    assert "Connection refused" in r.output
+
+
 def _lsctl(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
     import os
 
