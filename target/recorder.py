@@ -151,7 +151,6 @@ class Recorder:
         self._fsync = bool(fsync)
         # In the loop's process: format in small slices and offer the GIL between them.
         # In a process of its own (target.recorder_proc): nobody to offer it to.
-        self._slice = _JSON_SLICE if share_gil else _JSON_SLICE_ALONE
         self._share_gil = bool(share_gil)
         # The old /samples path (repr JSON, one Writer.add_message each): benchmarks and tests.
         self._per_message = bool(_per_message)
@@ -403,7 +402,7 @@ class Recorder:
         else:
             add, to_json = mcap_chunks.add_messages, _samples_json
         samples_id = run.channels[rf.TOPIC_SAMPLES]
-        step = self._slice
+        step = _JSON_SLICE if self._share_gil else _JSON_SLICE_ALONE
         for batch in run.pending:
             for start in range(0, len(batch), step):
                 part = batch[start : start + step]

@@ -115,17 +115,6 @@ def _pydantic_error(err: PydanticValidationError, what: str) -> ValidationError:
     return ValidationError(f"{what}: " + "; ".join(parts), field=first or None)
 
 
-def _json_safe(obj: Any) -> Any:
-    """Replace non-finite floats by None (status must be valid JSON)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    return obj
-
-
 class TargetService:
     """Zenoh queryables, publishers and the liveliness token of one target.
 
@@ -294,7 +283,7 @@ class TargetService:
         st["hosts"] = sorted(self._hosts)
         st["clock"] = {"t0_monotonic_s": getattr(self.loop.clock, "t0_monotonic_s", None)}
         st.update(self.info)
-        return _json_safe(st)
+        return st  # non-finite floats go out as null (common.wire.encode_json_lenient)
 
     def _cmd_status(self, data: dict) -> dict:
         return self.status()
