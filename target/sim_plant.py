@@ -1,7 +1,10 @@
 """The simulated stage's physics: the flexible two-mass plant as the lab's stage behaved.
 
-Pure float/numpy code with no clocks or I/O, so the same model serves the
-``sim`` driver, the remote I/O node and offline batch simulation.
+Float/numpy code with no clocks or I/O, so the same model serves the
+``sim`` driver, the remote I/O node and offline batch simulation. The per-tick
+arithmetic (substeps, friction, sensors) is :func:`target.sim_kernel.advance`,
+compiled with numba; this module discretises the plant, keeps its state in the
+kernel's float64 buffer and copies the outputs to attributes once per tick.
 
 States (ground frame, SI): frame ``x_f, v_f`` (support mode; identically 0 when
 it is off), base ``y_b, v_b``, tip ``y_t, v_t``::
@@ -30,6 +33,7 @@ from scipy.linalg import expm
 
 from common.errors import ValidationError
 from common.schemas import PlantFile, SimParams
+from target import sim_kernel as _k
 
 __all__ = [
     "FAULT_KINDS",
@@ -46,8 +50,7 @@ UNLOADED_TIP_MASS_KG = 1.481
 #: Sensor faults :meth:`SimPlant.inject_fault` accepts.
 FAULT_KINDS = ("encoder-glitch", "accel-stuck", "nan", "over-speed", "clear")
 
-_NOISE_BLOCK = 4096
-_floor = math.floor
+_advance = _k.advance
 
 
 def default_plant() -> PlantFile:
@@ -220,24 +223,27 @@ class SimPlant:
             math.exp(-2.0 * math.pi * acc.highpass_hz * self.dt_s) if acc.highpass_hz else None
         )
         self._rng = np.random.default_rng(self.sim.noise_seed)
-        self._noise: list[float] = []
-        self._noise_i = _NOISE_BLOCK  # the first sample draws the first block
+        # the kernel's buffer: constants, state, noise block (layout: target.sim_kernel)
+        self._b = np.zeros(_k.BUFFER_SIZE)
         self._discretise()
+        self._refill_noise()  # the first block, for the first sample (reset's)
         self.reset()
 
     # ------------------------------------------------------------------ configuration
 
     def _discretise(self) -> None:
-        self._consts = self._consts_for(self.tip_mass_kg)
+        self._b[: _k.N_CONSTS] = self._consts_for(self.tip_mass_kg)
 
     def _consts_for(self, tip_mass_kg: float) -> tuple:
-        """The per-tick constants with tip mass ``tip_mass_kg`` [kg]; reads no state."""
+        """The kernel's constants with tip mass ``tip_mass_kg`` [kg]; reads no state.
+
+        In the order of :data:`target.sim_kernel.N_CONSTS` (``PHI`` ... ``DT``).
+        """
         A, B = continuous_matrices(
             self.m_b, tip_mass_kg, self.b_b, self.b_t, self.k_t, self._support
         )
         phi, gamma = _zoh(A, B, self.dt_s / self.sim.substeps)
-        # one tuple, unpacked once per tick into locals (attribute loads are slow)
-        return (
+        consts = (
             *(float(v) for v in phi.ravel()),
             *(float(v) for v in gamma.ravel()),
             self.k_t,
@@ -246,10 +252,23 @@ class SimPlant:
             self._f_c,
             self._v_s,
             self._c_q,
-            self.sim.substeps,
+            float(self.sim.substeps),
             self.k_m * self._u_max,
             1.0 / self._v_nl if self._v_nl else 0.0,
+            self.k_m,
+            self._u_max,
+            tip_mass_kg,
+            self._res,
+            float(self._max_counts),
+            self._v_enc,
+            self._inv_cal,
+            self._range_v,
+            0.0 if self._hp_alpha is None else 1.0,
+            0.0 if self._hp_alpha is None else self._hp_alpha,
+            self.dt_s,
         )
+        assert len(consts) == _k.N_CONSTS
+        return consts
 
     def prepare_tip_mass(self, tip_mass_kg: float) -> TipMass:
         """Discretise the plant with tip mass ``tip_mass_kg`` [kg], for :meth:`apply_tip_mass`.
@@ -275,7 +294,7 @@ class SimPlant:
         if prepared.plant is not self:
             prepared = self.prepare_tip_mass(prepared.tip_mass_kg)
         self.tip_mass_kg = prepared.tip_mass_kg
-        self._consts = prepared.consts
+        self._b[: _k.N_CONSTS] = prepared.consts
 
     def set_tip_mass(self, tip_mass_kg: float) -> None:
         """Change the true tip mass [kg] (a load picked up); the state is kept.
@@ -293,31 +312,50 @@ class SimPlant:
         Clears faults, the encoder's lost counts and the time. The encoder reads
         ``base_m`` (its counter is homed there). The noise sequence continues.
         """
-        self._x = (0.0, 0.0, float(base_m), 0.0, float(base_m) + float(tip_offset_m), 0.0)
-        self._stuck = self._f_s > 0.0
-        self._stuck_at = float(base_m)
-        self.t_s = 0.0
-        self.u_applied_v = 0.0
-        self._last_counts = math.floor(base_m / self._res)
-        self._lost_counts = 0
-        self._glitch_counts = 0
-        self._nan = False
-        self._accel_stuck = False
-        self._force_overspeed = False
-        self._hp_in = 0.0
-        self._hp_out = 0.0
+        b = self._b
+        b[_k.X : _k.X + 6] = (
+            0.0,
+            0.0,
+            float(base_m),
+            0.0,
+            float(base_m) + float(tip_offset_m),
+            0.0,
+        )
+        b[_k.STUCK] = 1.0 if self._f_s > 0.0 else 0.0
+        b[_k.STUCK_AT] = float(base_m)
+        b[_k.T_S] = 0.0
+        b[_k.U_APPLIED] = 0.0
+        b[_k.LAST_COUNTS] = math.floor(base_m / self._res)
+        b[_k.LOST_COUNTS] = 0.0
+        b[_k.GLITCH_COUNTS] = 0.0
+        b[_k.NAN] = 0.0
+        b[_k.ACCEL_STUCK] = 0.0
+        b[_k.FORCE_OVERSPEED] = 0.0
+        b[_k.HP_IN] = 0.0
+        b[_k.HP_OUT] = 0.0
+        b[_k.ACCEL_V] = 0.0
+        b[_k.OK] = 1.0
         self.ok = True
         self.reason = ""
-        self.accel_v = 0.0
-        self._measure()
+        self._sample(_k.MODE_SAMPLE)
 
     def displace_tip(self, tip_offset_m: float) -> None:
         """Hold the base where it is, at rest, and displace the tip by ``tip_offset_m`` [m]."""
-        xf, vf, yb = self._x[:3]
-        self._x = (xf, vf, yb, vf, yb + float(tip_offset_m), vf)
-        self._stuck = self._f_s > 0.0
-        self._stuck_at = yb - xf
-        self._measure()
+        b = self._b
+        xf, vf, yb = (float(v) for v in b[_k.X : _k.X + 3])
+        b[_k.X : _k.X + 6] = (xf, vf, yb, vf, yb + float(tip_offset_m), vf)
+        b[_k.STUCK] = 1.0 if self._f_s > 0.0 else 0.0
+        b[_k.STUCK_AT] = yb - xf
+        self._sample(_k.MODE_SAMPLE)
+
+    @property
+    def _x(self) -> tuple[float, ...]:
+        """The state (x_f, v_f, y_b, v_b, y_t, v_t) [m, m/s] (tests set it to replay a step)."""
+        return tuple(self._b[_k.X : _k.X + 6].tolist())
+
+    @_x.setter
+    def _x(self, state: tuple[float, ...]) -> None:
+        self._b[_k.X : _k.X + 6] = state
 
     def inject_fault(self, kind: str, *, counts: int = 1000) -> None:
         """Inject a sensor fault (reliability tests).
@@ -340,146 +378,80 @@ class SimPlant:
         ValidationError
             Unknown ``kind``.
         """
+        b = self._b
         if kind == "encoder-glitch":
-            self._glitch_counts += int(counts)
+            b[_k.GLITCH_COUNTS] += int(counts)
         elif kind == "accel-stuck":
-            self._accel_stuck = True
+            b[_k.ACCEL_STUCK] = 1.0
         elif kind == "nan":
-            self._nan = True
+            b[_k.NAN] = 1.0
         elif kind == "over-speed":
-            self._force_overspeed = True
+            b[_k.FORCE_OVERSPEED] = 1.0
+            b[_k.OK] = 0.0
             self.ok = False
             self.reason = "encoder over-speed"
         elif kind == "clear":
-            self._force_overspeed = False
-            self._glitch_counts = 0
-            self._nan = False
-            self._accel_stuck = False
+            b[_k.FORCE_OVERSPEED] = 0.0
+            b[_k.GLITCH_COUNTS] = 0.0
+            b[_k.NAN] = 0.0
+            b[_k.ACCEL_STUCK] = 0.0
+            b[_k.OK] = 1.0
             self.ok = True
             self.reason = ""
         else:
             raise ValidationError(
                 f"unknown fault kind {kind!r}; known: {', '.join(FAULT_KINDS)}", field="kind"
             )
-        self._measure(advance=False)
+        self._sample(_k.MODE_RESAMPLE)
 
     # ------------------------------------------------------------------ the tick
 
     def step(self, u_v: float) -> None:
         """Apply ``u_v`` [V] (saturated at ±limit) for one period, then sample the sensors."""
-        u_max = self._u_max
-        u = u_max if u_v > u_max else (-u_max if u_v < -u_max else u_v)
-        if u != u:  # NaN: the amplifier sees nothing
-            u = 0.0
-        self.u_applied_v = u
-        f_m = self.k_m * u
         (
-            p00, p01, p02, p03, p04, p05,
-            p10, p11, p12, p13, p14, p15,
-            p20, p21, p22, p23, p24, p25,
-            p30, p31, p32, p33, p34, p35,
-            p40, p41, p42, p43, p44, p45,
-            p50, p51, p52, p53, p54, p55,
-            g0, g1, g2, g3, g4, g5,
-            k_t, b_t, f_s, f_c, v_s, c_q, substeps, f_full, inv_v_nl,
-        ) = self._consts  # fmt: skip
-        stuck = self._stuck
-        at = self._stuck_at
-        xf, vf, yb, vb, yt, vt = self._x
-        f_cmd = f_m
-        for _ in range(substeps):
-            vr = vb - vf
-            if f_cmd * vr > 0.0 and inv_v_nl > 0.0:
-                # back-EMF eats the amplifier's headroom: less driving force at speed
-                cap = f_full * (1.0 - (vr if vr > 0.0 else -vr) * inv_v_nl)
-                cap = cap if cap > 0.0 else 0.0
-                f_m = cap if f_cmd > cap else (-cap if f_cmd < -cap else f_cmd)
-            else:
-                f_m = f_cmd
-            if stuck:
-                # the track holds the base while the other forces on it stay below break-away
-                f_ext = f_m + k_t * (yt - yb) + b_t * (vt - vb)
-                if -f_s <= f_ext <= f_s:
-                    f_fr = f_ext
-                else:
-                    stuck = False
-                    f_fr = f_s if f_ext > 0.0 else -f_s
-            elif vr != 0.0:
-                r = vr / v_s
-                mag = f_c + (f_s - f_c) * math.exp(-r * r)
-                f_fr = (mag if vr > 0.0 else -mag) + c_q * vr * (vr if vr > 0.0 else -vr)
-            else:
-                f_fr = 0.0
-            f = f_m - f_fr
-            xf, vf, yb, vb, yt, vt = (
-                p00 * xf + p01 * vf + p02 * yb + p03 * vb + p04 * yt + p05 * vt + g0 * f,
-                p10 * xf + p11 * vf + p12 * yb + p13 * vb + p14 * yt + p15 * vt + g1 * f,
-                p20 * xf + p21 * vf + p22 * yb + p23 * vb + p24 * yt + p25 * vt + g2 * f,
-                p30 * xf + p31 * vf + p32 * yb + p33 * vb + p34 * yt + p35 * vt + g3 * f,
-                p40 * xf + p41 * vf + p42 * yb + p43 * vb + p44 * yt + p45 * vt + g4 * f,
-                p50 * xf + p51 * vf + p52 * yb + p53 * vb + p54 * yt + p55 * vt + g5 * f,
-            )
-            if stuck:
-                yb = xf + at
-                vb = vf
-            elif f_s > 0.0 and (vb - vf) * vr <= 0.0:
-                # the base speed crossed zero: it sticks unless the forces break it away
-                f_ext = f_m + k_t * (yt - yb) + b_t * (vt - vb)
-                if -f_s <= f_ext <= f_s:
-                    stuck = True
-                    at = yb - xf
-                    vb = vf
-        self._x = (xf, vf, yb, vb, yt, vt)
-        self._stuck = stuck
-        self._stuck_at = at
-        self.t_s += self.dt_s
-        self._measure()
+            self.base_m,
+            self.accel_v,
+            self.tip_m,
+            self.base_true_m,
+            self.tip_accel_m_s2,
+            self.base_velocity_m_s,
+            self.u_applied_v,
+            self.t_s,
+            flags,
+        ) = _advance(self._b, u_v, 2)  # 2: _k.MODE_PERIOD (a global load less per tick)
+        if flags:
+            self._on_flags(flags)
 
-    def _measure(self, advance: bool = True) -> None:
-        """Sample truth and sensors from the state (``advance``: a new period began)."""
-        xf, vf, yb, vb, yt, vt = self._x
-        rel = yb - xf
-        vr = vb - vf
-        self.base_true_m = rel
-        self.tip_m = yt - xf
-        self.base_velocity_m_s = vr
-        a_t = (self.k_t * (yb - yt) + self.b_t * (vb - vt)) / self.tip_mass_kg
-        self.tip_accel_m_s2 = a_t
-        # encoder: a counter card that misses counts above its speed limit
-        counts = _floor(rel / self._res)
-        if advance:
-            delta = counts - self._last_counts
-            lim = self._max_counts
-            if delta > lim or delta < -lim:
-                self._lost_counts += delta - (lim if delta > 0 else -lim)
-            # the card's status bit: set while the limit is exceeded (or injected)
-            if vr > self._v_enc or vr < -self._v_enc or self._force_overspeed:
-                self.ok = False
-                self.reason = "encoder over-speed"
-            elif not self.ok:
-                self.ok = True
-                self.reason = ""
-        self._last_counts = counts
-        reading = (counts - self._lost_counts + self._glitch_counts) * self._res
-        self.base_m = math.nan if self._nan else reading
-        # accelerometer: calibration, optional AC coupling, bias, noise, A/D range
-        if self._accel_stuck or not advance:
-            return
-        s = a_t * self._inv_cal
-        if self._hp_alpha is not None:
-            self._hp_out = self._hp_alpha * (self._hp_out + s - self._hp_in)
-            self._hp_in = s
-            s = self._hp_out
-        i = self._noise_i
-        if i >= _NOISE_BLOCK:
+    def _sample(self, mode: int) -> None:
+        """Sample the sensors without integrating (``mode``: a ``sim_kernel.MODE_*``)."""
+        (
+            self.base_m,
+            self.accel_v,
+            self.tip_m,
+            self.base_true_m,
+            self.tip_accel_m_s2,
+            self.base_velocity_m_s,
+            self.u_applied_v,
+            self.t_s,
+            flags,
+        ) = _advance(self._b, 0.0, mode)
+        if flags:
+            self._on_flags(flags)
+
+    def _on_flags(self, flags: float) -> None:
+        """The kernel's rare events: the over-speed bit changed, the noise block ran out."""
+        bits = int(flags)
+        if bits & _k.FLAG_FAULT:
+            self.ok = False
+            self.reason = "encoder over-speed"
+        elif bits & _k.FLAG_CLEAR:
+            self.ok = True
+            self.reason = ""
+        if bits & _k.FLAG_REFILL:
             self._refill_noise()
-            i = 0
-        self._noise_i = i + 1
-        s += self._noise[i]
-        r = self._range_v
-        self.accel_v = r if s > r else (-r if s < -r else s)
 
     def _refill_noise(self) -> None:
         """The next block of bias + noise [V]: numpy once per 4096 ticks, never per tick."""
-        block = self._rng.standard_normal(_NOISE_BLOCK) * self._noise_v + self._bias_v
-        self._noise = block.tolist()
+        block = self._rng.standard_normal(_k.NOISE_BLOCK) * self._noise_v + self._bias_v
+        self._b[_k.NOISE :] = block
+        self._b[_k.NOISE_I] = 0.0
