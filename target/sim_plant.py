@@ -3,8 +3,9 @@
 Float/numpy code with no clocks or I/O, so the same model serves the
 ``sim`` driver, the remote I/O node and offline batch simulation. The per-tick
 arithmetic (substeps, friction, sensors) is :func:`target.sim_kernel.advance`,
-compiled with numba; this module discretises the plant, keeps its state in the
-kernel's float64 buffer and copies the outputs to attributes once per tick.
+compiled with numba (``advance.py_func``, the same source uncompiled, is the
+reference); this module discretises the plant, keeps its state in the kernel's
+float64 buffer and copies the outputs to attributes once per tick.
 
 States (ground frame, SI): frame ``x_f, v_f`` (support mode; identically 0 when
 it is off), base ``y_b, v_b``, tip ``y_t, v_t``::
