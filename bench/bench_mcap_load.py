@@ -1,7 +1,7 @@
 """Benchmark: load a one-hour 1 kHz run (3.6 M samples) from MCAP into a DataFrame.
 
 The run is recorded by the real ``target.recorder.Recorder`` (both channels:
-per-tick JSON ``/samples`` and compact ``/batch``, zstd chunks, flushed every
+per-tick protobuf ``/samples`` and compact ``/batch``, zstd chunks, flushed every
 second) from synthetic but plausible signals: repeated 1 m ramps, a lagging
 base quantised to 1 µm, a decaying tip oscillation, a noisy accelerometer.
 
@@ -9,9 +9,10 @@ Measured: ``pipelines.io.load_mcap`` (the ``/batch`` channel) over the whole hou
 median of repeats, seconds and samples per second, and the CPU time of one load
 (all threads; less sensitive than wall time to other load on the 2 shared
 cores); checked bit-exact against what was recorded. Baseline in the same run
-and file: reading the viewable per-tick ``/samples`` JSON channel
-(``load_mcap(..., channel="samples")``) on the first 60 s only, extrapolated
-linearly to the hour (it is ~3.6 M JSON messages; the result says so).
+and file: reading the viewable per-tick ``/samples`` channel through the
+``mcap`` package's reader (``load_mcap(..., channel="samples")``) on the first
+60 s only, extrapolated linearly to the hour (it is ~3.6 M messages; the result
+says so).
 
 Target (issue 5): ≤ 2 s for the hour.
 """
@@ -129,7 +130,7 @@ def run() -> dict:
         "load_cpu_s": load_cpu_s,
         "bit_exact": exact,
         "baseline": {
-            "what": "per-tick JSON /samples channel of the same file via load_mcap(channel="
+            "what": "per-tick protobuf /samples channel of the same file via load_mcap(channel="
             "'samples'); read on the first 60 s, extrapolated linearly to the hour",
             "slice_s": SLICE_S,
             "slice_samples": sliced,
@@ -145,7 +146,7 @@ def run() -> dict:
         f"one hour at 1 kHz ({n} samples, {size_bytes / 1e6:.0f} MB): load /batch "
         f"{median_s:.2f} s median, min {ours['min']:.2f} s, CPU {load_cpu_s:.2f} s "
         f"({n / median_s / 1e6:.1f} M samples/s, bit-exact {exact}); "
-        f"/samples JSON {baseline_hour_s:.1f} s (60 s slice extrapolated) -> "
+        f"/samples {baseline_hour_s:.1f} s (60 s slice extrapolated) -> "
         f"{result['ratio_vs_samples_channel']:.0f}x faster; target <= {TARGET_S} s: "
         f"{'met' if result['meets_target'] else 'MISSED'}\n"
         f"recording the hour took {record_s:.1f} s ({DURATION_S / record_s:.0f}x real time)"

@@ -9,7 +9,8 @@ its first and last tick, ``last_move.wall_s``) and end to end (simulated time /
 wall time from the move command until its run file is closed). For scale, the
 same loop in-process without Zenoh or recording, and the sim driver alone.
 Goal: >= 200x real time. Also the recorder alone, per sample, with the bulk
-``/samples`` writer against the old one-``add_message``-per-sample path (same run).
+``/samples`` writer against one protobuf ``SerializeToString`` and one
+``add_message`` per sample (same run).
 """
 
 from __future__ import annotations
@@ -67,10 +68,12 @@ def _in_process_x(seconds: float = 20.0) -> dict:
 
 
 def _recorder_us_per_sample(n: int = 20000, repeats: int = 5) -> dict:
-    """The Recorder alone (no fsync): wall us per sample, bulk /samples vs add_message each.
+    """The Recorder alone (no fsync): wall us per sample, bulk /samples vs per message.
 
-    The two paths alternate in the same run; also the JSON formatting alone and the
-    MCAP part alone (``mcap_chunks.add_messages`` vs one ``Writer.add_message`` each).
+    The baseline writes /samples the straightforward way: the protobuf runtime's
+    ``SerializeToString`` and one ``Writer.add_message`` per sample (the same file,
+    byte for byte; tested). The two paths alternate in the same run; also the
+    encoding alone and the MCAP part alone.
     """
     import io
     import tempfile
@@ -78,9 +81,10 @@ def _recorder_us_per_sample(n: int = 20000, repeats: int = 5) -> dict:
     import numpy as np
     from mcap.writer import CompressionType, Writer
 
+    from common import sample_pb
     from common.wire import SAMPLE_DTYPE, SAMPLE_FIELDS
     from target import mcap_chunks
-    from target.recorder import Recorder, _samples_json, _samples_json_repr
+    from target.recorder import Recorder, _samples_protobuf_each
 
     rng = np.random.default_rng(0)
     samples = np.zeros(n, SAMPLE_DTYPE)
@@ -96,7 +100,7 @@ def _recorder_us_per_sample(n: int = 20000, repeats: int = 5) -> dict:
             for mode in per:
                 t0 = time.perf_counter()
                 # share_gil=False: as in the recorder's own process (target.recorder_proc,
-                # the target's default); the baseline is the old path in the same mode.
+                # the target's default); the baseline is the per-message path in the same mode.
                 with Recorder(
                     Path(tmp), fsync=False, share_gil=False, _per_message=mode == "per_message"
                 ) as rec:
@@ -105,22 +109,20 @@ def _recorder_us_per_sample(n: int = 20000, repeats: int = 5) -> dict:
                         rec.write(samples[i : i + 50])
                     rec.finish_run()
                 per[mode].append((time.perf_counter() - t0) / n * 1e6)
-    part = samples[:800]
-    data = _samples_json(part)
+    part = samples[:1000]
     times = np.arange(len(part), dtype=np.int64) * 1_000_000 + 10**18
-    json_us, mcap_us = {"bulk": [], "per_message": []}, {"bulk": [], "per_message": []}
+    encode_us, mcap_us = {"bulk": [], "per_message": []}, {"bulk": [], "per_message": []}
+    encoders = (("bulk", sample_pb.encode_payloads), ("per_message", _samples_protobuf_each))
     for _ in range(repeats):
-        for mode, to_json in (("bulk", _samples_json), ("per_message", _samples_json_repr)):
+        for mode, encode in encoders:
             t0 = time.perf_counter()
-            to_json(part)
-            json_us[mode].append((time.perf_counter() - t0) / len(part) * 1e6)
-        for mode, add in (
-            ("bulk", mcap_chunks.add_messages),
-            ("per_message", mcap_chunks.add_messages_each),
-        ):
+            data = encode(part)
+            encode_us[mode].append((time.perf_counter() - t0) / len(part) * 1e6)
+            add = mcap_chunks.add_messages if mode == "bulk" else mcap_chunks.add_messages_each
             w = Writer(io.BytesIO(), compression=CompressionType.ZSTD)
             w.start()
-            ch = w.register_channel("/samples", "json", w.register_schema("s", "jsonschema", b"{}"))
+            schema = w.register_schema("s", "protobuf", b"")
+            ch = w.register_channel("/samples", "protobuf", schema)
             t0 = time.perf_counter()
             add(w, ch, 0, times, data)
             w.flush()  # the chunk: zstd compression and the message index included
@@ -130,8 +132,8 @@ def _recorder_us_per_sample(n: int = 20000, repeats: int = 5) -> dict:
         "recorder_us_per_sample": med(per["bulk"]),
         "recorder_baseline_per_message_us_per_sample": med(per["per_message"]),
         "recorder_speedup": med(per["per_message"]) / med(per["bulk"]),
-        "samples_json_us_per_sample": med(json_us["bulk"]),
-        "samples_json_baseline_repr_us_per_sample": med(json_us["per_message"]),
+        "samples_encode_us_per_sample": med(encode_us["bulk"]),
+        "samples_encode_baseline_protobuf_runtime_us_per_sample": med(encode_us["per_message"]),
         "samples_mcap_us_per_sample": med(mcap_us["bulk"]),
         "samples_mcap_baseline_per_message_us_per_sample": med(mcap_us["per_message"]),
         "samples_mcap_speedup": med(mcap_us["per_message"]) / med(mcap_us["bulk"]),
@@ -193,7 +195,8 @@ def run() -> dict:
         f"us/tick; recorder alone {rec['recorder_us_per_sample']:.1f} us/sample vs "
         f"{rec['recorder_baseline_per_message_us_per_sample']:.1f} with add_message each "
         f"({rec['recorder_speedup']:.1f}x; /samples MCAP part {rec['samples_mcap_speedup']:.1f}x, "
-        f"JSON {rec['samples_json_us_per_sample']:.1f} vs "
-        f"{rec['samples_json_baseline_repr_us_per_sample']:.1f} us/sample)"
+        f"protobuf encoding {rec['samples_encode_us_per_sample']:.2f} vs "
+        f"{rec['samples_encode_baseline_protobuf_runtime_us_per_sample']:.1f} us/sample "
+        f"by the protobuf runtime)"
     )
     return result

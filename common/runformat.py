@@ -6,7 +6,7 @@ pipelines' loaders read it. One file per run, ``<run_id>.mcap``:
 ==========  ==========================  ==========================================
 topic       message encoding / schema   content
 ==========  ==========================  ==========================================
-/samples    json / ``lsctl.Sample``     one message per tick (Foxglove plots it)
+/samples    protobuf / ``lsctl.Sample`` one message per tick (Foxglove plots it)
 /batch      lsctl.batch.v1 /            :func:`common.wire.encode_batch` payloads
             ``lsctl.SampleBatch``       (fast loading)
 /events     json / ``lsctl.Event``      ``{"t_s", "type", ...}``
@@ -17,8 +17,13 @@ A metadata record named :data:`RUN_METADATA_NAME` (a string map with the keys of
 :data:`RUN_METADATA_KEYS`) is written at the start; :data:`RUN_END_METADATA_NAME`
 at the end (``complete``, ``reason``); a recovered file also carries
 :data:`RECOVERY_METADATA_NAME`. Message log times are nanoseconds:
-``time_origin_ns + round(t_s * 1e9)``. Non-finite sample values are ``null`` in
-the JSON of ``/samples`` (JSON has no NaN); ``/batch`` keeps them bit-exact.
+``time_origin_ns + round(t_s * 1e9)``. ``/samples`` is defined in
+:mod:`common.sample_pb`; like ``/batch`` it keeps every value bit-exact, NaN
+included.
+
+Format history: version 1 wrote ``/samples`` as JSON (schema
+:data:`SAMPLE_SCHEMA`, non-finite values as ``null``); readers still accept it.
+Version 2 writes protobuf.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ __all__ = [
     "JSON_SCHEMA_ENCODING",
     "PART_SUFFIX",
     "PROFILE",
+    "PROTOBUF_ENCODING",
     "RECOVERY_METADATA_NAME",
     "RUN_END_METADATA_NAME",
     "RUN_INFO_SCHEMA",
@@ -57,7 +63,7 @@ __all__ = [
 ]
 
 #: Version of this run format (stored in the ``lsctl.run`` metadata as ``format_version``).
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 #: MCAP header profile (free-form; names the writer's convention).
 PROFILE = "lsctl"
 
@@ -72,6 +78,8 @@ TOPIC_RUN = "/run"
 
 JSON_ENCODING = "json"
 JSON_SCHEMA_ENCODING = "jsonschema"
+#: Schema and message encoding of ``/samples`` (a ``FileDescriptorSet`` schema).
+PROTOBUF_ENCODING = "protobuf"
 BATCH_MESSAGE_ENCODING = f"lsctl.batch.v{WIRE_VERSION}"
 #: The batch schema's data is JSON describing the record layout (not a JSON schema).
 BATCH_SCHEMA_ENCODING = "lsctl.dtype"
@@ -111,7 +119,7 @@ def _sample_property(name: str) -> dict:
     return {"type": ["number", "null"]}
 
 
-#: JSON schema of one ``/samples`` message: every sample field, SI units in the names.
+#: JSON schema of one ``/samples`` message of format version 1 (readers of old files).
 SAMPLE_SCHEMA: dict = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": SAMPLE_SCHEMA_NAME,

@@ -27,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from common import runformat as rf
+from common import sample_pb
 from common.errors import ValidationError
 from common.wire import SAMPLE_DTYPE, SAMPLE_FIELDS
 
@@ -130,8 +131,9 @@ def load_mcap(
         A complete run file (``.mcap`` with a footer).
     channel : {"batch", "samples"}
         Where the samples come from: ``/batch`` (fast, bit-exact) or the per-tick
-        JSON of ``/samples`` (slow; NaN where the JSON has null). A file without
-        ``/batch`` falls back to ``/samples``.
+        ``/samples`` messages through the ``mcap`` package's reader (slower;
+        protobuf, bit-exact; in format-1 files JSON, NaN where it has null). A
+        file without ``/batch`` falls back to ``/samples``.
     max_duration_s : float, optional
         Only ``/samples`` messages logged in the first ``max_duration_s`` [s] of the
         run (``channel="samples"`` only).
@@ -182,7 +184,7 @@ def load_mcap(
             if use_batch:
                 samples, events = _mcapscan.read_batches(f, summary)
             else:
-                samples, events = _read_json_samples(f, summary, max_duration_s)
+                samples, events = _read_viewable_samples(f, summary, max_duration_s)
         except ValidationError as err:
             raise ValidationError(f"{path}: {err.message}", field="path") from err
         except Exception as err:
@@ -231,8 +233,9 @@ def _check_format(path: Path, run_meta: dict, topics: dict, summary) -> None:
             )
 
 
-def _read_json_samples(f, summary, max_duration_s) -> tuple[pd.DataFrame, list[dict]]:
-    """The per-tick JSON channel, through the ``mcap`` package's reader (the slow path)."""
+def _read_viewable_samples(f, summary, max_duration_s) -> tuple[pd.DataFrame, list[dict]]:
+    """The per-tick ``/samples`` channel, through the ``mcap`` package's reader (the slow
+    path): protobuf (:mod:`common.sample_pb`), or JSON in format-1 files."""
     from mcap.reader import make_reader
 
     f.seek(0)
@@ -247,15 +250,30 @@ def _read_json_samples(f, summary, max_duration_s) -> tuple[pd.DataFrame, list[d
         ]
         if starts:
             end_ns = min(starts) + round(max_duration_s * 1e9)
-    rows: list[dict] = []
-    for _schema, _channel, message in reader.iter_messages(
+    payloads: list[bytes] = []
+    encodings: set[str] = set()
+    for _schema, channel, message in reader.iter_messages(
         topics=[rf.TOPIC_SAMPLES], ending_before=end_ns, log_time_order=False
     ):
-        rows.append(json.loads(message.data))
+        encodings.add(channel.message_encoding)
+        payloads.append(message.data)
     events = [
         json.loads(m.data)
         for _s, _c, m in reader.iter_messages(topics=[rf.TOPIC_EVENTS], log_time_order=False)
     ]
+    if encodings <= {rf.PROTOBUF_ENCODING}:
+        try:
+            decoded = sample_pb.decode_payloads(payloads)
+        except ValueError as err:
+            raise ValidationError(str(err), field="path") from err
+        return pd.DataFrame({name: decoded[name] for name in SAMPLE_FIELDS}), events
+    if encodings != {rf.JSON_ENCODING}:
+        raise ValidationError(
+            f"{rf.TOPIC_SAMPLES} has encoding {sorted(encodings)}; this reader knows "
+            f"{rf.PROTOBUF_ENCODING!r} and {rf.JSON_ENCODING!r}",
+            field="path",
+        )
+    rows = [json.loads(data) for data in payloads]
     frame = pd.DataFrame.from_records(rows, columns=list(SAMPLE_FIELDS))
     return _typed(frame, "/samples"), events
 

@@ -42,7 +42,10 @@ assert _HEADER_DTYPE.itemsize == MESSAGE_HEADER_BYTES
 
 
 def message_records(
-    channel_id: int, first_sequence: int, log_times_ns: np.ndarray, data: Sequence[bytes]
+    channel_id: int,
+    first_sequence: int,
+    log_times_ns: np.ndarray,
+    data: Sequence[bytes] | np.ndarray,
 ) -> tuple[bytes, np.ndarray]:
     """The MCAP Message records of ``data`` (publish time = log time), concatenated.
 
@@ -54,8 +57,11 @@ def message_records(
         Sequence number of the first message; the next ones count up (mod 2**32).
     log_times_ns : ndarray of int
         Log time [ns] of each message (also its publish time), >= 0.
-    data : sequence of bytes
-        Message payloads, one per log time.
+    data : sequence of bytes, or ndarray
+        Message payloads, one per log time: bytes each, or the rows of a
+        structured array (each row's bytes one payload, e.g.
+        :func:`common.sample_pb.encode_payloads`): then the records are one
+        array, built with no Python per message.
 
     Returns
     -------
@@ -67,17 +73,25 @@ def message_records(
     n = len(data)
     if len(log_times_ns) != n:
         raise ValueError(f"{len(log_times_ns)} log times for {n} messages")
-    data_bytes = np.fromiter(map(len, data), dtype=np.int64, count=n)
-    head = np.empty(n, dtype=_HEADER_DTYPE)
+    h = MESSAGE_HEADER_BYTES
+    fixed = isinstance(data, np.ndarray)
+    if fixed:
+        head = np.empty(n, dtype=np.dtype([*_HEADER_DTYPE.descr, ("data", data.dtype)]))
+        head["data"] = data
+        data_bytes = np.full(n, data.dtype.itemsize, dtype=np.int64)
+    else:
+        head = np.empty(n, dtype=_HEADER_DTYPE)
+        data_bytes = np.fromiter(map(len, data), dtype=np.int64, count=n)
     head["opcode"] = int(Opcode.MESSAGE)
-    head["length"] = data_bytes + (MESSAGE_HEADER_BYTES - 9)
+    head["length"] = data_bytes + (h - 9)
     head["channel_id"] = channel_id
     head["sequence"] = (first_sequence + np.arange(n, dtype=np.uint64)) & 0xFFFFFFFF
     times = np.asarray(log_times_ns, dtype=np.int64).astype(np.uint64)
     head["log_time"] = times
     head["publish_time"] = times
     raw = head.tobytes()
-    h = MESSAGE_HEADER_BYTES
+    if fixed:
+        return raw, data_bytes + h
     parts: list[bytes] = [b""] * (2 * n)
     parts[0::2] = [raw[i : i + h] for i in range(0, n * h, h)]
     parts[1::2] = data
@@ -107,7 +121,7 @@ def add_messages(
     channel_id: int,
     first_sequence: int,
     log_times_ns: np.ndarray,
-    data: Sequence[bytes],
+    data: Sequence[bytes] | np.ndarray,
 ) -> None:
     """Add messages to the writer's open chunk as ``add_message`` would, in one write.
 
@@ -121,8 +135,8 @@ def add_messages(
         Sequence number of the first message; the next ones count up.
     log_times_ns : ndarray of int
         Log time [ns] of each message (also its publish time), >= 0.
-    data : sequence of bytes
-        Message payloads.
+    data : sequence of bytes, or ndarray
+        Message payloads (as :func:`message_records` takes them).
 
     Notes
     -----
@@ -134,6 +148,8 @@ def add_messages(
         return
     state = _writer_state(writer)
     if state is None:
+        if isinstance(data, np.ndarray):
+            data = [row.tobytes() for row in data]
         add_messages_each(writer, channel_id, first_sequence, np.asarray(log_times_ns), data)
         return
     builder, stats, chunk_size, finalize = state

@@ -1,14 +1,18 @@
 """The run recorder: one MCAP file per run, written by one background thread.
 
 Every public call only validates its arguments and enqueues; the writer thread
-owns the file. The format is :mod:`common.runformat`. Each chunk is closed, written
-and fsynced once it holds ``0.8 * flush_interval_s`` of samples (or, when samples
+owns the file. The format is :mod:`common.runformat`. Each chunk is closed and
+written once it holds ``0.8 * flush_interval_s`` of samples (or, when samples
 stop arriving, after ``flush_interval_s`` of wall time), so a process killed with
 SIGKILL loses at most the last ``flush_interval_s`` of samples: the ``.part`` file
-it leaves is turned into a valid run by :mod:`target.recover`.
+it leaves is turned into a valid run by :mod:`target.recover`. A flush is also
+fsynced unless the last fsync is less than ``0.5 * flush_interval_s`` of wall time
+old (in real time: every flush; with a virtual clock: about twice a second).
 
 The ``/batch`` messages of an interval go in one chunk and its ``/samples``
-messages in the next, so a loader of ``/batch`` never decompresses the JSON.
+messages in the next, so a loader of ``/batch`` never decompresses the viewable
+channel. ``/samples`` is protobuf (:mod:`common.sample_pb`): one message per
+sample, yet built a batch at a time as one numpy array, records and all.
 
 A run is written to ``<run_id>.mcap.part``; only once it is closed is it renamed
 to ``<run_id>.mcap`` and its SHA-256 (hashed while writing) stored in the sidecar
@@ -22,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import os
 import queue
 import shutil
@@ -32,10 +37,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import orjson
 from mcap.writer import CompressionType, Writer
 
 from common import runformat as rf
+from common import sample_pb
 from common.errors import ValidationError
 from common.wire import SAMPLE_DTYPE, SAMPLE_FIELDS, encode_batch, validate_run_id
 from target import mcap_chunks
@@ -43,13 +48,16 @@ from target import mcap_chunks
 __all__ = ["Recorder", "write_index_entry"]
 
 _FLUSH_FILL = 0.8  # close a chunk at this fraction of flush_interval_s: margin for queueing
-_JSON_SLICE = 100  # samples formatted per slice (~0.5 ms); the GIL is offered between slices
-_JSON_SLICE_ALONE = 1000  # the same in a process of its own: no GIL to offer
+# fsync a flush unless the last fsync is younger than this fraction of flush_interval_s of
+# wall time: in real time every flush (they are 0.8 s apart); with a virtual clock, whose
+# flushes come every few ms, about twice a second (each is written to the OS at once all
+# the same: a crash of the process loses nothing flushed, a power cut < 1 s of wall time).
+_SYNC_GAP = 0.5
+_SLICE = 100  # samples encoded per slice (~15 us); the GIL is offered between slices
+_SLICE_ALONE = 1000  # the same in a process of its own: no GIL to offer
 # Log times are computed per slice of this many samples (a non-finite t_s at a slice's
 # start takes the last good time): kept from the per-message writer, for identical files.
 _TIME_SLICE = 50
-_SAMPLE_FMT = "{" + ",".join(f'"{name}":%s' for name in SAMPLE_FIELDS) + "}"
-_SAMPLE_FMT_BYTES = _SAMPLE_FMT.encode()
 
 
 class _HashingFile:
@@ -97,6 +105,7 @@ class _Run:
     pending_t0_s: float = 0.0
     last_t_s: float = 0.0
     last_flush_wall_s: float = 0.0
+    last_sync_wall_s: float = -math.inf
     samples: int = 0
     batch_seq: int = 0
     sample_seq: int = 0
@@ -126,9 +135,9 @@ class Recorder:
     fsync : bool
         fsync the file after each flush (survives a power cut, not only a crash).
     share_gil : bool
-        True in the real-time loop's process: the per-sample JSON is formatted in
-        small slices with the GIL offered between them. False in a process of its
-        own (:mod:`target.recorder_proc`), where that only costs time.
+        True in the real-time loop's process: ``/samples`` is encoded in small
+        slices with the GIL offered between them. False in a process of its own
+        (:mod:`target.recorder_proc`), where that only costs time.
     """
 
     def __init__(
@@ -152,7 +161,8 @@ class Recorder:
         # In the loop's process: format in small slices and offer the GIL between them.
         # In a process of its own (target.recorder_proc): nobody to offer it to.
         self._share_gil = bool(share_gil)
-        # The old /samples path (repr JSON, one Writer.add_message each): benchmarks and tests.
+        # The straightforward /samples path (the protobuf runtime's SerializeToString and
+        # one Writer.add_message per sample): the baseline of benchmarks and tests.
         self._per_message = bool(_per_message)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False
@@ -398,23 +408,25 @@ class Recorder:
         assert run.writer is not None and run.file is not None
         run.writer.flush()  # the /batch (and /events) chunk
         if self._per_message:
-            add, to_json = mcap_chunks.add_messages_each, _samples_json_repr
+            add, encode = mcap_chunks.add_messages_each, _samples_protobuf_each
         else:
-            add, to_json = mcap_chunks.add_messages, _samples_json
+            add, encode = mcap_chunks.add_messages, sample_pb.encode_payloads
         samples_id = run.channels[rf.TOPIC_SAMPLES]
-        step = _JSON_SLICE if self._share_gil else _JSON_SLICE_ALONE
-        for batch in run.pending:
-            for start in range(0, len(batch), step):
-                part = batch[start : start + step]
-                times_ns = _log_times_ns(run, part["t_s"])
-                add(run.writer, samples_id, run.sample_seq, times_ns, to_json(part))
-                run.sample_seq += len(part)
-                if self._share_gil:
-                    time.sleep(0)  # offer the GIL to the real-time loop between slices
+        step = _SLICE if self._share_gil else _SLICE_ALONE
+        pending = np.concatenate(run.pending)  # slices of `step`, not of the batches' size
+        for start in range(0, len(pending), step):
+            part = pending[start : start + step]
+            times_ns = _log_times_ns(run, part["t_s"])
+            add(run.writer, samples_id, run.sample_seq, times_ns, encode(part))
+            run.sample_seq += len(part)
+            if self._share_gil:
+                time.sleep(0)  # offer the GIL to the real-time loop between slices
         run.writer.flush()  # the /samples chunk
-        if self._fsync:
+        now = time.monotonic()
+        if self._fsync and now - run.last_sync_wall_s >= _SYNC_GAP * self.flush_interval_s:
             run.file.sync()
-        self._samples_written += sum(len(b) for b in run.pending)
+            run.last_sync_wall_s = now
+        self._samples_written += len(pending)
         run.pending.clear()
         run.last_flush_wall_s = time.monotonic()
 
@@ -510,15 +522,35 @@ def _open_writer(run: _Run) -> Writer:
     writer = Writer(run.file, compression=CompressionType.ZSTD, chunk_size=4 * 1024 * 1024)
     writer.start(profile=rf.PROFILE, library="lsctl")
     writer.add_metadata(rf.RUN_METADATA_NAME, run.metadata)
+    # topic: schema name, schema encoding, schema data, message encoding
     schemas = {
-        rf.TOPIC_SAMPLES: (rf.SAMPLE_SCHEMA_NAME, rf.JSON_SCHEMA_ENCODING, rf.SAMPLE_SCHEMA),
-        rf.TOPIC_BATCH: (rf.BATCH_SCHEMA_NAME, rf.BATCH_SCHEMA_ENCODING, rf.BATCH_SCHEMA),
-        rf.TOPIC_EVENTS: (rf.EVENT_SCHEMA_NAME, rf.JSON_SCHEMA_ENCODING, rf.EVENT_SCHEMA),
-        rf.TOPIC_RUN: (rf.RUN_INFO_SCHEMA_NAME, rf.JSON_SCHEMA_ENCODING, rf.RUN_INFO_SCHEMA),
+        rf.TOPIC_SAMPLES: (
+            sample_pb.MESSAGE_NAME,
+            rf.PROTOBUF_ENCODING,
+            sample_pb.descriptor_set(),
+            rf.PROTOBUF_ENCODING,
+        ),
+        rf.TOPIC_BATCH: (
+            rf.BATCH_SCHEMA_NAME,
+            rf.BATCH_SCHEMA_ENCODING,
+            rf.schema_bytes(rf.BATCH_SCHEMA),
+            rf.BATCH_MESSAGE_ENCODING,
+        ),
+        rf.TOPIC_EVENTS: (
+            rf.EVENT_SCHEMA_NAME,
+            rf.JSON_SCHEMA_ENCODING,
+            rf.schema_bytes(rf.EVENT_SCHEMA),
+            rf.JSON_ENCODING,
+        ),
+        rf.TOPIC_RUN: (
+            rf.RUN_INFO_SCHEMA_NAME,
+            rf.JSON_SCHEMA_ENCODING,
+            rf.schema_bytes(rf.RUN_INFO_SCHEMA),
+            rf.JSON_ENCODING,
+        ),
     }
-    for topic, (name, encoding, schema) in schemas.items():
-        schema_id = writer.register_schema(name, encoding, rf.schema_bytes(schema))
-        message_encoding = rf.BATCH_MESSAGE_ENCODING if topic == rf.TOPIC_BATCH else "json"
+    for topic, (name, encoding, data, message_encoding) in schemas.items():
+        schema_id = writer.register_schema(name, encoding, data)
         run.channels[topic] = writer.register_channel(topic, message_encoding, schema_id)
     info = {**run.metadata, "sample_fields": list(SAMPLE_FIELDS)}
     log_ns = run.origin_ns if run.origin_ns is not None else time.time_ns()
@@ -581,30 +613,17 @@ def _log_times_ns(run: _Run, t_s: np.ndarray) -> np.ndarray:
     return out
 
 
-def _samples_json(samples: np.ndarray) -> list[bytes]:
-    """One compact JSON object per sample; non-finite values become ``null``.
-
-    Numbers by ``orjson`` (shortest round-trip floats, ~10x faster than ``repr``),
-    a column at a time; then one template per sample.
-    """
-    columns = [orjson.dumps(samples[name].tolist())[1:-1].split(b",") for name in SAMPLE_FIELDS]
-    return [_SAMPLE_FMT_BYTES % row for row in zip(*columns, strict=True)]
-
-
-def _samples_json_repr(samples: np.ndarray) -> list[bytes]:
-    """The old formatting (``repr`` per value), for the per-message baseline path."""
-    columns = []
-    for name in SAMPLE_FIELDS:
-        col = samples[name]
-        if col.dtype.kind == "f":
-            text = list(map(repr, col.tolist()))
-            bad = np.flatnonzero(~np.isfinite(col))
-            for i in bad.tolist():
-                text[i] = "null"
-        else:
-            text = list(map(str, col.tolist()))
-        columns.append(text)
-    return [(_SAMPLE_FMT % row).encode() for row in zip(*columns, strict=True)]
+def _samples_protobuf_each(samples: np.ndarray) -> list[bytes]:
+    """``/samples`` payloads by the protobuf runtime, one message at a time (the baseline
+    path; the same bytes as :func:`common.sample_pb.encode_payloads`)."""
+    cls = sample_pb.message_class()
+    out = []
+    for row in samples.tolist():
+        msg = cls()
+        for name, value in zip(SAMPLE_FIELDS, row, strict=True):
+            setattr(msg, name, value)
+        out.append(msg.SerializeToString())
+    return out
 
 
 def _fsync_dir(path: Path) -> None:

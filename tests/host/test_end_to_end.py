@@ -13,6 +13,7 @@ import httpx
 import pytest
 from mcap.reader import make_reader
 
+from common import sample_pb
 from tests.host.conftest import EXAMPLES, SHORT_MOVE, TOKEN
 
 pytestmark = pytest.mark.slow
@@ -87,10 +88,9 @@ def test_deploy_move_poll_download(stack, tmp_path):
         meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         assert meta["lsctl.run"]["move_id"] == accepted["id"]
         assert meta["lsctl.run"]["tag"] == "e2e"
-        events, samples = [], []
-        for _schema, channel, message in reader.iter_messages(topics=["/events", "/samples"]):
-            data = json.loads(message.data)
-            (events if channel.topic == "/events" else samples).append(data)
+        events = [json.loads(m.data) for _s, _c, m in reader.iter_messages(topics=["/events"])]
+        payloads = [m.data for _s, _c, m in reader.iter_messages(topics=["/samples"])]
+    samples = sample_pb.decode_payloads(payloads)  # the viewable per-tick channel
     types = [e["type"] for e in events]
     assert "move_start" in types and "move_end" in types
     end = next(e for e in events if e["type"] == "move_end")

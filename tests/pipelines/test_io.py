@@ -6,6 +6,8 @@ DESIGN.md "CSV input".
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -38,8 +40,8 @@ def test_mcap_batch_channel_round_trip_is_bit_exact(run_file):
     assert meta["move_id"] == "m1" and len(frame) == len(samples) and len(events) == 1
 
 
-def test_samples_channel_agrees_with_batch_channel(run_file):
-    """The viewable JSON channel holds the same numbers (NaN/Inf shown as null -> NaN)."""
+def test_samples_channel_agrees_with_batch_channel_bit_exact(run_file):
+    """The viewable protobuf channel holds the same bits as /batch, NaN and Inf included."""
     path, _ = run_file
     fast = load_mcap(path).samples
     slow = load_mcap(path, channel="samples").samples
@@ -48,11 +50,33 @@ def test_samples_channel_agrees_with_batch_channel(run_file):
         want = fast[name].to_numpy()
         got = slow[name].to_numpy()
         assert got.dtype == want.dtype, name
-        if want.dtype.kind == "f":
-            want = np.where(np.isfinite(want), want, np.nan)
-        np.testing.assert_array_equal(got, want, err_msg=name)
+        assert got.tobytes() == want.tobytes(), name
     part = load_mcap(path, channel="samples", max_duration_s=1.0).samples
     assert len(part) == 1000  # t_s 0 .. 0.999 at 1 kHz
+
+
+def test_format_1_json_samples_still_load(tmp_path):
+    """Runs written before format 2 carry /samples as JSON (null for non-finite)."""
+    path = tmp_path / "old.mcap"
+    rows = [
+        {name: (k if name in ("seq", "flags") else 0.5 * k) for name in SAMPLE_FIELDS}
+        for k in range(3)
+    ]
+    rows[1]["tip_m"] = None
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start(profile="lsctl")
+        writer.add_metadata("lsctl.run", {"run_id": "old", "format_version": "1"})
+        schema = writer.register_schema("lsctl.Sample", "jsonschema", b"{}")
+        channel = writer.register_channel("/samples", "json", schema)
+        for k, row in enumerate(rows):
+            data = json.dumps(row).encode()
+            writer.add_message(channel, log_time=k * 1_000_000, data=data, publish_time=0)
+        writer.finish()
+    got = load_mcap(path).samples  # no /batch: falls back to /samples
+    assert got["seq"].tolist() == [0, 1, 2] and got["seq"].dtype == np.uint64
+    assert got["base_m"].tolist() == [0.0, 0.5, 1.0]
+    assert np.isnan(got["tip_m"][1]) and got["tip_m"][2] == 1.0
 
 
 def test_load_many_adds_run_id(run_file, tmp_path):

@@ -7,16 +7,15 @@ writing the same messages, and ``mcap.reader`` reading them back.
 from __future__ import annotations
 
 import io
-import json
 
 import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from common.wire import SAMPLE_FIELDS
+from common import sample_pb
 from target import mcap_chunks
-from target.recorder import Recorder, _samples_json
+from target.recorder import Recorder
 from tests._runfiles import METADATA, make_samples
 
 ORIGIN_NS = 1_700_000_000_000_000_000
@@ -103,11 +102,11 @@ def _read(path):
         ]
 
 
-def test_recorder_writes_the_same_messages_as_the_per_message_recorder(tmp_path):
-    """The old path (repr JSON, add_message each) as reference: same records, and the
-    same numbers in every /samples JSON (orjson's float text may differ, e.g. 1e-05)."""
+def test_recorder_file_is_byte_identical_to_the_per_message_recorder(tmp_path):
+    """The straightforward path as reference: the protobuf runtime's SerializeToString and
+    one ``Writer.add_message`` per /samples message. Same file, byte for byte."""
     samples = make_samples(2500)  # NaN/Inf values, float32 fields, many decades
-    runs = []
+    files = []
     for per_message in (True, False):
         run_dir = tmp_path / str(per_message)
         with Recorder(run_dir, fsync=False, _per_message=per_message) as rec:
@@ -116,29 +115,35 @@ def test_recorder_writes_the_same_messages_as_the_per_message_recorder(tmp_path)
             for i in range(0, len(samples), 70):
                 rec.write(samples[i : i + 70])
             rec.finish_run()
-        runs.append(_read(run_dir / "r-bulk.mcap"))
-    old, new = runs
+        files.append(run_dir / "r-bulk.mcap")
+    old, new = (_read(path) for path in files)
     assert len(old) == len(new) > len(samples)
-    n_samples = 0
-    for a, b in zip(old, new, strict=True):
-        assert a[:4] == b[:4]
-        if a[0] == "/samples":
-            n_samples += 1
-            assert json.loads(a[4]) == json.loads(b[4])
-            assert list(json.loads(b[4])) == list(SAMPLE_FIELDS)
-        else:
-            assert a[4] == b[4]
-    assert n_samples == len(samples)
+    assert sum(1 for m in new if m[0] == "/samples") == len(samples)
+    assert old == new  # message by message first: a readable diff if this fails
+    assert files[0].read_bytes() == files[1].read_bytes()
 
 
-def test_samples_json_numbers_round_trip_to_the_same_bits():
-    """Every finite value parses back to the recorded float (float32 fields widened)."""
-    samples = make_samples(3000, seed=3)
-    for text, row in zip(_samples_json(samples), samples, strict=True):
-        obj = json.loads(text)
-        for name in SAMPLE_FIELDS:
-            want = float(row[name]) if samples.dtype[name].kind == "f" else int(row[name])
-            if isinstance(want, float) and not np.isfinite(want):
-                assert obj[name] is None, name
-            else:
-                assert obj[name] == want and type(obj[name]) is type(want), name
+def test_fixed_size_payload_array_gives_the_same_file_as_bytes_each():
+    """Rows of a structured array (``common.sample_pb``) as payloads, also across chunks."""
+    samples = make_samples(900, seed=4)
+    payloads = sample_pb.encode_payloads(samples)
+    times = ORIGIN_NS + np.arange(len(samples), dtype=np.int64) * 1_000_000
+    files = []
+    for add, data in (
+        (mcap_chunks.add_messages_each, [row.tobytes() for row in payloads]),
+        (mcap_chunks.add_messages, payloads),
+    ):
+        out = io.BytesIO()
+        w = Writer(out, compression=CompressionType.ZSTD, chunk_size=20_000)
+        w.start(profile="p", library="t")
+        ch = w.register_channel("/s", "protobuf", w.register_schema("s", "protobuf", b""))
+        add(w, ch, 3, times[:500], data[:500])
+        add(w, ch, 503, times[500:], data[500:])
+        w.finish()
+        files.append(out.getvalue())
+    assert files[0] == files[1]
+    with io.BytesIO(files[1]) as f:
+        summary = make_reader(f).get_summary()
+        assert len(summary.chunk_indexes) > 3  # chunks filled mid-batch
+        got = [m.data for _, _, m in make_reader(f).iter_messages()]
+    assert got == [row.tobytes() for row in payloads]

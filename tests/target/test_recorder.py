@@ -70,40 +70,49 @@ def test_index_entry_sha256_equals_hashlib_over_the_file(tmp_path):
     assert not (tmp_path / "r-sha.mcap.part").exists()
 
 
-def test_samples_json_validates_against_its_schema_and_matches_batch(tmp_path):
+def _message_class_from_schema(schema):
+    """The protobuf runtime's class for a Schema record, from the file's bytes alone."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    pool = descriptor_pool.DescriptorPool()
+    for file in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+        pool.Add(file)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+
+
+def test_samples_decode_with_the_file_schema_and_match_batch_bit_exact(tmp_path):
+    """What Foxglove does: /samples parsed by protobuf from the schema stored in the file;
+    /events and /run validate against their JSON schemas."""
     samples = make_samples(700)
-    record_run(tmp_path, "r-json", samples, events=EVENTS)
+    record_run(tmp_path, "r-pb", samples, events=EVENTS)
     rows, by_topic, validators = [], {}, {}
-    with open(tmp_path / "r-json.mcap", "rb") as f:
+    with open(tmp_path / "r-pb.mcap", "rb") as f:
         for schema, channel, message in make_reader(f).iter_messages():
             by_topic.setdefault(channel.topic, (schema, channel))
-            if channel.message_encoding != "json":
-                continue
-            assert schema.encoding == "jsonschema"  # what Foxglove needs to plot it
-            doc = json.loads(message.data)
-            validators.setdefault(
-                schema.id, jsonschema.Draft202012Validator(json.loads(schema.data))
-            ).validate(doc)
             if channel.topic == rf.TOPIC_SAMPLES:
-                rows.append(doc)
-                assert message.log_time == 1_700_000_000_000_000_000 + round(doc["t_s"] * 1e9)
+                assert (schema.encoding, channel.message_encoding) == ("protobuf", "protobuf")
+                msg = _message_class_from_schema(schema).FromString(message.data)
+                rows.append(msg)
+                assert message.log_time == 1_700_000_000_000_000_000 + round(msg.t_s * 1e9)
+            elif channel.message_encoding == "json":
+                assert schema.encoding == "jsonschema"
+                validators.setdefault(
+                    schema.id, jsonschema.Draft202012Validator(json.loads(schema.data))
+                ).validate(json.loads(message.data))
     assert set(by_topic) == {rf.TOPIC_SAMPLES, rf.TOPIC_BATCH, rf.TOPIC_EVENTS, rf.TOPIC_RUN}
-    assert by_topic[rf.TOPIC_SAMPLES][0].name == rf.SAMPLE_SCHEMA_NAME
+    assert by_topic[rf.TOPIC_SAMPLES][0].name == "lsctl.Sample"
     assert by_topic[rf.TOPIC_BATCH][1].message_encoding == rf.BATCH_MESSAGE_ENCODING
+    assert len(validators) == 2  # /events and /run were checked
     assert len(rows) == len(samples)
     for name in SAMPLE_FIELDS:
         col = samples[name]
-        got = np.array([np.nan if r[name] is None else r[name] for r in rows], dtype=col.dtype)
-        finite = np.isfinite(col) if col.dtype.kind == "f" else np.ones(len(col), bool)
-        np.testing.assert_array_equal(got[finite], col[finite], err_msg=name)
-        assert all(r[name] is None for r, ok in zip(rows, finite, strict=True) if not ok)
-    # A deliberately wrong message is refused by the same schema (the check can fail).
-    with pytest.raises(jsonschema.ValidationError):
-        jsonschema.validate({**rows[0], "seq": -1}, rf.SAMPLE_SCHEMA)
+        got = np.array([getattr(r, name) for r in rows], dtype=col.dtype)
+        assert got.tobytes() == col.tobytes(), name  # NaN and Inf included
+    assert np.isnan(samples["tip_m"]).any() and np.isinf(samples["base_true_m"]).any()
 
 
 def test_batch_and_samples_live_in_separate_chunks(tmp_path):
-    """So the /batch loader never decompresses the JSON (ARCHITECTURE: fast loading)."""
+    """So the /batch loader never decompresses /samples (ARCHITECTURE: fast loading)."""
     record_run(tmp_path, "r-chunks", make_samples(5000))
     with open(tmp_path / "r-chunks.mcap", "rb") as f:
         summary = make_reader(f).get_summary()
