@@ -58,6 +58,9 @@ class TargetConfig(BaseModel):
     cpus: list[int] | None = None
     encoder_max_speed_m_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1.25
     telemetry_batch: Annotated[int, Field(ge=1, le=1000)] = 50
+    # The same with a virtual clock, which ticks 100-200x faster than real time: 1000
+    # samples (1 s simulated) per message and recorder write, not 50 (8 % of the loop).
+    telemetry_batch_virtual: Annotated[int, Field(ge=1, le=10000)] = 1000
     telemetry_period_s: Annotated[float, Field(gt=0, le=1)] = 0.02
     status_period_s: Annotated[float, Field(gt=0, le=10)] = 0.1
     post_fault_record_s: Annotated[float, Field(ge=0, le=10)] = 0.5

@@ -166,6 +166,10 @@ class Loop:
         self._mask = ring_size - 1
         self.written = 0  # samples written so far; the next sample's seq
         self.consumed = 0  # advanced by the reader (virtual-clock back-pressure)
+        # Virtual clock: how far [samples] the loop may run ahead of the reader before
+        # it calls wake_reader (if set) and waits for it.
+        self.reader_lead = ring_size // 2
+        self.wake_reader: Any = None
         self.move: _Move | None = None
         self.last_move: dict | None = None
         self.hold_m = 0.0
@@ -603,7 +607,6 @@ class Loop:
 
     def _run_virtual(self, stop: Any) -> None:
         clock = self.clock
-        half = self.ring_size // 2
         while not stop.is_set():
             if not self.busy():
                 try:
@@ -612,8 +615,10 @@ class Loop:
                     continue
                 self._run_call(fn, reply)
                 continue
-            if self.written - self.consumed > half:
-                time.sleep(0.001)  # let the publisher catch up; virtual time waits
+            if self.written - self.consumed >= self.reader_lead:
+                if self.wake_reader is not None:
+                    self.wake_reader()
+                time.sleep(0.0002)  # let the reader catch up; virtual time waits
                 continue
             clock.wait_next()
             self.tick(0.0)

@@ -20,6 +20,7 @@ import contextlib
 import multiprocessing
 import queue
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -32,6 +33,10 @@ from common.wire import SAMPLE_DTYPE
 __all__ = ["LOCK_NAME", "RecorderProcess", "lock_run_dir"]
 
 _STATUS_PERIOD_S = 0.05
+_PIPE_BYTES = 1 << 20  # Linux's default pipe-max-size
+# GIL hand-over in the child: its pipe reader must not wait 5 ms (Python's default)
+# behind the writer thread while the target's publisher waits on a full pipe.
+_CHILD_SWITCH_INTERVAL_S = 0.0005
 
 
 class RecorderProcess:
@@ -50,6 +55,7 @@ class RecorderProcess:
     def __init__(self, run_dir: Path, *, fsync: bool = True, flush_interval_s: float = 1.0):
         ctx = multiprocessing.get_context("spawn")  # never fork a process with Zenoh in it
         cmd_r, self._cmd = ctx.Pipe(duplex=False)
+        _grow_pipe(self._cmd.fileno())
         self._status_q = ctx.Queue()
         self._proc = ctx.Process(
             target=_child_main,
@@ -140,6 +146,18 @@ class RecorderProcess:
         self.close()
 
 
+def _grow_pipe(fd: int, size_bytes: int = _PIPE_BYTES) -> None:
+    """Make the command pipe hold ``size_bytes`` (Linux ``F_SETPIPE_SZ``; best effort).
+
+    The default 64 KiB is less than one virtual-clock batch (1000 samples, 104 kB):
+    the sender would block whenever the child is not reading at that instant.
+    """
+    import fcntl
+
+    with contextlib.suppress(OSError, AttributeError):
+        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, size_bytes)
+
+
 #: Held (flock) by the process writing a run directory; a target starting on the
 #: same directory waits for it before recovering runs (a recorder child of a
 #: killed target may still be closing its last run).
@@ -180,6 +198,7 @@ def _child_main(cmd_r, status_q, run_dir: str, fsync: bool, flush_interval_s: fl
     """The child: forward every command to a Recorder; report status ~20 times a second."""
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
+    sys.setswitchinterval(_CHILD_SWITCH_INTERVAL_S)
     from target.recorder import Recorder
 
     lock = lock_run_dir(Path(run_dir))  # released when this process exits

@@ -66,7 +66,9 @@ MAX_COMMAND_BYTES = 1 << 20
 
 _REC = FLAG_BITS["recording"]
 _TIMING_MAX_AGE_S = 0.1  # timing percentiles in status are recomputed at most this often
-_REC_HIGH = 400  # recorder batches queued before the virtual clock is held back
+# Samples queued at the recorder before the virtual clock is held back (as batches:
+# 400 of real time's 50 samples, 20 of the virtual clock's 1000).
+_REC_HIGH_SAMPLES = 20_000
 
 
 def zenoh_config(
@@ -152,6 +154,7 @@ class TargetService:
         self._telemetry_pub: Any = None
         self._status_pub: Any = None
         self._stop = threading.Event()
+        self._wake = threading.Event()  # virtual clock: the loop has a batch waiting
         self._thread: threading.Thread | None = None
         self._read = 0
         self._pending: collections.deque = collections.deque()
@@ -202,6 +205,12 @@ class TargetService:
         self._decls.append(
             s.liveliness().declare_subscriber(host_alive_key("*"), self._on_host, history=True)
         )
+        if self.loop.virtual:
+            # The loop hands over every couple of batches and waits (it ticks far faster
+            # than telemetry_period_s), so the recorder's process works alongside it
+            # instead of after it.
+            self.loop.reader_lead = 2 * self._batch()
+            self.loop.wake_reader = self._wake.set
         self._thread = threading.Thread(
             target=self._publish_loop, name="lsctl-publisher", daemon=True
         )
@@ -216,6 +225,7 @@ class TargetService:
             self._token.undeclare()
             self._token = None
         self._stop.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=10.0)
         for decl in self._decls:
@@ -519,10 +529,22 @@ class TargetService:
         if phase > 0.7:
             time.sleep((1.3 - phase) * tick_s)
 
+    def _batch(self) -> int:
+        """Samples per telemetry batch (and recorder write) [count]."""
+        return self.cfg.telemetry_batch_virtual if self.loop.virtual else self.cfg.telemetry_batch
+
+    def _sleep(self, period_s: float) -> bool:
+        """Wait for the next drain; True once the service is stopping."""
+        if self.loop.virtual:
+            self._wake.wait(period_s)
+            self._wake.clear()
+            return self._stop.is_set()
+        return self._stop.wait(self._wait_s(period_s))
+
     def _publish_loop(self) -> None:
         next_status = 0.0
         period = self.cfg.telemetry_period_s
-        while not self._stop.wait(self._wait_s(period)):
+        while not self._sleep(period):
             try:
                 self._wait_for_recorder()
                 self._drain()
@@ -545,8 +567,9 @@ class TargetService:
         recorder's queue and a simulated run is never recorded with gaps."""
         if not self.loop.virtual or self.recorder is None:
             return
-        while not self._stop.is_set() and self.recorder.status()["queue_depth"] > _REC_HIGH:
-            time.sleep(0.005)
+        high = max(4, _REC_HIGH_SAMPLES // self._batch())
+        while not self._stop.is_set() and self.recorder.status()["queue_depth"] > high:
+            time.sleep(0.002)
 
     def _drain(self) -> None:
         loop = self.loop
@@ -562,7 +585,7 @@ class TargetService:
         events = loop.events
         while not events.empty():
             pending.append(events.get_nowait())
-        batch = self.cfg.telemetry_batch
+        batch = self._batch()
         while r < w or (pending and pending[0][0] <= w):
             if pending and pending[0][0] <= r:
                 self._apply_event(pending.popleft())

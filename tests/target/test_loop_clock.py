@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import threading
 import time
 
 import numpy as np
@@ -88,7 +90,25 @@ def test_real_time_clock_has_no_drift_and_skips_late_ticks():
 
 
 def test_rt_policy_reports_instead_of_failing():
-    report = apply_rt_policy(priority=1, cpus=[0])
+    """On a thread of its own: the policy is per thread, and this test process must not
+    go on as SCHED_FIFO pinned to one CPU (its later tests would starve each other)."""
+    out: dict = {}
+
+    def apply() -> None:
+        out["report"] = apply_rt_policy(priority=1, cpus=[0])
+        out["policy"] = os.sched_getscheduler(0)
+        out["cpus"] = os.sched_getaffinity(0)
+
+    main_policy, main_cpus = os.sched_getscheduler(0), os.sched_getaffinity(0)
+    worker = threading.Thread(target=apply)
+    worker.start()
+    worker.join()
+    report = out["report"]
     assert set(report) >= {"sched_fifo", "notes", "cpus"}
-    if not report["sched_fifo"]:
+    if report["sched_fifo"]:
+        assert out["policy"] == os.SCHED_FIFO and report["priority"] == 1
+    else:
         assert any("SCHED_FIFO" in n for n in report["notes"])
+    if report["cpus"] is not None:
+        assert out["cpus"] == {0} == set(report["cpus"])
+    assert (os.sched_getscheduler(0), os.sched_getaffinity(0)) == (main_policy, main_cpus)
