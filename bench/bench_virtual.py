@@ -162,7 +162,7 @@ def run() -> dict:
                     "shaper": "pickplace",
                 },
             )
-            st = ts.wait_move(f"v{k}", poll_s=0.02)
+            st = ts.wait_move(f"v{k}", poll_s=0.005)
             wall = time.monotonic() - t0
             last = st["last_move"]
             loop_x.append(last["duration_s"] / last["wall_s"])

@@ -609,6 +609,8 @@ class Loop:
         clock = self.clock
         while not stop.is_set():
             if not self.busy():
+                if self.consumed != self.written and self.wake_reader is not None:
+                    self.wake_reader()  # the run's last samples and its end, now
                 try:
                     fn, reply = self.mailbox.get(timeout=0.05)
                 except queue.Empty:

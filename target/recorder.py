@@ -32,6 +32,7 @@ import queue
 import shutil
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -138,6 +139,9 @@ class Recorder:
         True in the real-time loop's process: ``/samples`` is encoded in small
         slices with the GIL offered between them. False in a process of its own
         (:mod:`target.recorder_proc`), where that only costs time.
+    on_run_end : callable, optional
+        Called on the writer thread once a run is closed (finished or failed), after
+        :meth:`status` shows it: :mod:`target.recorder_proc` reports at once.
     """
 
     def __init__(
@@ -148,6 +152,7 @@ class Recorder:
         max_queue: int = 4096,
         fsync: bool = True,
         share_gil: bool = True,
+        on_run_end: Callable[[], None] | None = None,
         _per_message: bool = False,
     ) -> None:
         if not flush_interval_s > 0:
@@ -164,6 +169,7 @@ class Recorder:
         # The straightforward /samples path (the protobuf runtime's SerializeToString and
         # one Writer.add_message per sample): the baseline of benchmarks and tests.
         self._per_message = bool(_per_message)
+        self._on_run_end = on_run_end
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False
         self._close_lock = threading.Lock()
@@ -319,6 +325,8 @@ class Recorder:
             elif kind == "finish":
                 if run is not None:
                     self._guard(run, self._finish, run, item[1], item[2])
+                    self._run_id = None
+                    self._run_ended()
                 run = None
             elif kind == "close":
                 if run is not None:
@@ -326,6 +334,11 @@ class Recorder:
                 self._run_id = None
                 return
             self._run_id = run.run_id if run is not None else None
+
+    def _run_ended(self) -> None:
+        if self._on_run_end is not None:
+            with contextlib.suppress(Exception):  # a failing hook must not stop the writer
+                self._on_run_end()
 
     def _idle_timeout_s(self, run: _Run | None) -> float | None:
         if run is None or not run.pending:

@@ -203,7 +203,6 @@ def _child_main(cmd_r, status_q, run_dir: str, fsync: bool, flush_interval_s: fl
 
     lock = lock_run_dir(Path(run_dir))  # released when this process exits
 
-    rec = Recorder(Path(run_dir), fsync=fsync, flush_interval_s=flush_interval_s, share_gil=False)
     processed = 0
     last_report = 0.0
 
@@ -214,6 +213,14 @@ def _child_main(cmd_r, status_q, run_dir: str, fsync: bool, flush_interval_s: fl
         st["failed_runs"] = rec.failed_runs()
         status_q.put(st)
 
+    # A closed run is reported from the writer thread at once, not at the next period.
+    rec = Recorder(
+        Path(run_dir),
+        fsync=fsync,
+        flush_interval_s=flush_interval_s,
+        share_gil=False,
+        on_run_end=report,
+    )
     try:
         while True:
             if not cmd_r.poll(_STATUS_PERIOD_S):
