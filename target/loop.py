@@ -259,9 +259,10 @@ class Loop:
         ≤ ring size).
         """
         i = (start & self._mask) * _NF
-        k = (stop - start) * _NF
+        n_values = (stop - start) * _NF
+        values = self._ring[i : i + n_values]
         # struct packs the list's floats (and ints) ~2.5x faster than np.array converts them
-        flat = np.frombuffer(struct.pack(f"<{k}d", *self._ring[i : i + k]), dtype=np.float64)
+        flat = np.frombuffer(struct.pack(f"<{n_values}d", *values), dtype=np.float64)
         flat = flat.reshape(-1, _NF)
         out = np.empty(len(flat), dtype=SAMPLE_DTYPE)
         for k, name in enumerate(SAMPLE_DTYPE.names):

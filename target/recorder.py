@@ -140,8 +140,9 @@ class Recorder:
         slices with the GIL offered between them. False in a process of its own
         (:mod:`target.recorder_proc`), where that only costs time.
     on_run_end : callable, optional
-        Called on the writer thread once a run is closed (finished or failed), after
-        :meth:`status` shows it: :mod:`target.recorder_proc` reports at once.
+        Called on the writer thread once a :meth:`finish_run` has been handled (the
+        run closed, or its closing failed), when :meth:`status` already shows it:
+        :mod:`target.recorder_proc` reports it at once.
     """
 
     def __init__(
@@ -163,7 +164,7 @@ class Recorder:
         self.flush_interval_s = float(flush_interval_s)
         self._max_queue = int(max_queue)
         self._fsync = bool(fsync)
-        # In the loop's process: format in small slices and offer the GIL between them.
+        # In the loop's process: encode in small slices and offer the GIL between them.
         # In a process of its own (target.recorder_proc): nobody to offer it to.
         self._share_gil = bool(share_gil)
         # The straightforward /samples path (the protobuf runtime's SerializeToString and

@@ -136,6 +136,44 @@ def test_finish_incomplete_marks_the_run_truncated(tmp_path):
     }
 
 
+def test_on_run_end_is_called_once_the_run_is_listed(tmp_path):
+    """The hook recorder_proc reports with: by then status no longer shows the run open."""
+    seen = []
+    rec = Recorder(tmp_path, fsync=False)
+    rec._on_run_end = lambda: seen.append((rec.status()["writing"], sorted(tmp_path.iterdir())))
+    with rec:
+        rec.start_run("r-hook", METADATA)
+        rec.write(make_samples(100))
+        rec.finish_run()
+        deadline = time.monotonic() + 5.0
+        while not seen and time.monotonic() < deadline:
+            time.sleep(0.01)
+    assert len(seen) == 1
+    writing, files = seen[0]
+    assert writing is False
+    assert {p.name for p in files} >= {"r-hook.mcap", "r-hook.json"}
+
+
+def test_fsync_at_most_about_twice_a_second_when_flushes_come_fast(tmp_path, monkeypatch):
+    """A virtual clock's flushes come every few ms: one fsync per 0.5 * flush_interval_s
+    of wall time, not one per flush (real time: flushes are 0.8 s apart, each synced)."""
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(fd), real_fsync(fd)))
+    with Recorder(tmp_path, fsync=True, flush_interval_s=1.0, share_gil=False) as rec:
+        rec.start_run("r-fast", METADATA)
+        t0 = time.monotonic()
+        for k in range(30):  # 30 s of samples, written in well under a second
+            rec.write(make_samples(1000, start_seq=1000 * k))
+        rec.finish_run()
+    wall_s = time.monotonic() - t0
+    status = rec.status()
+    assert status["samples_written"] == 30_000
+    # 37 flushes (one per 0.8 s of samples); at most one sync per 0.5 s of wall time
+    # plus the first, plus the closing file, directory and index-entry syncs.
+    assert len(synced) <= 1 + int(wall_s / 0.5) + 3 < 37
+
+
 def test_flushes_within_the_interval_while_running(tmp_path):
     """Data reaches the .part file while the run is open, not only at the end."""
     with Recorder(tmp_path, flush_interval_s=0.2, fsync=False) as rec:
