@@ -21,8 +21,8 @@ at the end (``complete``, ``reason``); a recovered file also carries
 :mod:`common.sample_pb`; like ``/batch`` it keeps every value bit-exact, NaN
 included.
 
-Format history: version 1 wrote ``/samples`` as JSON (schema
-:data:`SAMPLE_SCHEMA`, non-finite values as ``null``); readers still accept it.
+Format history: version 1 wrote ``/samples`` as JSON (a jsonschema
+``lsctl.Sample``, non-finite values as ``null``); readers still accept it.
 Version 2 writes protobuf.
 """
 
@@ -53,7 +53,6 @@ __all__ = [
     "RUN_METADATA_KEYS",
     "RUN_METADATA_NAME",
     "RUN_SUFFIX",
-    "SAMPLE_SCHEMA",
     "SAMPLE_SCHEMA_NAME",
     "TOPIC_BATCH",
     "TOPIC_EVENTS",
@@ -84,6 +83,7 @@ BATCH_MESSAGE_ENCODING = f"lsctl.batch.v{WIRE_VERSION}"
 #: The batch schema's data is JSON describing the record layout (not a JSON schema).
 BATCH_SCHEMA_ENCODING = "lsctl.dtype"
 
+#: Schema name of ``/samples``: the protobuf message of :mod:`common.sample_pb`.
 SAMPLE_SCHEMA_NAME = "lsctl.Sample"
 BATCH_SCHEMA_NAME = "lsctl.SampleBatch"
 EVENT_SCHEMA_NAME = "lsctl.Event"
@@ -109,26 +109,6 @@ RUN_METADATA_KEYS: tuple[str, ...] = (
     "move",
     "format_version",
 )
-
-_INTEGER_FIELDS = ("seq", "flags")
-
-
-def _sample_property(name: str) -> dict:
-    if name in _INTEGER_FIELDS:
-        return {"type": "integer", "minimum": 0}
-    return {"type": ["number", "null"]}
-
-
-#: JSON schema of one ``/samples`` message of format version 1 (readers of old files).
-SAMPLE_SCHEMA: dict = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    "title": SAMPLE_SCHEMA_NAME,
-    "description": "One 1 kHz tick of the lsctl target; null where a value is not finite.",
-    "type": "object",
-    "properties": {name: _sample_property(name) for name in SAMPLE_FIELDS},
-    "required": list(SAMPLE_FIELDS),
-    "additionalProperties": False,
-}
 
 #: JSON schema of one ``/events`` message.
 EVENT_SCHEMA: dict = {

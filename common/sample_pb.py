@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from common.runformat import SAMPLE_SCHEMA_NAME
 from common.wire import SAMPLE_DTYPE, SAMPLE_FIELDS
 
 __all__ = [
@@ -36,8 +37,8 @@ __all__ = [
     "message_class",
 ]
 
-#: Full name of the message (the MCAP schema name).
-MESSAGE_NAME = "lsctl.Sample"
+#: Full name of the message (the MCAP schema name, as the run format defines it).
+MESSAGE_NAME = SAMPLE_SCHEMA_NAME
 _PACKAGE, _NAME = MESSAGE_NAME.split(".")
 
 # numpy type of the sample field -> (protobuf wire type, FieldDescriptorProto type name)
@@ -122,8 +123,7 @@ def decode_payloads(payloads: list[bytes]) -> np.ndarray:
     out = np.empty(n, dtype=SAMPLE_DTYPE)
     if n == 0:
         return out
-    fixed = [len(p) == PAYLOAD_BYTES for p in payloads]
-    if all(fixed):
+    if all(len(p) == PAYLOAD_BYTES for p in payloads):
         records = np.frombuffer(b"".join(payloads), dtype=PAYLOAD_DTYPE)
         if all(bool((records[t] == tag).all()) for t, tag in _TAGS.items()):
             for name in SAMPLE_FIELDS:

@@ -539,7 +539,7 @@ def _open_writer(run: _Run) -> Writer:
     # topic: schema name, schema encoding, schema data, message encoding
     schemas = {
         rf.TOPIC_SAMPLES: (
-            sample_pb.MESSAGE_NAME,
+            rf.SAMPLE_SCHEMA_NAME,
             rf.PROTOBUF_ENCODING,
             sample_pb.descriptor_set(),
             rf.PROTOBUF_ENCODING,

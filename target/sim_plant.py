@@ -424,7 +424,10 @@ class SimPlant:
             self._on_flags(flags)
 
     def _sample(self, mode: int) -> None:
-        """Sample the sensors without integrating (``mode``: a ``sim_kernel.MODE_*``)."""
+        """Sample the sensors without integrating (``mode``: a ``sim_kernel.MODE_*``).
+
+        The same unpacking as :meth:`step`, which repeats it to keep a call off the tick.
+        """
         (
             self.base_m,
             self.accel_v,
