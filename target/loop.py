@@ -7,11 +7,13 @@ saturation → driver. Other threads never touch the loop's state directly:
   loop drains after each tick and answers through a per-call ``SimpleQueue``;
   validated objects are swapped in whole, between moves;
 - samples go out through a preallocated ring of :data:`SAMPLE_DTYPE` records
-  (a flat list of floats, one slice assignment per tick: a numpy record
-  assignment costs ~3.6 µs, the slice ~0.2 µs; one writer: the loop; one
-  reader: the service's publisher thread, which follows :attr:`Loop.written`
-  and converts blocks with :meth:`Loop.read_samples`) and events (run start/end, faults) through a
-  ``SimpleQueue`` tagged with the sample sequence number they precede.
+  (a ``bytearray`` the tick packs one record into with ``struct.pack_into``:
+  ~0.2 µs, where a numpy record assignment costs ~3.6 µs; one writer: the
+  loop; one reader, which follows :attr:`Loop.written` and copies blocks out
+  as numpy records with :meth:`Loop.read_samples`: the service's publisher
+  thread, or on the virtual clock the loop itself through :attr:`Loop.hand_over`)
+  and events (run start/end, faults) through a ``SimpleQueue`` tagged with the
+  sample sequence number they precede.
 
 Nothing in the tick blocks on a lock, and no exception leaves it: a failure
 becomes FAULT with a reason.
@@ -51,7 +53,13 @@ _F_FAULT = FLAG_BITS["fault"]
 _F_AMP = FLAG_BITS["amp_enabled"]
 _F_OVERRUN = FLAG_BITS["overrun"]
 _F_REC = FLAG_BITS["recording"]
-_NF = len(SAMPLE_DTYPE.names)
+# One ring record, packed as SAMPLE_DTYPE lays it out.
+_STRUCT_CODES = {"<u8": "Q", "<f8": "d", "<f4": "f", "<u4": "I"}
+_SAMPLE = struct.Struct(
+    "<" + "".join(_STRUCT_CODES[SAMPLE_DTYPE.fields[n][0].str] for n in SAMPLE_DTYPE.names)
+)
+_RECORD_BYTES = _SAMPLE.size
+assert _RECORD_BYTES == SAMPLE_DTYPE.itemsize
 
 
 @dataclass
@@ -163,14 +171,17 @@ class Loop:
         self.mailbox: queue.SimpleQueue = queue.SimpleQueue()
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.ring_size = ring_size
-        self._ring = [0.0] * (ring_size * _NF)
+        self._ring = bytearray(ring_size * _RECORD_BYTES)
+        self._records = np.frombuffer(self._ring, dtype=SAMPLE_DTYPE)
+        self._pack = _SAMPLE.pack_into
         self._mask = ring_size - 1
         self.written = 0  # samples written so far; the next sample's seq
         self.consumed = 0  # advanced by the reader (virtual-clock back-pressure)
-        # Virtual clock: how far [samples] the loop may run ahead of the reader before
-        # it calls wake_reader (if set) and waits for it.
+        # Virtual clock: how far [samples] the loop may run ahead of the reader. There,
+        # hand_over (if set) is called on the loop's thread to take the samples (and
+        # advance consumed); without it the loop waits for a reader thread.
         self.reader_lead = ring_size // 2
-        self.wake_reader: Any = None
+        self.hand_over: Any = None
         self.move: _Move | None = None
         self.last_move: dict | None = None
         self.hold_m = 0.0
@@ -258,16 +269,8 @@ class Loop:
         ``stop - 1`` in the same lap) and must still be held (``written - start``
         ≤ ring size).
         """
-        i = (start & self._mask) * _NF
-        n_values = (stop - start) * _NF
-        values = self._ring[i : i + n_values]
-        # struct packs the list's floats (and ints) ~2.5x faster than np.array converts them
-        flat = np.frombuffer(struct.pack(f"<{n_values}d", *values), dtype=np.float64)
-        flat = flat.reshape(-1, _NF)
-        out = np.empty(len(flat), dtype=SAMPLE_DTYPE)
-        for k, name in enumerate(SAMPLE_DTYPE.names):
-            out[name] = flat[:, k]
-        return out
+        i = start & self._mask
+        return self._records[i : i + (stop - start)].copy()
 
     def _event(self, kind: str, payload: Any) -> None:
         self.events.put((self.written, kind, payload))
@@ -453,9 +456,9 @@ class Loop:
             return
         s = self.driver.sensors
         flags = _F_FAULT | (_F_REC if self.recording else 0)
-        j = (seq & self._mask) * _NF
         hold = self.hold_m
-        self._ring[j : j + _NF] = (
+        self._pack(
+            self._ring, (seq & self._mask) * _RECORD_BYTES,
             seq, self.t_s, hold, hold, s.base_m, s.accel_v, 0.0, hold - s.base_m,
             0.0, 0.0, flags, s.tip_m, s.base_true_m,
         )  # fmt: skip
@@ -538,8 +541,9 @@ class Loop:
         else:
             late_us = late_s * 1e6
             tet_us = (time.perf_counter() - t_start) * 1e6
-        j = (seq & self._mask) * _NF
-        self._ring[j : j + _NF] = (
+        self._pack(
+            self._ring,
+            (seq & self._mask) * _RECORD_BYTES,
             seq,
             t_s,
             ref_raw,
@@ -611,23 +615,33 @@ class Loop:
 
     def _run_virtual(self, stop: Any) -> None:
         clock = self.clock
+        hand_over = self.hand_over
         while not stop.is_set():
             if not self.busy():
-                if self.consumed != self.written and self.wake_reader is not None:
-                    self.wake_reader()  # the run's last samples and its end, now
+                if self.consumed != self.written and hand_over is not None:
+                    hand_over()  # the run's last samples and its end, now
                 try:
                     fn, reply = self.mailbox.get(timeout=0.05)
                 except queue.Empty:
                     continue
                 self._run_call(fn, reply)
                 continue
-            if self.written - self.consumed >= self.reader_lead:
-                if self.wake_reader is not None:
-                    self.wake_reader()
-                time.sleep(0.0002)  # let the reader catch up; virtual time waits
+            ahead = self.reader_lead - (self.written - self.consumed)
+            if ahead <= 0:
+                if hand_over is not None:
+                    hand_over()
+                else:
+                    time.sleep(0.0002)  # let the reader thread catch up; virtual time waits
                 continue
-            clock.wait_next()
-            self.tick(0.0)
+            # Up to the next hand-over without the checks above (~0.2 µs a tick);
+            # stop is seen within one batch.
+            wait_next = clock.wait_next
+            tick = self.tick
+            for _ in range(ahead):
+                wait_next()
+                tick(0.0)
+                if self.move is None and not self.recording:
+                    break
 
     def shutdown(self) -> None:
         """End a move and its run, disable the amplifier, close the driver: FINALIZED."""

@@ -154,7 +154,7 @@ class TargetService:
         self._telemetry_pub: Any = None
         self._status_pub: Any = None
         self._stop = threading.Event()
-        self._wake = threading.Event()  # virtual clock: the loop has a batch waiting
+        self._drain_lock = threading.Lock()  # virtual clock: the loop drains too
         self._thread: threading.Thread | None = None
         self._read = 0
         self._pending: collections.deque = collections.deque()
@@ -206,11 +206,11 @@ class TargetService:
             s.liveliness().declare_subscriber(host_alive_key("*"), self._on_host, history=True)
         )
         if self.loop.virtual:
-            # The loop hands over every couple of batches and waits (it ticks far faster
-            # than telemetry_period_s), so the recorder's process works alongside it
-            # instead of after it.
-            self.loop.reader_lead = 2 * self._batch()
-            self.loop.wake_reader = self._wake.set
+            # The loop ticks far faster than telemetry_period_s: it hands over each batch
+            # itself, on its own thread, so the recorder's process works alongside it
+            # instead of after it, and no GIL passes between two busy threads.
+            self.loop.reader_lead = self._batch()
+            self.loop.hand_over = self._hand_over
         self._thread = threading.Thread(
             target=self._publish_loop, name="lsctl-publisher", daemon=True
         )
@@ -225,7 +225,6 @@ class TargetService:
             self._token.undeclare()
             self._token = None
         self._stop.set()
-        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=10.0)
         for decl in self._decls:
@@ -533,21 +532,28 @@ class TargetService:
         """Samples per telemetry batch (and recorder write) [count]."""
         return self.cfg.telemetry_batch_virtual if self.loop.virtual else self.cfg.telemetry_batch
 
-    def _sleep(self, period_s: float) -> bool:
-        """Wait for the next drain; True once the service is stopping."""
-        if self.loop.virtual:
-            self._wake.wait(period_s)
-            self._wake.clear()
-            return self._stop.is_set()
-        return self._stop.wait(self._wait_s(period_s))
+    def _hand_over(self) -> None:
+        """Virtual clock, on the loop's thread: publish and record what the loop wrote.
+
+        Never raises into the loop: an error is reported in status (``publisher_error``)
+        and the loop tries again after ``telemetry_period_s``.
+        """
+        try:
+            with self._drain_lock:
+                self._wait_for_recorder()
+                self._drain()
+        except Exception as err:
+            self.info["publisher_error"] = f"{type(err).__name__}: {err}"
+            time.sleep(self.cfg.telemetry_period_s)
 
     def _publish_loop(self) -> None:
         next_status = 0.0
         period = self.cfg.telemetry_period_s
-        while not self._sleep(period):
+        while not self._stop.wait(self._wait_s(period)):
             try:
-                self._wait_for_recorder()
-                self._drain()
+                with self._drain_lock:
+                    self._wait_for_recorder()
+                    self._drain()
                 now = time.monotonic()
                 if now >= next_status:
                     next_status = now + self.cfg.status_period_s
@@ -556,7 +562,8 @@ class TargetService:
                 self.info["publisher_error"] = f"{type(err).__name__}: {err}"
         # Final drain after the loop stopped: the last samples and the run's end.
         try:
-            self._drain()
+            with self._drain_lock:
+                self._drain()
             self._status_pub.put(encode_json_lenient(self.status()))
         except Exception as err:
             self.info["publisher_error"] = f"{type(err).__name__}: {err}"
