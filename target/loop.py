@@ -59,7 +59,7 @@ _SAMPLE = struct.Struct(
     "<" + "".join(_STRUCT_CODES[SAMPLE_DTYPE.fields[n][0].str] for n in SAMPLE_DTYPE.names)
 )
 _RECORD_BYTES = _SAMPLE.size
-assert _RECORD_BYTES == SAMPLE_DTYPE.itemsize
+assert SAMPLE_DTYPE.itemsize == _RECORD_BYTES
 
 
 @dataclass
