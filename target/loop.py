@@ -46,6 +46,10 @@ from target.stats import TimingStats
 
 __all__ = ["Active", "Loop", "MoveStart"]
 
+# The tick compares states by identity with these: an Enum member lookup
+# (State.ACTIVE) costs ~65 ns, a module global ~10 ns.
+_ACTIVE = State.ACTIVE
+_FAULT = State.FAULT
 _F_MOVING = FLAG_BITS["moving"]
 _F_SHAPED = FLAG_BITS["shaped"]
 _F_SAT = FLAG_BITS["saturated"]
@@ -447,7 +451,8 @@ class Loop:
             self._trip("internal", f"{type(err).__name__}: {err}")
             self.driver.write(0.0)
             self._fault_sample()
-        self._drain_mailbox()
+        if not self.mailbox.empty():
+            self._drain_mailbox()
 
     def _fault_sample(self) -> None:
         """The sample of a tick that failed half-way: what is known, output 0, FAULT."""
@@ -482,7 +487,7 @@ class Loop:
         self._overrun_flag = 0
         state = lc.state
         mv = self.move
-        if state is State.ACTIVE:
+        if state is _ACTIVE:
             active = self.active
             if mv is not None:
                 rel = (seq - mv.start_tick) * self.period_s
@@ -518,9 +523,9 @@ class Loop:
                 self._advance_move(mv, rel, ref)
         else:
             err = ref - base
-            if code and state is not State.FAULT:
+            if code and state is not _FAULT:
                 self._trip(code, safety.message)
-        if lc.state is State.FAULT:
+        if lc.state is _FAULT:
             flags |= _F_FAULT
             u = 0.0
         if self.amp_enabled:

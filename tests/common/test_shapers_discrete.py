@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+import types
 
 import numpy as np
 import pytest
@@ -24,6 +25,7 @@ from common.shapers import (
     ShaperStepper,
     Taps,
     convolve,
+    discrete,
     discretize,
     ei,
     um_zvd,
@@ -153,3 +155,31 @@ def test_taps_from_fir_round_trip():
     assert taps.delays.tolist() == [0, 3, 5]
     assert_allclose(taps.to_fir(), fir)
     assert taps.duration_s == pytest.approx(0.005)
+
+
+def test_unrolled_step_is_the_loop_to_the_bit():
+    # The written-out sum must do the loop's operations in the loop's order.
+    rng = np.random.default_rng(3)
+    seq = convolve(zv(2.5, 0.0178), zvd(1.83, 0.0582))
+    stepper = ShaperStepper(seq.times_s, seq.amplitudes, 1000.0)
+    reference = ShaperStepper(seq.times_s, seq.amplitudes, 1000.0)
+    reference.step = types.MethodType(discrete._step_loop, reference)
+    assert stepper.step.__func__ is not discrete._step_loop
+    x = np.concatenate((rng.standard_normal(3000), np.zeros(800), -np.zeros(800)))
+    for s in (stepper, reference):
+        s.reset(0.25)
+    got = np.array([stepper.step(float(v)) for v in x])
+    want = np.array([reference.step(float(v)) for v in x])
+    assert got.tobytes() == want.tobytes()
+
+
+def test_many_taps_use_the_loop():
+    n = discrete.UNROLL_MAX_TAPS + 1
+    times = np.arange(n) * 0.0105  # each impulse between two samples: up to 2 taps each
+    stepper = ShaperStepper(times, np.full(n, 1.0 / n), 1000.0)
+    assert stepper.n_taps > discrete.UNROLL_MAX_TAPS
+    assert stepper.step.__func__ is discrete._step_loop
+    fir = stepper.taps.to_fir()
+    x = np.linspace(0.0, 1.0, 2000)
+    stepper.reset(0.0)
+    assert_allclose(_run(stepper, x), lfilter(fir, [1.0], x), rtol=0, atol=1e-12)
