@@ -134,7 +134,9 @@ class Recorder:
         Sample batches that may wait for the writer; beyond that, batches are
         dropped (counted in ``status()["dropped_samples"]``), never blocking the caller.
     fsync : bool
-        fsync the file after each flush (survives a power cut, not only a crash).
+        fsync the file after each flush, and the closed file, its directory and its
+        index entry when a run ends (survives a power cut, not only a crash); False:
+        none of these (the virtual clock's default: a simulation).
     share_gil : bool
         True in the real-time loop's process: ``/samples`` is encoded in small
         slices with the GIL offered between them. False in a process of its own
@@ -260,6 +262,10 @@ class Recorder:
         (a fault, an abort); the file is still closed and listed with its SHA-256.
         """
         self._put(("finish", bool(complete), str(reason)))
+
+    def behind(self, limit: int) -> bool:
+        """True while more than ``limit`` commands (sample batches, events) wait to be written."""
+        return self._queue.qsize() > limit
 
     def status(self) -> dict:
         """``{"ok", "error", "run_dir", "writing", "run_id", "queue_depth", "free_bytes",
@@ -453,10 +459,12 @@ class Recorder:
             {"complete": "true" if complete else "false", "reason": reason},
         )
         run.writer.finish()
-        run.file.sync()
+        if self._fsync:
+            run.file.sync()
         run.file.close()
         os.replace(run.part_path, run.final_path)
-        _fsync_dir(self.run_dir)
+        if self._fsync:
+            _fsync_dir(self.run_dir)
         entry = {
             "run_id": run.run_id,
             "size_bytes": run.file.size_bytes,
@@ -471,7 +479,7 @@ class Recorder:
             "stage_id": run.metadata.get("stage_id", ""),
             "created_s": run.created_s,
         }
-        write_index_entry(self.run_dir, entry)
+        write_index_entry(self.run_dir, entry, fsync=self._fsync)
         self._runs_completed += 1
 
     def _fail(self, run: _Run, err: BaseException) -> None:
@@ -505,7 +513,7 @@ class Recorder:
             write_index_entry(self.run_dir, entry)
 
 
-def write_index_entry(run_dir: Path, entry: dict) -> Path:
+def write_index_entry(run_dir: Path, entry: dict, *, fsync: bool = True) -> Path:
     """Atomically write the sidecar index entry ``<run_id>.json`` of a run.
 
     Parameters
@@ -514,6 +522,9 @@ def write_index_entry(run_dir: Path, entry: dict) -> Path:
         Directory of the run files.
     entry : dict
         At least ``run_id``; as listed by :meth:`target.runstore.RunIndex.list`.
+    fsync : bool
+        Sync the entry to disk before it replaces the old one (survives a power
+        cut; atomic against a crash of the process either way).
 
     Returns
     -------
@@ -526,7 +537,8 @@ def write_index_entry(run_dir: Path, entry: dict) -> Path:
     with open(tmp, "w", encoding="utf-8") as f:
         json.dump(entry, f, indent=1, sort_keys=True)
         f.flush()
-        os.fsync(f.fileno())
+        if fsync:
+            os.fsync(f.fileno())
     os.replace(tmp, path)
     return path
 

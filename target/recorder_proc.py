@@ -94,9 +94,23 @@ class RecorderProcess:
         self._send(("start", run_id, dict(metadata), kwargs))
 
     def write(self, samples: np.ndarray) -> None:
-        """Send a batch of samples (:data:`SAMPLE_DTYPE`)."""
-        if len(samples):
-            self._send(("samples", np.ascontiguousarray(samples, dtype=SAMPLE_DTYPE).tobytes()))
+        """Send a batch of samples (:data:`SAMPLE_DTYPE`).
+
+        A ``("samples",)`` command, then the records' bytes as they are in memory
+        (``send_bytes``: not pickled, not copied first; a 1000-sample batch is 92 kB).
+        """
+        if not len(samples):
+            return
+        raw = np.ascontiguousarray(samples, dtype=SAMPLE_DTYPE).view(np.uint8)
+        with self._lock:
+            if self._closed:
+                return
+            try:
+                self._cmd.send(("samples",))
+                self._cmd.send_bytes(raw)
+                self._sent += 1
+            except (OSError, ValueError) as err:
+                self._status.update(ok=False, error=f"recorder process gone: {err}")
 
     def event(self, event: dict) -> None:
         """Send one ``/events`` message."""
@@ -105,6 +119,18 @@ class RecorderProcess:
     def finish_run(self, *, complete: bool = True, reason: str = "") -> None:
         """Close the run (see ``Recorder.finish_run``)."""
         self._send(("finish", bool(complete), str(reason)))
+
+    def behind(self, limit: int) -> bool:
+        """True while more than ``limit`` commands wait to be written (sent to the child
+        and not yet handled, plus the child recorder's own queue).
+
+        Cheap while well below ``limit``: the last report bounds the backlog from
+        above (every command the child has handed to its queue since was counted as
+        handled), so the status queue is read only when that bound exceeds ``limit``.
+        """
+        known = self._status
+        bound = self._sent - int(known.get("processed", 0)) + int(known.get("child_queue_depth", 0))
+        return bound > limit and self.status()["queue_depth"] > limit
 
     def status(self) -> dict:
         """The child recorder's last reported status; ``queue_depth`` counts commands
@@ -236,7 +262,7 @@ def _child_main(cmd_r, status_q, run_dir: str, fsync: bool, flush_interval_s: fl
                 break
             try:
                 if kind == "samples":
-                    rec.write(np.frombuffer(item[1], dtype=SAMPLE_DTYPE))
+                    rec.write(np.frombuffer(cmd_r.recv_bytes(), dtype=SAMPLE_DTYPE))
                 elif kind == "event":
                     rec.event(item[1])
                 elif kind == "start":

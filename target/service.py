@@ -575,7 +575,9 @@ class TargetService:
         if not self.loop.virtual or self.recorder is None:
             return
         high = max(4, _REC_HIGH_SAMPLES // self._batch())
-        while not self._stop.is_set() and self.recorder.status()["queue_depth"] > high:
+        while not self._stop.is_set() and self.recorder.behind(high):
+            if not self.recorder.status().get("ok", True):
+                return  # failed or gone: its status says why; the loop goes on
             time.sleep(0.002)
 
     def _drain(self) -> None:
@@ -605,9 +607,11 @@ class TargetService:
             self.published += len(chunk)
             self.batches += 1
             if self._run_open and self.recorder is not None:
-                rec = chunk[(chunk["flags"] & _REC) != 0]
-                if len(rec):
-                    self.recorder.write(rec)
+                recorded = (chunk["flags"] & _REC) != 0
+                if recorded.all():
+                    self.recorder.write(chunk)  # a move's batches: no copy
+                elif recorded.any():
+                    self.recorder.write(chunk[recorded])
             r = end
             loop.consumed = r
         self._read = r

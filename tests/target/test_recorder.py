@@ -174,6 +174,23 @@ def test_fsync_at_most_about_twice_a_second_when_flushes_come_fast(tmp_path, mon
     assert len(synced) <= 1 + int(wall_s / 0.5) + 3 < 37
 
 
+@pytest.mark.parametrize("fsync", [True, False])
+def test_closing_a_run_syncs_only_with_fsync(tmp_path, monkeypatch, fsync):
+    """fsync=False (the virtual clock's default) syncs nothing, not even at the end
+    (the syncs cost ~5 ms of a 0.3 s virtual-clock move); fsync=True syncs the last
+    flush, the closed file, the directory (the rename) and the index entry."""
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(fd), real_fsync(fd)))
+    with Recorder(tmp_path, fsync=fsync, flush_interval_s=30.0, share_gil=False) as rec:
+        rec.start_run("r-sync", METADATA)
+        rec.write(make_samples(100))
+        rec.finish_run()
+    assert rec.status()["runs_completed"] == 1
+    assert (tmp_path / "r-sync.mcap").exists() and (tmp_path / "r-sync.json").exists()
+    assert len(synced) == (4 if fsync else 0)
+
+
 def test_flushes_within_the_interval_while_running(tmp_path):
     """Data reaches the .part file while the run is open, not only at the end."""
     with Recorder(tmp_path, flush_interval_s=0.2, fsync=False) as rec:
@@ -328,3 +345,30 @@ def test_a_full_queue_drops_batches_and_counts_them_never_blocks(tmp_path):
     assert enqueue_s < 2.0  # 2000 calls; a blocking put would wait for the writer
     seq = load_mcap(tmp_path / "r-drop.mcap").samples["seq"].to_numpy()
     assert len(seq) == status["samples_written"] and (np.diff(seq.astype(np.int64)) > 0).all()
+
+
+def test_recorder_process_round_trip_and_backlog(tmp_path):
+    """The child gets sample bytes as they are in memory (send_bytes, no pickling):
+    the file holds them bit-exact, and behind() sees the backlog drain to nothing."""
+    from target.recorder_proc import RecorderProcess
+
+    samples = make_samples(20_000)
+    with RecorderProcess(tmp_path, fsync=False) as rp:
+        assert not rp.behind(10**6)  # far below: answered from the last report
+        rp.start_run("r-child", METADATA, time_origin_ns=1_700_000_000_000_000_000)
+        for i in range(0, len(samples), 1000):
+            rp.write(samples[i : i + 1000])
+        rp.write(samples[:0])  # nothing to send
+        rp.finish_run()
+        deadline = time.monotonic() + 20.0
+        while rp.behind(0) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not rp.behind(0)
+        status = rp.status()
+        assert status["ok"] and status["queue_depth"] == 0, status
+        assert status["samples_written"] == len(samples)
+    run = load_mcap(tmp_path / "r-child.mcap")
+    for name in SAMPLE_FIELDS:
+        np.testing.assert_array_equal(
+            bits(run.samples[name].to_numpy()), bits(samples[name]), err_msg=name
+        )
