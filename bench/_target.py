@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import queue
 import signal
 import socket
 import subprocess
@@ -21,7 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
-from common.wire import SAMPLE_DTYPE, alive_key, cmd_key, decode_batch, decode_reply, encode_json
+from common.wire import (
+    SAMPLE_DTYPE,
+    alive_key,
+    cmd_key,
+    decode_batch,
+    decode_json,
+    decode_reply,
+    encode_json,
+    status_key,
+)
 
 __all__ = ["Collector", "TargetSession", "target_session"]
 
@@ -76,15 +86,39 @@ class TargetSession:
             return decode_reply(reply.ok.payload.to_bytes())
         raise TimeoutError(f"no reply to {verb}")
 
-    def wait_move(self, move_id: str, timeout_s: float = 3600.0, poll_s: float = 0.01) -> dict:
-        """Poll status until ``move_id`` ended and its run file is closed."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            st = self.call("status")
+    def wait_move(self, move_id: str, timeout_s: float = 3600.0, poll_s: float = 0.1) -> dict:
+        """Wait until ``move_id`` ended and its run file is closed.
+
+        On the status the target publishes (at once when a run is closed, else
+        every ``status_period_s``), as a host does; and asking every ``poll_s`` [s]
+        in case a publication is missed.
+        """
+
+        def ended(st: dict) -> bool:
             last = st.get("last_move") or {}
-            if last.get("move_id") == move_id and st["move"] is None and not st["run_busy"]:
-                return st
-            time.sleep(poll_s)
+            return last.get("move_id") == move_id and st["move"] is None and not st["run_busy"]
+
+        published: queue.SimpleQueue = queue.SimpleQueue()
+        sub = self.session.declare_subscriber(
+            status_key(self.stage_id), lambda sample: published.put(sample.payload.to_bytes())
+        )
+        try:
+            deadline = time.monotonic() + timeout_s
+            next_ask = time.monotonic()
+            while (now := time.monotonic()) < deadline:
+                if now >= next_ask:
+                    st = self.call("status")
+                    if ended(st):
+                        return st
+                    next_ask = now + poll_s
+                try:
+                    st = decode_json(published.get(timeout=max(0.0, next_ask - now)))
+                except queue.Empty:
+                    continue
+                if ended(st):
+                    return st
+        finally:
+            sub.undeclare()
         raise TimeoutError(f"move {move_id} did not end")
 
     def subscribe(self, key: str, handler) -> object:

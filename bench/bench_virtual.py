@@ -2,11 +2,11 @@
 
 A ``python -m target --virtual-clock`` process (sim stage, seed PD and the
 seed's ZV*ZVD shaper deployed) runs shaped 1 m ramps back and forth, each
-~60 s of simulated time (long, so that status polling is a small error);
-each run is recorded to MCAP and streamed as telemetry to a subscriber here.
-Two figures per move: the loop's own (ticks of the move / wall time between
-its first and last tick, ``last_move.wall_s``) and end to end (simulated time /
-wall time from the move command until its run file is closed). For scale, the
+~60 s of simulated time; each run is recorded to MCAP and streamed as
+telemetry to a subscriber here. Two figures per move: the loop's own (ticks of
+the move / wall time between its first and last tick, ``last_move.wall_s``)
+and end to end (simulated time / wall time from the move command until the
+status the target publishes when the run file is closed). For scale, the
 same loop in-process without Zenoh or recording, and the sim driver alone.
 Goal: >= 200x real time. Also the recorder alone, per sample, with the bulk
 ``/samples`` writer against one protobuf ``SerializeToString`` and one
@@ -162,7 +162,7 @@ def run() -> dict:
                     "shaper": "pickplace",
                 },
             )
-            st = ts.wait_move(f"v{k}", poll_s=0.005)
+            st = ts.wait_move(f"v{k}")
             wall = time.monotonic() - t0
             last = st["last_move"]
             loop_x.append(last["duration_s"] / last["wall_s"])

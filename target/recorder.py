@@ -263,6 +263,11 @@ class Recorder:
         """
         self._put(("finish", bool(complete), str(reason)))
 
+    def set_on_run_end(self, callback: Callable[[], None] | None) -> None:
+        """Call ``callback()`` (from the writer thread) each time a run is closed and listed;
+        replaces the ``on_run_end`` given at construction."""
+        self._on_run_end = callback
+
     def behind(self, limit: int) -> bool:
         """True while more than ``limit`` commands (sample batches, events) wait to be written."""
         return self._queue.qsize() > limit

@@ -23,6 +23,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +69,7 @@ class RecorderProcess:
         self.run_dir = Path(run_dir)
         self._lock = threading.Lock()
         self._sent = 0
+        self._on_run_end: Callable[[], None] | None = None
         self._closed = False
         self._status: dict[str, Any] = {
             "ok": True,
@@ -78,6 +80,10 @@ class RecorderProcess:
             "queue_depth": 0,
             "processed": 0,
         }
+        self._reports = threading.Thread(
+            target=self._read_reports, name="lsctl-recorder-reports", daemon=True
+        )
+        self._reports.start()
 
     def _send(self, item: tuple) -> None:
         with self._lock:
@@ -120,24 +126,44 @@ class RecorderProcess:
         """Close the run (see ``Recorder.finish_run``)."""
         self._send(("finish", bool(complete), str(reason)))
 
+    def set_on_run_end(self, callback: Callable[[], None] | None) -> None:
+        """Call ``callback()`` each time the child reports a run closed and listed
+        (from this object's report thread, within a millisecond or so of the close)."""
+        self._on_run_end = callback
+
+    def _read_reports(self) -> None:
+        """The report thread: keep the last status current; tell of closed runs."""
+        while True:
+            try:
+                report = self._status_q.get(timeout=0.2)
+            except queue.Empty:
+                if self._closed and not self._proc.is_alive():
+                    return
+                continue
+            except (OSError, ValueError, EOFError):
+                return
+            st = self._status
+            before = _runs_ended(st)
+            st.update(report)
+            callback = self._on_run_end
+            if callback is not None and _runs_ended(st) > before:
+                with contextlib.suppress(Exception):  # a failing hook must not stop reports
+                    callback()
+
     def behind(self, limit: int) -> bool:
         """True while more than ``limit`` commands wait to be written (sent to the child
         and not yet handled, plus the child recorder's own queue).
 
-        Cheap while well below ``limit``: the last report bounds the backlog from
-        above (every command the child has handed to its queue since was counted as
-        handled), so the status queue is read only when that bound exceeds ``limit``.
+        The last report bounds the backlog from above (every command the child has
+        handed to its queue since was counted as handled).
         """
         known = self._status
         bound = self._sent - int(known.get("processed", 0)) + int(known.get("child_queue_depth", 0))
-        return bound > limit and self.status()["queue_depth"] > limit
+        return bound > limit
 
     def status(self) -> dict:
         """The child recorder's last reported status; ``queue_depth`` counts commands
         sent but not yet handled by the child, plus the child recorder's own queue."""
-        with contextlib.suppress(queue.Empty, OSError, ValueError):
-            while True:
-                self._status.update(self._status_q.get_nowait())
         out = dict(self._status)
         in_flight = self._sent - int(out.get("processed", 0))
         out["queue_depth"] = int(out.get("child_queue_depth", 0)) + max(0, in_flight)
@@ -163,13 +189,17 @@ class RecorderProcess:
         if self._proc.is_alive():
             self._proc.kill()
             self._proc.join(5)
-        self.status()
+        self._reports.join(5)  # the child's last report read
 
     def __enter__(self) -> RecorderProcess:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _runs_ended(status: dict) -> int:
+    return int(status.get("runs_completed", 0)) + int(status.get("runs_failed", 0))
 
 
 def _grow_pipe(fd: int, size_bytes: int = _PIPE_BYTES) -> None:
@@ -260,6 +290,10 @@ def _child_main(cmd_r, status_q, run_dir: str, fsync: bool, flush_interval_s: fl
             kind = item[0]
             if kind == "close":
                 break
+            # Counted before it is handed over: from here the recorder's queue_depth
+            # (or, for a finish, its writing flag) covers it, so a report from the
+            # writer thread never shows it in neither place.
+            processed += 1
             try:
                 if kind == "samples":
                     rec.write(np.frombuffer(cmd_r.recv_bytes(), dtype=SAMPLE_DTYPE))
@@ -271,7 +305,6 @@ def _child_main(cmd_r, status_q, run_dir: str, fsync: bool, flush_interval_s: fl
                     rec.finish_run(complete=item[1], reason=item[2])
             except Exception as err:  # report, keep serving
                 status_q.put({"ok": False, "error": f"{type(err).__name__}: {err}"})
-            processed += 1
             now = time.monotonic()
             if kind in ("start", "finish") or now - last_report >= _STATUS_PERIOD_S:
                 report()

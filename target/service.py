@@ -193,6 +193,10 @@ class TargetService:
             telemetry_key(self.stage_id), congestion_control=zenoh.CongestionControl.BLOCK
         )
         self._status_pub = s.declare_publisher(status_key(self.stage_id))
+        if self.recorder is not None:
+            # Status at once when a run is closed and listed: a host waiting for the run
+            # learns of it then, not at the next period (or its next poll).
+            self.recorder.set_on_run_end(self._publish_status)
         for verb in self._verbs:
             self._decls.append(
                 s.declare_queryable(cmd_key(self.stage_id, verb), self._handler(verb))
@@ -227,6 +231,8 @@ class TargetService:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=10.0)
+        if self.recorder is not None:
+            self.recorder.set_on_run_end(None)
         for decl in self._decls:
             with contextlib.suppress(Exception):  # closing goes on whatever one says
                 decl.undeclare()
@@ -531,6 +537,16 @@ class TargetService:
     def _batch(self) -> int:
         """Samples per telemetry batch (and recorder write) [count]."""
         return self.cfg.telemetry_batch_virtual if self.loop.virtual else self.cfg.telemetry_batch
+
+    def _publish_status(self) -> None:
+        """Publish status now (any thread; never raises)."""
+        pub = self._status_pub
+        if pub is None:
+            return
+        try:
+            pub.put(encode_json_lenient(self.status()))
+        except Exception as err:
+            self.info["publisher_error"] = f"{type(err).__name__}: {err}"
 
     def _hand_over(self) -> None:
         """Virtual clock, on the loop's thread: publish and record what the loop wrote.

@@ -304,3 +304,29 @@ def test_recorder_as_a_thread_records_the_same(target_factory, tmp_path):
     rec = got[(got["flags"] & REC) != 0]
     samples, *_ = read_run(fetch_run(client, started["run_id"], tmp_path / "th.mcap"))
     assert len(samples) == 200 + 300 and samples.tobytes() == rec.tobytes()
+
+
+@pytest.mark.parametrize("recorder_process", [True, False])
+def test_status_is_published_when_a_run_closes(target_factory, tmp_path, recorder_process):
+    # status_period_s 10: only the publication on a closed run can arrive within the wait.
+    cfg = tmp_path / "target.yaml"
+    cfg.write_text(
+        f"kind: target\nstatus_period_s: 10\nrecorder_process: {str(recorder_process).lower()}\n"
+    )
+    _tp, client = target_factory(extra=["--config", str(cfg)], name=f"pub{int(recorder_process)}")
+    published = client.subscribe_status()
+    time.sleep(1.0)  # past the publisher's first status
+    n_before = len(published)
+    client.call("move", {"move_id": "p1", "position_m": 0.2, "dwell_s": 0.3})
+    deadline = time.monotonic() + 5.0
+    closed = []
+    while not closed and time.monotonic() < deadline:
+        closed = [
+            s
+            for s in published[n_before:]
+            if (s.get("last_move") or {}).get("move_id") == "p1" and not s["run_busy"]
+        ]
+        time.sleep(0.01)
+    assert closed, f"no status with the closed run within 5 s ({len(published) - n_before} seen)"
+    assert closed[0]["last_move"]["state"] == "done"
+    assert closed[0]["recorder"]["runs_completed"] == 1
