@@ -564,7 +564,10 @@ class Loop:
             s.base_true_m,
         )
         self.written = seq + 1
-        self.stats.add((time.perf_counter() - t_start) * 1e6, late_s * 1e6)
+        if self.virtual:
+            self.stats.add_tet((time.perf_counter() - t_start) * 1e6)
+        else:
+            self.stats.add((time.perf_counter() - t_start) * 1e6, late_s * 1e6)
 
     def _advance_move(self, mv: _Move, rel_s: float, ref_m: float) -> None:
         """Move bookkeeping after a healthy tick: watchdog, end of stop, end of move."""

@@ -113,6 +113,13 @@ class TimingStats:
         self.tet.add(tet_us)
         self.lateness.add(late_us)
 
+    def add_tet(self, tet_us: float) -> None:
+        """Count one tick of a virtual clock: its execution time [µs]. Its lateness is
+        0 by definition, and an empty lateness histogram reports what one of zeros
+        would (0.0 for every percentile and the maximum), for half the cost a tick."""
+        self.ticks += 1
+        self.tet.add(tet_us)
+
     def add_overruns(self, n: int) -> None:
         """Count ``n`` ticks that were skipped because the loop was late."""
         self.overruns += n

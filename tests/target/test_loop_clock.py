@@ -54,6 +54,18 @@ def test_timing_summary_shape():
     assert s["tet_us"]["max"] == 12.3
 
 
+def test_virtual_tick_stats_equal_zero_lateness():
+    """add_tet (virtual clock) reports what add(tet, 0.0) does, status for status."""
+    rng = np.random.default_rng(1)
+    tets = rng.gamma(2.0, 3.0, 5000)
+    full, virtual = TimingStats(), TimingStats()
+    for t in tets:
+        full.add(float(t), 0.0)
+        virtual.add_tet(float(t))
+    assert virtual.summary() == full.summary()
+    assert virtual.summary()["lateness_us"] == {"p50": 0.0, "p99": 0.0, "max": 0.0}
+
+
 def test_virtual_clock_advances_one_period_without_waiting():
     clock = VirtualClock(1e-3)
     clock.start()
