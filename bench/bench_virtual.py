@@ -25,7 +25,7 @@ from common.wire import telemetry_key
 __all__ = ["run"]
 
 REPO = Path(__file__).resolve().parents[1]
-MOVES = 3
+MOVES = 5
 VELOCITY_M_S = 1.0 / 56.0  # 56 s ramp + 0.747 s shaper + 3 s dwell: ~60 s simulated
 
 

@@ -65,7 +65,9 @@ def _load_plant(path: Path | None):
     return load_document(Path(path).read_text(), "plant")
 
 
-def _recording(run_dir: Path, fsync: bool, own_process: bool) -> tuple[Any, Any, list[str]]:
+def _recording(
+    run_dir: Path, fsync: bool, own_process: bool, virtual_clock: bool
+) -> tuple[Any, Any, list[str]]:
     """Recorder, run index and the runs recovered at start-up (None if not installed)."""
     try:
         from target.recorder import Recorder
@@ -81,7 +83,7 @@ def _recording(run_dir: Path, fsync: bool, own_process: bool) -> tuple[Any, Any,
     recovered = index.recover_incomplete()
     if own_process:
         lock.close()  # the recorder process takes it
-        return RecorderProcess(run_dir, fsync=fsync), index, recovered
+        return RecorderProcess(run_dir, fsync=fsync, report_thread=virtual_clock), index, recovered
     return _LockedRecorder(Recorder(run_dir, fsync=fsync), lock), index, recovered
 
 
@@ -139,7 +141,7 @@ def run(cfg: TargetConfig, stop: threading.Event | None = None) -> int:
         post_fault_record_s=cfg.post_fault_record_s,
     )
     fsync = cfg.record_fsync if cfg.record_fsync is not None else not cfg.virtual_clock
-    recorder, index, recovered = _recording(run_dir, fsync, cfg.recorder_process)
+    recorder, index, recovered = _recording(run_dir, fsync, cfg.recorder_process, cfg.virtual_clock)
     info = {"recovered_runs": recovered, "driver": cfg.driver}
     service = TargetService(loop, cfg, recorder, index, info)
     # systemd WatchdogSec: pings while the loop's sample count advances (no-op outside systemd)

@@ -268,6 +268,10 @@ class Recorder:
         replaces the ``on_run_end`` given at construction."""
         self._on_run_end = callback
 
+    def poll(self) -> None:
+        """Nothing to take in: the writer thread calls ``on_run_end`` itself (the same
+        call as ``RecorderProcess.poll``)."""
+
     def behind(self, limit: int) -> bool:
         """True while more than ``limit`` commands (sample batches, events) wait to be written."""
         return self._queue.qsize() > limit

@@ -51,9 +51,22 @@ class RecorderProcess:
         Passed to the recorder (fsync at each flush).
     flush_interval_s : float
         Passed to the recorder (longest span of samples held in memory) [s].
+    report_thread : bool
+        Read the child's reports (status, closed runs) on a thread of their own, as
+        they come (the virtual clock: a run closed is told within a millisecond).
+        False (real time): they are read by whoever asks for :meth:`status` or
+        :meth:`behind` (the publisher, in its quiet window after a tick), so no
+        thread of this process takes the GIL at a moment of the child's choosing.
     """
 
-    def __init__(self, run_dir: Path, *, fsync: bool = True, flush_interval_s: float = 1.0):
+    def __init__(
+        self,
+        run_dir: Path,
+        *,
+        fsync: bool = True,
+        flush_interval_s: float = 1.0,
+        report_thread: bool = False,
+    ):
         ctx = multiprocessing.get_context("spawn")  # never fork a process with Zenoh in it
         cmd_r, self._cmd = ctx.Pipe(duplex=False)
         _grow_pipe(self._cmd.fileno())
@@ -80,10 +93,12 @@ class RecorderProcess:
             "queue_depth": 0,
             "processed": 0,
         }
-        self._reports = threading.Thread(
-            target=self._read_reports, name="lsctl-recorder-reports", daemon=True
-        )
-        self._reports.start()
+        self._reports: threading.Thread | None = None
+        if report_thread:
+            self._reports = threading.Thread(
+                target=self._read_reports, name="lsctl-recorder-reports", daemon=True
+            )
+            self._reports.start()
 
     def _send(self, item: tuple) -> None:
         with self._lock:
@@ -127,12 +142,22 @@ class RecorderProcess:
         self._send(("finish", bool(complete), str(reason)))
 
     def set_on_run_end(self, callback: Callable[[], None] | None) -> None:
-        """Call ``callback()`` each time the child reports a run closed and listed
-        (from this object's report thread, within a millisecond or so of the close)."""
+        """Call ``callback()`` each time the child reports a run closed and listed (from
+        the report thread, or from the thread that read the report: see ``report_thread``)."""
         self._on_run_end = callback
 
+    def _take(self, report: dict) -> None:
+        """Keep a report of the child; tell of a run closed since the last one."""
+        st = self._status
+        before = _runs_ended(st)
+        st.update(report)
+        callback = self._on_run_end
+        if callback is not None and _runs_ended(st) > before:
+            with contextlib.suppress(Exception):  # a failing hook must not stop reports
+                callback()
+
     def _read_reports(self) -> None:
-        """The report thread: keep the last status current; tell of closed runs."""
+        """The report thread: take each report as it comes."""
         while True:
             try:
                 report = self._status_q.get(timeout=0.2)
@@ -142,28 +167,42 @@ class RecorderProcess:
                 continue
             except (OSError, ValueError, EOFError):
                 return
-            st = self._status
-            before = _runs_ended(st)
-            st.update(report)
-            callback = self._on_run_end
-            if callback is not None and _runs_ended(st) > before:
-                with contextlib.suppress(Exception):  # a failing hook must not stop reports
-                    callback()
+            self._take(report)
+
+    def poll(self) -> None:
+        """Take the child's reports that came since the last call (without a report
+        thread; the publisher calls this every ``telemetry_period_s``)."""
+        self._take_waiting()
+
+    def _take_waiting(self) -> None:
+        """Without a report thread: take the reports that came since the last call."""
+        if self._reports is not None:
+            return
+        with contextlib.suppress(queue.Empty, OSError, ValueError):
+            while True:
+                self._take(self._status_q.get_nowait())
 
     def behind(self, limit: int) -> bool:
         """True while more than ``limit`` commands wait to be written (sent to the child
         and not yet handled, plus the child recorder's own queue).
 
-        The last report bounds the backlog from above (every command the child has
-        handed to its queue since was counted as handled).
+        Cheap while well below ``limit``: the last report bounds the backlog from
+        above (every command the child has handed to its queue since was counted as
+        handled), and reports waiting are read only when that bound exceeds ``limit``.
         """
+        if self._backlog_bound() <= limit:
+            return False
+        self._take_waiting()
+        return self._backlog_bound() > limit
+
+    def _backlog_bound(self) -> int:
         known = self._status
-        bound = self._sent - int(known.get("processed", 0)) + int(known.get("child_queue_depth", 0))
-        return bound > limit
+        return self._sent - int(known.get("processed", 0)) + int(known.get("child_queue_depth", 0))
 
     def status(self) -> dict:
         """The child recorder's last reported status; ``queue_depth`` counts commands
         sent but not yet handled by the child, plus the child recorder's own queue."""
+        self._take_waiting()
         out = dict(self._status)
         in_flight = self._sent - int(out.get("processed", 0))
         out["queue_depth"] = int(out.get("child_queue_depth", 0)) + max(0, in_flight)
@@ -189,7 +228,10 @@ class RecorderProcess:
         if self._proc.is_alive():
             self._proc.kill()
             self._proc.join(5)
-        self._reports.join(5)  # the child's last report read
+        if self._reports is not None:
+            self._reports.join(5)  # the child's last report read
+        else:
+            self.status()
 
     def __enter__(self) -> RecorderProcess:
         return self

@@ -570,6 +570,8 @@ class TargetService:
                 with self._drain_lock:
                     self._wait_for_recorder()
                     self._drain()
+                if self.recorder is not None:
+                    self.recorder.poll()  # a closed run's status goes out now
                 now = time.monotonic()
                 if now >= next_status:
                     next_status = now + self.cfg.status_period_s

@@ -347,13 +347,17 @@ def test_a_full_queue_drops_batches_and_counts_them_never_blocks(tmp_path):
     assert len(seq) == status["samples_written"] and (np.diff(seq.astype(np.int64)) > 0).all()
 
 
-def test_recorder_process_round_trip_and_backlog(tmp_path):
+@pytest.mark.parametrize("report_thread", [False, True])
+def test_recorder_process_round_trip_and_backlog(tmp_path, report_thread):
     """The child gets sample bytes as they are in memory (send_bytes, no pickling):
-    the file holds them bit-exact, and behind() sees the backlog drain to nothing."""
+    the file holds them bit-exact, behind() sees the backlog drain to nothing, and
+    the closed run is told once, with or without the report thread."""
     from target.recorder_proc import RecorderProcess
 
     samples = make_samples(20_000)
-    with RecorderProcess(tmp_path, fsync=False) as rp:
+    ended = []
+    with RecorderProcess(tmp_path, fsync=False, report_thread=report_thread) as rp:
+        rp.set_on_run_end(lambda: ended.append(rp.status()["writing"]))
         assert not rp.behind(10**6)  # far below: answered from the last report
         rp.start_run("r-child", METADATA, time_origin_ns=1_700_000_000_000_000_000)
         for i in range(0, len(samples), 1000):
@@ -367,6 +371,8 @@ def test_recorder_process_round_trip_and_backlog(tmp_path):
         status = rp.status()
         assert status["ok"] and status["queue_depth"] == 0, status
         assert status["samples_written"] == len(samples)
+        rp.poll()
+        assert ended == [False]
     run = load_mcap(tmp_path / "r-child.mcap")
     for name in SAMPLE_FIELDS:
         np.testing.assert_array_equal(

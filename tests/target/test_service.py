@@ -306,14 +306,19 @@ def test_recorder_as_a_thread_records_the_same(target_factory, tmp_path):
     assert len(samples) == 200 + 300 and samples.tobytes() == rec.tobytes()
 
 
-@pytest.mark.parametrize("recorder_process", [True, False])
-def test_status_is_published_when_a_run_closes(target_factory, tmp_path, recorder_process):
+@pytest.mark.parametrize(
+    ("recorder_process", "virtual"), [(True, True), (False, True), (True, False)]
+)
+def test_status_is_published_when_a_run_closes(target_factory, tmp_path, recorder_process, virtual):
     # status_period_s 10: only the publication on a closed run can arrive within the wait.
+    # Recorder process: its report thread (virtual clock) or the publisher's poll (real
+    # time); in process: the recorder's writer thread.
     cfg = tmp_path / "target.yaml"
     cfg.write_text(
         f"kind: target\nstatus_period_s: 10\nrecorder_process: {str(recorder_process).lower()}\n"
     )
-    _tp, client = target_factory(extra=["--config", str(cfg)], name=f"pub{int(recorder_process)}")
+    name = f"pub{int(recorder_process)}{int(virtual)}"
+    _tp, client = target_factory(virtual=virtual, extra=["--config", str(cfg)], name=name)
     published = client.subscribe_status()
     time.sleep(1.0)  # past the publisher's first status
     n_before = len(published)
