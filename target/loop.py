@@ -50,6 +50,9 @@ __all__ = ["Active", "Loop", "MoveStart"]
 # (State.ACTIVE) costs ~65 ns, a module global ~10 ns.
 _ACTIVE = State.ACTIVE
 _FAULT = State.FAULT
+# Virtual clock: the TET of every 16th tick goes into the statistics (counting one
+# costs ~0.25 µs, 7 % of a tick there); every tick is counted.
+_VIRTUAL_TET_EVERY_MASK = 15
 _F_MOVING = FLAG_BITS["moving"]
 _F_SHAPED = FLAG_BITS["shaped"]
 _F_SAT = FLAG_BITS["saturated"]
@@ -564,10 +567,13 @@ class Loop:
             s.base_true_m,
         )
         self.written = seq + 1
-        if self.virtual:
-            self.stats.add_tet((time.perf_counter() - t_start) * 1e6)
+        stats = self.stats
+        if not self.virtual:
+            stats.add((time.perf_counter() - t_start) * 1e6, late_s * 1e6)
+        elif seq & _VIRTUAL_TET_EVERY_MASK:
+            stats.ticks += 1
         else:
-            self.stats.add((time.perf_counter() - t_start) * 1e6, late_s * 1e6)
+            stats.add_tet((time.perf_counter() - t_start) * 1e6)
 
     def _advance_move(self, mv: _Move, rel_s: float, ref_m: float) -> None:
         """Move bookkeeping after a healthy tick: watchdog, end of stop, end of move."""

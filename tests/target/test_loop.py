@@ -130,6 +130,16 @@ def test_virtual_clock_stands_still_while_idle(sim_loop):
         th.join(5)
 
 
+def test_virtual_clock_counts_every_tick_and_times_every_16th(sim_loop):
+    loop = sim_loop()
+    run_ticks(loop, 1000)
+    st = loop.status()["timing"]
+    assert st["ticks"] == 1000 and st["overruns"] == 0
+    assert loop.stats.tet.count == 1000 // 16 + 1  # seq 0, 16, ..., 992
+    assert st["tet_us"]["max"] > 0.0
+    assert st["lateness_us"] == {"p50": 0.0, "p99": 0.0, "max": 0.0}
+
+
 def _run_seed_on_fresh_target(tmp_path, name):
     import zenoh
 
