@@ -659,7 +659,7 @@ class Loop:
             for _ in range(ahead):
                 wait_next()
                 tick(0.0)
-                if self.move is None and not self.recording:
+                if self.move is None and not self.recording:  # not busy(), inline
                     break
 
     def shutdown(self) -> None:

@@ -519,7 +519,7 @@ class Recorder:
                 "stage_id": run.metadata.get("stage_id", ""),
                 "created_s": run.created_s,
             }
-            write_index_entry(self.run_dir, entry)
+            write_index_entry(self.run_dir, entry, fsync=self._fsync)
 
 
 def write_index_entry(run_dir: Path, entry: dict, *, fsync: bool = True) -> Path:

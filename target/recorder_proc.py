@@ -247,7 +247,7 @@ def _runs_ended(status: dict) -> int:
 def _grow_pipe(fd: int, size_bytes: int = _PIPE_BYTES) -> None:
     """Make the command pipe hold ``size_bytes`` (Linux ``F_SETPIPE_SZ``; best effort).
 
-    The default 64 KiB is less than one virtual-clock batch (1000 samples, 104 kB):
+    The default 64 KiB is less than one virtual-clock batch (1000 samples, 92 kB):
     the sender would block whenever the child is not reading at that instant.
     """
     import fcntl

@@ -548,16 +548,21 @@ class TargetService:
         except Exception as err:
             self.info["publisher_error"] = f"{type(err).__name__}: {err}"
 
+    def _forward(self) -> None:
+        """Publish and record what the loop wrote (the publisher, or on the virtual clock
+        the loop's thread too: one at a time)."""
+        with self._drain_lock:
+            self._wait_for_recorder()
+            self._drain()
+
     def _hand_over(self) -> None:
-        """Virtual clock, on the loop's thread: publish and record what the loop wrote.
+        """Virtual clock, on the loop's thread: :meth:`_forward`.
 
         Never raises into the loop: an error is reported in status (``publisher_error``)
         and the loop tries again after ``telemetry_period_s``.
         """
         try:
-            with self._drain_lock:
-                self._wait_for_recorder()
-                self._drain()
+            self._forward()
         except Exception as err:
             self.info["publisher_error"] = f"{type(err).__name__}: {err}"
             time.sleep(self.cfg.telemetry_period_s)
@@ -567,9 +572,7 @@ class TargetService:
         period = self.cfg.telemetry_period_s
         while not self._stop.wait(self._wait_s(period)):
             try:
-                with self._drain_lock:
-                    self._wait_for_recorder()
-                    self._drain()
+                self._forward()
                 if self.recorder is not None:
                     self.recorder.poll()  # a closed run's status goes out now
                 now = time.monotonic()
@@ -578,18 +581,18 @@ class TargetService:
                     self._status_pub.put(encode_json_lenient(self.status()))
             except Exception as err:  # keep publishing; report in status
                 self.info["publisher_error"] = f"{type(err).__name__}: {err}"
-        # Final drain after the loop stopped: the last samples and the run's end.
+        # Final drain after the loop stopped: the last samples and the run's end
+        # (stopping: nothing waits for the recorder).
         try:
-            with self._drain_lock:
-                self._drain()
+            self._forward()
             self._status_pub.put(encode_json_lenient(self.status()))
         except Exception as err:
             self.info["publisher_error"] = f"{type(err).__name__}: {err}"
 
     def _wait_for_recorder(self) -> None:
         """Virtual clock only: hold off while the recorder is far behind, so that the
-        loop (which waits for this thread through the ring) never outruns the
-        recorder's queue and a simulated run is never recorded with gaps."""
+        loop (which hands its batches over through here) never outruns the recorder's
+        queue and a simulated run is never recorded with gaps."""
         if not self.loop.virtual or self.recorder is None:
             return
         high = max(4, _REC_HIGH_SAMPLES // self._batch())
