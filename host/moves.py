@@ -166,6 +166,20 @@ class MoveTracker:
         rec = self.moves.get(move_id)
         if rec is None:
             raise NotFoundError(f"move {move_id!r} is unknown to this host", field="id")
+        return self._with_store(rec)
+
+    def all(self) -> list[MoveRecord]:
+        """Every move kept, oldest first."""
+        return [self._with_store(rec) for rec in list(self.moves.values())]
+
+    def _with_store(self, rec: MoveRecord) -> MoveRecord:
+        """``rec`` with ``run_stored`` as the run store has it: a run pulled by a sync is
+        listed in ``/runs`` before the sync has gone through the moves."""
+        if rec.run_id and not rec.run_stored and self.runs.has(rec.run_id):
+            rec.run_stored = True
+            rec.run_error = ""
+            if rec.state in _TERMINAL:
+                self._save(rec)
         return rec
 
     async def start(self, req: MoveRequest) -> MoveRecord:

@@ -33,7 +33,7 @@ async def start_move(body: MoveRequest, _auth: AuthDep, moves: MovesDep) -> Move
 @router.get("", response_model=list[MoveOut])
 async def list_moves(moves: MovesDep) -> list[MoveOut]:
     """Moves this host started since it started, oldest first."""
-    return [MoveOut(**r.to_dict()) for r in moves.moves.values()]
+    return [MoveOut(**r.to_dict()) for r in moves.all()]
 
 
 @router.get("/{move_id}", response_model=MoveOut, responses=_ERRORS)
