@@ -61,6 +61,10 @@ SEED_LOADS_KG = {
     "fully loaded": 1.481 + 0.289 + 0.291 + 0.538,
 }
 
+_METHODS = ("seed", "auto")
+#: Largest initial tip displacement [m]: twice the seed's 10.1 cm unshaped baseline.
+_MAX_PLUCK_M = 0.2
+
 #: Table 3 of the seed: measured (f_d [Hz], ζ) of the unloaded and fully loaded tip.
 SEED_TABLE3_MODES = ((2.500, 0.0178), (1.829, 0.0582))
 
@@ -83,7 +87,18 @@ class TuneConfig:
         The verification ramp: from the start position by ``distance_m`` at
         ``velocity_m_s`` (the seed: 1 m in 1 s).
     pluck_m : float
-        Initial tip displacement of the free responses [m].
+        Initial tip displacement of the free responses [m]. The default, 5 cm, is of
+        the order of a move's residual vibration (the seed's unshaped baseline:
+        10.1 cm): with track friction the decay depends on the amplitude, and a
+        1 cm pluck barely moves the base.
+    mode_regime : {"first", "primary"}
+        Which decay regime of each free response the shaper is designed for.
+        ``first``: the one the response starts in (while the base still moves,
+        where two were found; the seed's Figure 8), which is the regime a move's
+        residual vibration starts in and where its largest deflection, the
+        vibration metric, falls. ``primary``: the one with the most cycles
+        (usually the base held by stiction, only the spring's own damping).
+        One regime found: both are it.
     free_response_s : float
         Recording length of a free response [s].
     dwell_s : float
@@ -109,7 +124,8 @@ class TuneConfig:
     )
     distance_m: float = 1.0
     velocity_m_s: float = 1.0
-    pluck_m: float = 0.01
+    pluck_m: float = 0.05
+    mode_regime: str = "first"
     free_response_s: float = 8.0
     dwell_s: float = 3.0
     method: str = "seed"
@@ -117,6 +133,23 @@ class TuneConfig:
     sysid: bool = True
     shaper_name: str = "tuned"
     controller: dict[str, Any] = field(default_factory=lambda: dict(SEED_CONTROLLER))
+
+    def __post_init__(self) -> None:
+        if self.method not in _METHODS:
+            raise ValidationError(
+                f"method {self.method!r} is not one of {', '.join(_METHODS)}", field="method"
+            )
+        from pipelines.free_response import DESIGN_REGIMES
+
+        if self.mode_regime not in DESIGN_REGIMES:
+            raise ValidationError(
+                f"mode_regime {self.mode_regime!r} is not one of {', '.join(DESIGN_REGIMES)}",
+                field="mode_regime",
+            )
+        if not 0.0 < self.pluck_m <= _MAX_PLUCK_M:
+            raise ValidationError(
+                f"pluck_m {self.pluck_m} m is outside (0, {_MAX_PLUCK_M}] m", field="pluck_m"
+            )
 
 
 @dataclass
@@ -213,7 +246,7 @@ class _Session:
 
 def _measure_modes(s: _Session) -> list[dict[str, Any]]:
     """Free responses at each ``mode_loads_kg``: f_d, ζ per load."""
-    from pipelines.free_response import analyze_free_response
+    from pipelines.free_response import analyze_free_response, design_regime
     from pipelines.io import load_run
 
     modes = []
@@ -231,20 +264,30 @@ def _measure_modes(s: _Session) -> list[dict[str, Any]]:
         )
         df, _meta, _events = load_run(rec["path"])
         result = analyze_free_response(df)
+        regime = design_regime(result, s.cfg.mode_regime)
         modes.append(
             {
                 "tip_mass_kg": mass,
-                "damped_freq_hz": result["damped_freq_hz"],
-                "zeta": result["zeta"],
+                "damped_freq_hz": regime["damped_freq_hz"],
+                "zeta": regime["zeta"],
+                "regime": regime["name"],
                 "run_id": rec["run_id"],
                 "regimes": [
-                    {k: r.get(k) for k in ("name", "damped_freq_hz", "zeta")}
+                    {k: r.get(k) for k in ("name", "damped_freq_hz", "zeta", "n_cycles")}
                     for r in result.get("regimes", [])
                 ],
             }
         )
-        s.say(f"  f_d {result['damped_freq_hz']:.3f} Hz, zeta {result['zeta']:.4f}")
+        described = "; ".join(_describe_regime(r) for r in result["regimes"])
+        s.say(f"  {described} -> design for {regime['name']}")
     return modes
+
+
+def _describe_regime(regime: dict[str, Any]) -> str:
+    f_hz, zeta = regime.get("damped_freq_hz"), regime.get("zeta")
+    f_txt = f"{f_hz:.3f} Hz" if f_hz is not None else "n/a"
+    z_txt = f"{zeta:.4f}" if zeta is not None else "n/a"
+    return f"{regime.get('name', '?')}: f_d {f_txt}, zeta {z_txt}"
 
 
 def _design(cfg: TuneConfig, modes: list[dict[str, Any]]) -> tuple[ShaperFile, str]:

@@ -19,10 +19,21 @@ from pipelines.design_shaper import MeasuredMode
 from pipelines.filters import DEFAULT_CUTOFF_HZ, lowpass, sample_rate_from_time
 from pipelines.fit import fit_regimes
 
-__all__ = ["FREE_RESPONSE_COLUMNS", "analyze_free_response", "measured_mode", "modes_from_run"]
+__all__ = [
+    "DESIGN_REGIMES",
+    "FREE_RESPONSE_COLUMNS",
+    "analyze_free_response",
+    "check_design_regime",
+    "design_regime",
+    "measured_mode",
+    "modes_from_run",
+]
 
 #: Columns a free response may be read from, in order of preference.
 FREE_RESPONSE_COLUMNS = ("accel_v", "tip_m")
+
+#: Which decay regime of a free response shaper design reads (:func:`design_regime`).
+DESIGN_REGIMES = ("first", "primary")
 
 
 def _finite(df: pd.DataFrame, name: str) -> np.ndarray | None:
@@ -105,29 +116,85 @@ def analyze_free_response(
     return out
 
 
-def measured_mode(result: dict, source: str = "", min_freq_tol: float = 0.02) -> MeasuredMode:
+def check_design_regime(which: str) -> None:
+    """Raise :class:`ValidationError` unless ``which`` is one of :data:`DESIGN_REGIMES`."""
+    if which not in DESIGN_REGIMES:
+        raise ValidationError(
+            f"regime {which!r} is not one of {', '.join(DESIGN_REGIMES)}", field="regime"
+        )
+
+
+def design_regime(result: dict, which: str = "first") -> dict:
+    """The decay regime of a free response a shaper is designed for.
+
+    With track friction a free response decays in two regimes (the seed's
+    Figure 8): faster while the base still moves and the track damps the tip,
+    then only the spring's own damping once stiction holds the base.
+
+    Parameters
+    ----------
+    result : dict
+        :func:`analyze_free_response`'s result.
+    which : {"first", "primary"}
+        ``first``: the regime the response starts in. That is the regime a move's
+        residual vibration starts in, while the base settles under the controller,
+        and its largest deflection (the vibration metric) falls in it; measure it
+        with a displacement of the order of a move's residual. ``primary``: the
+        one with the most cycles (usually the base held by stiction). With one
+        regime both are it.
+
+    Returns
+    -------
+    dict
+        The regime: ``name``, ``damped_freq_hz`` [Hz], ``zeta`` [-], ``fit``, ...
+
+    Raises
+    ------
+    ValidationError
+        ``which`` is neither, or the regime has no finite f_d and ζ.
+    """
+    check_design_regime(which)
+    regimes = result.get("regimes") or []
+    if not regimes:
+        raise ValidationError("the free response has no decay regime", field="regime")
+    chosen = regimes[0] if which == "first" else regimes[result.get("primary_regime", 0)]
+    f_hz, zeta = chosen.get("damped_freq_hz"), chosen.get("zeta")
+    if f_hz is None or zeta is None or not (math.isfinite(f_hz) and math.isfinite(zeta)):
+        raise ValidationError(
+            f"the free response's {chosen.get('name', which)} regime gave no frequency and damping",
+            field="damped_freq_hz",
+        )
+    return chosen
+
+
+def measured_mode(
+    result: dict, source: str = "", min_freq_tol: float = 0.02, regime: str = "first"
+) -> MeasuredMode:
     """The mode shaper design takes from :func:`analyze_free_response`'s result.
 
-    f_d and ζ of the primary regime (the decrement's); the frequency uncertainty is
-    three times the fit's 1-σ, or the spread of the cycle periods, at least
+    f_d and ζ of the :func:`design_regime` ``regime``; the frequency uncertainty
+    is three times its fit's 1-σ, or the spread of the cycle periods, at least
     ``min_freq_tol``.
     """
-    fd, zeta = result["damped_freq_hz"], result["zeta"]
-    if fd is None or zeta is None or not math.isfinite(fd):
-        raise ValidationError("the free response gave no frequency", field="damped_freq_hz")
+    chosen = design_regime(result, regime)
+    fd, zeta = float(chosen["damped_freq_hz"]), float(chosen["zeta"])
     tol = min_freq_tol
-    fit = result.get("fit")
+    fit = chosen.get("fit")
     if fit and fit.get("damped_freq_hz_std"):
         tol = max(tol, 3 * fit["damped_freq_hz_std"] / fd)
-    return MeasuredMode(float(fd), float(max(zeta, 0.0)), float(min(tol, 0.4)), source)
+    return MeasuredMode(fd, max(zeta, 0.0), float(min(tol, 0.4)), source)
 
 
 def modes_from_run(
-    df: pd.DataFrame, source: str = "", *, cutoff_hz: float | None = DEFAULT_CUTOFF_HZ
+    df: pd.DataFrame,
+    source: str = "",
+    *,
+    cutoff_hz: float | None = DEFAULT_CUTOFF_HZ,
+    regime: str = "first",
 ) -> list[MeasuredMode]:
     """The modes a run identifies, for shaper design.
 
-    A free response gives one mode (:func:`measured_mode`); a run without one (a
+    A free response gives one mode (:func:`measured_mode` of its ``regime``); a run without one (a
     chirp) gives the resonance peaks of its frequency response from the reference
     to the tip (:func:`pipelines.freqresp.pick_modes`, ±5 % uncertainty: a peak
     of a closed-loop response is only near the mode).
@@ -137,8 +204,11 @@ def modes_from_run(
     ValidationError
         Neither a free response nor a usable frequency response.
     """
+    check_design_regime(regime)
     try:
-        return [measured_mode(analyze_free_response(df, cutoff_hz=cutoff_hz), source)]
+        return [
+            measured_mode(analyze_free_response(df, cutoff_hz=cutoff_hz), source, regime=regime)
+        ]
     except ValidationError as free_err:
         from pipelines.freqresp import frequency_response, pick_modes
 

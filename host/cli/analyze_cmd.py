@@ -155,6 +155,14 @@ def design_shaper_cmd(
         float, typer.Option("--v-tol", help="Tolerable residual vibration [-].")
     ] = 0.05,
     cutoff_hz: Annotated[float, typer.Option("--cutoff-hz", help="Low-pass [Hz].")] = 20.0,
+    regime: Annotated[
+        str,
+        typer.Option(
+            "--regime",
+            help="Free-response decay regime to design for: first (the base still moves) "
+            "or primary (most cycles).",
+        ),
+    ] = "first",
     as_json: JsonOpt = False,
 ) -> None:
     """Design a shaper from the modes measured in one or several runs (free responses;
@@ -170,7 +178,9 @@ def design_shaper_cmd(
         per_run = []
         for path in runs:
             loaded = load_any(path)
-            per_run.append(modes_from_run(loaded.samples, loaded.run_id, cutoff_hz=cutoff_hz))
+            per_run.append(
+                modes_from_run(loaded.samples, loaded.run_id, cutoff_hz=cutoff_hz, regime=regime)
+            )
         measured = [m for modes in per_run for m in modes]
         design = design_shaper_from_modes(
             per_run, name=name, v_tol=v_tol, sources=[m[0].source for m in per_run]

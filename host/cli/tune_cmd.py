@@ -25,6 +25,17 @@ def tune_cmd(
         ),
     ] = None,
     method: Annotated[str, typer.Option("--method", help="seed (ZV⊗ZVD) or auto.")] = "seed",
+    pluck: Annotated[
+        float,
+        typer.Option("--pluck", help="Initial tip displacement of the free responses [m]."),
+    ] = 0.05,
+    mode_regime: Annotated[
+        str,
+        typer.Option(
+            "--mode-regime",
+            help="Decay regime to design for: first (base still moving) or primary (most cycles).",
+        ),
+    ] = "first",
     table3: Annotated[
         bool, typer.Option("--table3", help="Skip the free responses; use the seed's Table 3.")
     ] = False,
@@ -34,11 +45,17 @@ def tune_cmd(
     from host.client import HostClient
     from host.tune import TuneConfig, tune
 
-    cfg = TuneConfig(out_dir=out, target=target, method=method, measure_modes=not table3)
-    if load:
-        cfg.verify_loads_kg = tuple(load)
-
     def go() -> dict:
+        cfg = TuneConfig(
+            out_dir=out,
+            target=target,
+            method=method,
+            measure_modes=not table3,
+            pluck_m=pluck,
+            mode_regime=mode_regime,
+        )
+        if load:
+            cfg.verify_loads_kg = tuple(load)
         with HostClient(host) as client:
             return tune(client, cfg, lambda line: typer.echo(line, err=as_json)).table()
 

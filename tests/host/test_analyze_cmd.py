@@ -92,6 +92,24 @@ def test_design_shaper_json_and_yaml(tmp_path):
     assert doc.name == "pp" and len(doc.modes) == 2
 
 
+def test_design_shaper_reads_the_chosen_regime(tmp_path):
+    # a free response whose decay switches from zeta 0.06 (base moving) to 0.0178
+    # (base held) at 1.6 s, as the seed's Figure 8; --regime picks which one
+    t, x, base = free_response(np.random.default_rng(3), damped_freq_hz=1.829)
+    csv = tmp_path / "loaded.csv"
+    pd.DataFrame({"t_s": t, "accel_v": x, "base_m": base}).to_csv(csv, index=False)
+    zeta = {}
+    for regime in ("first", "primary"):
+        out = _json(["analyze", "design-shaper", csv, "--regime", regime, "--json"])
+        (mode,) = out["measured_modes"]
+        assert_allclose(mode["damped_freq_hz"], 1.829, rtol=0.02)
+        zeta[regime] = mode["zeta"]
+    assert_allclose(zeta["first"], 0.06, rtol=0.25)
+    assert_allclose(zeta["primary"], 0.0178, rtol=0.25)
+    bad = runner.invoke(app, ["analyze", "design-shaper", str(csv), "--regime", "last"])
+    assert bad.exit_code == 2 and "regime 'last' is not one of first, primary" in bad.output
+
+
 def test_report_json(tmp_path):
     t = np.arange(0, 5, 1e-3)
     ref = np.clip(t - 0.5, 0, 1)

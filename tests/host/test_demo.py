@@ -2,8 +2,10 @@
 
 Runs the real console script: a simulated target process and a uvicorn host
 process on loopback, the tune procedure over HTTP, the pipeline's analysis.
-The bar is the issue's: every load's shaped residual vibration is at most 10 %
-of its unshaped one (the seed's hardware result was at least 94 % removed).
+The bar is the issue's (every load's shaped residual vibration at most 10 % of
+its unshaped one) and the seed's hardware result: "the shaper removed at least
+94% of vibration for all loading conditions". The virtual clock makes the run
+deterministic, so the figures do not vary from run to run.
 """
 
 from __future__ import annotations
@@ -32,12 +34,13 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, Path]:
     return json.loads(proc.stdout), out
 
 
-def test_every_load_keeps_at_most_ten_percent_of_its_vibration(demo):
+def test_every_load_loses_at_least_94_percent_of_its_vibration(demo):
     table, _ = demo
     assert len(table["loads"]) >= 3  # unloaded and at least two loads
     for row in table["loads"]:
         assert row["unshaped_vibration_m"] > 0.02, row  # the seed's baseline was 10.1 cm
         assert row["shaped_vibration_m"] <= 0.10 * row["unshaped_vibration_m"], row
+        assert row["reduction_pct"] >= 94.0, row  # the seed's "at least 94%"
         assert row["reduction_pct"] == pytest.approx(
             100 * (1 - row["shaped_vibration_m"] / row["unshaped_vibration_m"])
         )
@@ -66,6 +69,8 @@ def test_measured_modes_are_near_the_seeds_table3(demo):
     unloaded, loaded = table["modes"][0], table["modes"][-1]
     assert unloaded["damped_freq_hz"] == pytest.approx(2.5, rel=0.05)
     assert loaded["damped_freq_hz"] == pytest.approx(1.829, rel=0.05)
+    # designed for the decay while the base still moves (host/tune.py, mode_regime)
+    assert [m["regime"] for m in table["modes"]] == ["base_moving", "base_moving"]
 
 
 def test_report_directory_has_runs_reports_and_index(demo):

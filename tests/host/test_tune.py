@@ -1,0 +1,179 @@
+"""Which decay regime of a free response a shaper is designed for (``host.tune``,
+``pipelines.free_response.design_regime``, ``lsctl analyze design-shaper``).
+
+References: the seed's "Closed-Loop Natural Frequency and Damping Ratio" (free
+response to an initial tip displacement with the PD running; Figure 8: a faster
+decay while the base still moves, then only the spring's damping after about
+three cycles), its Table 3 (unloaded 2.500 Hz / 0.0178, fully loaded 1.829 Hz /
+0.0582) and its result: "the shaper removed at least 94% of vibration for all
+loading conditions". The plant is the simulated stage in-process (``SimPlant``),
+the analysis the pipeline's; the ZV and ZVD amplitudes are the closed forms
+(Singhose), independent of common.shapers.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from common.errors import ValidationError
+from host.cli.main import app
+from host.tune import SEED_LOADS_KG, TuneConfig
+from pipelines.free_response import analyze_free_response, design_regime, modes_from_run
+from target.sim_plant import SimPlant
+
+UNLOADED_KG = SEED_LOADS_KG["unloaded"]
+LOADED_KG = SEED_LOADS_KG["fully loaded"]
+
+
+def _pd_run(plant: SimPlant, ref, n: int) -> dict[str, np.ndarray]:
+    """The seed's C(z) = 2750 (z − 0.95)/z on the encoder, saturated at ±10 V."""
+    out = {k: np.empty(n) for k in ("tip", "enc", "accel")}
+    e_prev = 0.0
+    for k in range(n):
+        e = ref(k * plant.dt_s) - plant.base_m
+        u = max(-10.0, min(10.0, 2750.0 * e - 2612.5 * e_prev))
+        e_prev = e
+        out["tip"][k] = plant.tip_m
+        out["enc"][k] = plant.base_m
+        out["accel"][k] = plant.accel_v
+        plant.step(u)
+    return out
+
+
+def _free_response(tip_mass_kg: float, pluck_m: float) -> dict:
+    plant = SimPlant()
+    plant.set_tip_mass(tip_mass_kg)
+    plant.displace_tip(pluck_m)
+    r = _pd_run(plant, lambda t: 0.0, 8000)
+    df = pd.DataFrame({"t_s": np.arange(8000) * 1e-3, "accel_v": r["accel"], "base_m": r["enc"]})
+    return analyze_free_response(df)
+
+
+def _zv(f_hz: float, zeta: float) -> list[tuple[float, float]]:
+    k = math.exp(-zeta * math.pi / math.sqrt(1 - zeta * zeta))
+    return [(0.0, 1 / (1 + k)), (0.5 / f_hz, k / (1 + k))]
+
+
+def _zvd(f_hz: float, zeta: float) -> list[tuple[float, float]]:
+    k = math.exp(-zeta * math.pi / math.sqrt(1 - zeta * zeta))
+    d = (1 + k) ** 2
+    return [(0.0, 1 / d), (0.5 / f_hz, 2 * k / d), (1 / f_hz, k * k / d)]
+
+
+def _reduction(tip_mass_kg: float, zv: tuple[float, float], zvd: tuple[float, float]) -> float:
+    """1 − shaped / unshaped residual vibration of the seed's 1 m in 1 s ramp (ground truth)."""
+    imp = [(t1 + t2, a1 * a2) for t1, a1 in _zv(*zv) for t2, a2 in _zvd(*zvd)]
+
+    def ramp(t_s: float) -> float:
+        return min(max(t_s, 0.0), 1.0)
+
+    vib = []
+    for ref, t_end_s in (
+        (lambda t: sum(a * ramp(t - ti) for ti, a in imp), 1.0 + imp[-1][0]),
+        (ramp, 1.0),
+    ):
+        plant = SimPlant()
+        plant.set_tip_mass(tip_mass_kg)
+        r = _pd_run(plant, ref, 7000)
+        vib.append(np.max(np.abs(r["tip"][round(t_end_s * 1000) :] - 1.0)))
+    return 1.0 - vib[0] / vib[1]
+
+
+@pytest.fixture(scope="module")
+def plucked() -> dict[tuple[float, float], dict]:
+    return {(m, p): _free_response(m, p) for m in (UNLOADED_KG, LOADED_KG) for p in (0.01, 0.05)}
+
+
+def test_a_large_pluck_shows_the_seeds_two_regimes(plucked):
+    # Figure 8: faster decay while the base moves, then the spring's own damping
+    for mass in (UNLOADED_KG, LOADED_KG):
+        result = plucked[(mass, 0.05)]
+        first, primary = design_regime(result, "first"), design_regime(result, "primary")
+        assert (first["name"], primary["name"]) == ("base_moving", "base_stopped")
+        assert first["zeta"] > 2.5 * primary["zeta"]
+    # Table 3: the unloaded spring-only regime is the lab's 0.0178; the loaded first
+    # regime is of the order of the lab's loaded 0.0582
+    assert design_regime(plucked[(UNLOADED_KG, 0.05)], "primary")["zeta"] == pytest.approx(
+        0.0178, rel=0.15
+    )
+    loaded = design_regime(plucked[(LOADED_KG, 0.05)], "first")
+    assert 0.03 < loaded["zeta"] < 0.12
+    assert loaded["damped_freq_hz"] == pytest.approx(1.829, rel=0.05)
+
+
+def test_a_small_pluck_has_one_regime_and_both_choices_agree(plucked):
+    result = plucked[(LOADED_KG, 0.01)]
+    assert [r["name"] for r in result["regimes"]] == ["single"]
+    assert design_regime(result, "first") == design_regime(result, "primary")
+
+
+def test_the_first_regime_design_removes_94_percent_at_every_seed_load(plucked):
+    # the seed: at least 94% for all loading conditions; the default procedure
+    # (5 cm plucks, first regime) meets it at the unloaded and fully loaded tip
+    zv, zvd = (
+        (r["damped_freq_hz"], r["zeta"])
+        for r in (design_regime(plucked[(m, 0.05)], "first") for m in (UNLOADED_KG, LOADED_KG))
+    )
+    for mass in (UNLOADED_KG, LOADED_KG):
+        assert _reduction(mass, zv, zvd) >= 0.94, mass
+
+
+def test_design_regime_refuses_an_unknown_choice(plucked):
+    with pytest.raises(ValidationError, match="regime 'last' is not one of first, primary"):
+        design_regime(plucked[(LOADED_KG, 0.05)], "last")
+    with pytest.raises(ValidationError, match="no decay regime"):
+        design_regime({"regimes": []}, "first")
+
+
+def test_modes_from_run_reads_the_chosen_regime():
+    plant = SimPlant()
+    plant.set_tip_mass(LOADED_KG)
+    plant.displace_tip(0.05)
+    r = _pd_run(plant, lambda t: 0.0, 8000)
+    df = pd.DataFrame({"t_s": np.arange(8000) * 1e-3, "accel_v": r["accel"], "base_m": r["enc"]})
+    result = analyze_free_response(df)
+    for which in ("first", "primary"):
+        (mode,) = modes_from_run(df, "pluck", regime=which)
+        chosen = design_regime(result, which)
+        assert mode.damped_freq_hz == pytest.approx(chosen["damped_freq_hz"], rel=1e-12)
+        assert mode.zeta == pytest.approx(chosen["zeta"], rel=1e-12)
+    with pytest.raises(ValidationError, match="regime 'last'"):  # not the chirp fallback
+        modes_from_run(df, "pluck", regime="last")
+
+
+@pytest.mark.parametrize(
+    ("fields", "field"),
+    [
+        ({"method": "best"}, "method"),
+        ({"mode_regime": "last"}, "mode_regime"),
+        ({"pluck_m": 0.0}, "pluck_m"),
+        ({"pluck_m": 0.5}, "pluck_m"),
+        ({"pluck_m": math.nan}, "pluck_m"),
+    ],
+)
+def test_config_names_the_bad_field(tmp_path, fields, field):
+    with pytest.raises(ValidationError) as err:
+        TuneConfig(out_dir=tmp_path, **fields)
+    assert err.value.field == field
+    assert field in err.value.message
+
+
+def test_cli_refuses_a_bad_option_before_reaching_a_host(tmp_path):
+    # no host runs at this URL: a refused option must come first, exit 2 (usage)
+    try:
+        runner = CliRunner(mix_stderr=False)
+    except TypeError:  # click >= 8.2 keeps stderr apart already
+        runner = CliRunner()
+    res = runner.invoke(
+        app,
+        ["tune", "--host", "http://127.0.0.1:9", "--out", str(tmp_path / "t"),
+         "--pluck", "0.5"],
+    )  # fmt: skip
+    assert res.exit_code == 2, res.output
+    assert "pluck_m 0.5 m is outside (0, 0.2] m" in res.stderr
+    assert not (tmp_path / "t").exists()
