@@ -31,10 +31,12 @@ SHAPERS = {
     stage: {"name": f"fleet-{method}", "modes": [{"method": method, **_LOADED}]}
     for stage, method in zip(STAGES, ("zv", "zvd", "ei"), strict=True)
 }
-# Slow enough that the three moves overlap in wall time on the virtual clock (0.3 m:
-# 30 s of target time, 30 000 ticks, ~0.5 s of wall time), short enough to keep the
-# test quick.
+# A move of 0.1 m: 10 s of target time, ~0.1 s of wall time on the virtual clock.
 MOVE = {"velocity_m_s": 0.01, "dwell_s": 0.3}
+# The concurrency test's 0.3 m: 150 s of target time, 0.6-2 s of wall time with three
+# targets on two cores, wide against the spread of three starts on a loaded machine
+# (30 s of target time, ~0.2 s at 250x, was overtaken by it once).
+SLOW_MOVE = {"velocity_m_s": 0.002, "dwell_s": 0.3}
 
 
 @pytest.fixture(scope="module")
@@ -50,13 +52,15 @@ def client(fleet: LocalFleet) -> Iterator[HostClient]:
         yield c
 
 
-def _moves(client: HostClient, stages: list[str], to_m: float) -> dict[str, dict]:
+def _moves(
+    client: HostClient, stages: list[str], to_m: float, move: dict | None = None
+) -> dict[str, dict]:
     """Start one move per stage, all at once (one thread each), then wait for each."""
     from concurrent.futures import ThreadPoolExecutor
 
     def start(stage: str) -> dict:
         return client.start_move(
-            to_m, target=stage, shaper=SHAPERS[stage]["name"], tag=stage, **MOVE
+            to_m, target=stage, shaper=SHAPERS[stage]["name"], tag=stage, **(move or MOVE)
         )
 
     with ThreadPoolExecutor(len(stages)) as pool:
@@ -81,7 +85,7 @@ def test_router_carries_three_targets_concurrent_moves(fleet: LocalFleet, client
         assert time.monotonic() < deadline, active
         time.sleep(0.05)
 
-    done = _moves(client, STAGES, 0.3)
+    done = _moves(client, STAGES, 0.3, SLOW_MOVE)
     for stage, rec in done.items():
         assert rec["state"] == "done", rec
         assert rec["target"] == stage
