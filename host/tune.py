@@ -37,6 +37,7 @@ __all__ = [
     "LoadResult",
     "TuneConfig",
     "TuneResult",
+    "check_not_clipped",
     "tune",
 ]
 
@@ -262,7 +263,8 @@ def _measure_modes(s: _Session) -> list[dict[str, Any]]:
             tip_offset_m=s.cfg.pluck_m,
             shaper=None,
         )
-        df, _meta, _events = load_run(rec["path"])
+        df, meta, _events = load_run(rec["path"])
+        check_not_clipped(df, meta, mass, s.cfg.pluck_m)
         result = analyze_free_response(df)
         regime = design_regime(result, s.cfg.mode_regime)
         modes.append(
@@ -281,6 +283,52 @@ def _measure_modes(s: _Session) -> list[dict[str, Any]]:
         described = "; ".join(_describe_regime(r) for r in result["regimes"])
         s.say(f"  {described} -> design for {regime['name']}")
     return modes
+
+
+def check_not_clipped(df: Any, meta: dict[str, Any], tip_mass_kg: float, pluck_m: float) -> None:
+    """Refuse a free response whose accelerometer reached its A/D range.
+
+    Clipped peaks would bias the log decrement (a flat top reads as less decay).
+    The range is the run's plant file's ``sim.accelerometer.range_v`` (the
+    simulated stage's defaults when the file has no ``sim`` section and the run
+    is the sim driver's; otherwise unknown, and nothing is checked).
+
+    Parameters
+    ----------
+    df : pandas.DataFrame
+        The run's samples (``accel_v`` [V]).
+    meta : dict
+        The run's metadata (``plant``: the plant YAML text).
+    tip_mass_kg, pluck_m : float
+        For the message: the tip mass [kg] and the pluck [m] of the response.
+
+    Raises
+    ------
+    ValidationError
+        ``pluck_m``: the reading reached ±range_v.
+    """
+    from common.schemas import SimParams, load_document
+
+    if "accel_v" not in df.columns or not meta.get("plant"):
+        return
+    try:
+        plant = load_document(meta["plant"], expected_kind="plant")
+    except ValidationError:
+        return  # a run without a readable plant: nothing to check against
+    sim = plant.sim
+    if sim is None:
+        if meta.get("driver") != "sim":
+            return
+        sim = SimParams()
+    range_v = sim.accelerometer.range_v
+    peak_v = float(df["accel_v"].abs().max())
+    if peak_v >= 0.999 * range_v:
+        raise ValidationError(
+            f"the free response at m_t {tip_mass_kg:.3f} kg reached the accelerometer's "
+            f"±{range_v:g} V range ({peak_v:.3f} V): the pluck of {pluck_m:g} m is too "
+            "large for this stage; give a smaller one (--pluck)",
+            field="pluck_m",
+        )
 
 
 def _describe_regime(regime: dict[str, Any]) -> str:

@@ -177,3 +177,26 @@ def test_cli_refuses_a_bad_option_before_reaching_a_host(tmp_path):
     assert res.exit_code == 2, res.output
     assert "pluck_m 0.5 m is outside (0, 0.2] m" in res.stderr
     assert not (tmp_path / "t").exists()
+
+
+def test_a_clipped_free_response_is_refused_with_the_pluck_named():
+    # a 10 V range (the plant file's default accelerometer): a reading at it is clipped
+    from common.schemas import dump_yaml
+    from host.tune import check_not_clipped
+    from target.sim_plant import default_plant
+
+    meta = {"plant": dump_yaml(default_plant())}
+    t = np.arange(2000) * 1e-3
+    fine = pd.DataFrame({"t_s": t, "accel_v": 9.9 * np.cos(2 * np.pi * 2.5 * t)})
+    check_not_clipped(fine, meta, 1.481, 0.05)
+    clipped = fine.assign(accel_v=np.clip(2 * fine["accel_v"], -10.0, 10.0))
+    with pytest.raises(ValidationError) as err:
+        check_not_clipped(clipped, meta, 1.481, 0.05)
+    assert err.value.field == "pluck_m"
+    assert "reached the accelerometer's ±10 V range" in err.value.message
+    check_not_clipped(clipped, {}, 1.481, 0.05)  # no plant file: nothing to check against
+    # a plant file without a sim section: the sim driver's defaults, else unknown
+    bare = dump_yaml(default_plant().model_copy(update={"sim": None}))
+    with pytest.raises(ValidationError):
+        check_not_clipped(clipped, {"plant": bare, "driver": "sim"}, 1.481, 0.05)
+    check_not_clipped(clipped, {"plant": bare, "driver": "zenoh-io"}, 1.481, 0.05)
