@@ -1,4 +1,5 @@
-"""Move profiles of the desired position: ramp, trapezoid, S-curve, hold, chirp.
+"""Move profiles of the desired position: ramp, trapezoid, S-curve, hold, chirp, and
+the open-loop voltage step.
 
 Each profile is a small object with ``start_m``, ``final_m``, ``duration_s``, a cheap
 ``position_at(t_s)`` (called every tick), ``velocity_at`` / ``acceleration_at`` and a
@@ -13,6 +14,10 @@ card's 1.25 m/s) and, for the profiles that plan an acceleration (trapezoid,
 S-curve), the peak acceleration against ``accel_max_m_s2``. The seed's ramp has an
 instantaneous velocity step (an unbounded acceleration at its two corners) and the
 chirp is an identification signal, so neither is held to ``accel_max_m_s2``.
+:class:`OpenLoopStep` is no position profile: the loop drives the amplifier at a
+fixed voltage with the controller out of the loop (the seed's preliminary system
+ID), up to a position bound checked against the travel limits and a voltage
+checked against ``output_limit_v``.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from bisect import bisect_right
 import numpy as np
 
 from common.errors import LimitError, ValidationError
-from common.schemas import ChirpParams, LimitsFile, MoveRequest
+from common.schemas import ChirpParams, LimitsFile, MoveRequest, StepParams
 
 __all__ = [
     "DEFAULT_ACCEL_M_S2",
@@ -32,6 +37,7 @@ __all__ = [
     "DEFAULT_VELOCITY_M_S",
     "Chirp",
     "Hold",
+    "OpenLoopStep",
     "Profile",
     "Ramp",
     "SCurve",
@@ -471,6 +477,49 @@ class Chirp(Profile):
         return self._dense_peaks()[1]
 
 
+class OpenLoopStep(Hold):
+    """An open-loop voltage step: ``voltage_v`` until ``duration_s`` or ``bound_m``.
+
+    The loop (``target.loop``) applies the voltage with the controller out of
+    the loop and ends the step when ``duration_s`` has passed or the base has
+    reached ``bound_m``; then it closes the loop where the base is. As a
+    position profile it is a hold at ``start_m`` for ``duration_s`` (the reference
+    of a step is the base itself while it lasts, so the following error is 0).
+
+    Parameters
+    ----------
+    start_m : float
+        Position at the start [m].
+    params : StepParams
+        ``voltage_v`` [V] (its sign is the direction) and ``duration_s`` [s].
+    bound_m : float
+        The step ends once the base reaches this position [m]; it must lie in the
+        voltage's direction from ``start_m``.
+    """
+
+    name = "step"
+
+    def __init__(self, start_m: float, params: StepParams, bound_m: float):
+        super().__init__(start_m, params.duration_s)
+        self.params = params
+        self.voltage_v = _finite("step.voltage_v", params.voltage_v)
+        self.bound_m = _finite("position_m", bound_m)
+        #: +1 or −1: the way the voltage drives the base.
+        self.direction = 1.0 if self.voltage_v > 0 else -1.0
+        if self.voltage_v == 0.0:
+            raise ValidationError("step.voltage_v must not be 0", field="step.voltage_v")
+        if (self.bound_m - self.start_m) * self.direction <= 0.0:
+            raise ValidationError(
+                f"position_m {self.bound_m:g} is not in the direction step.voltage_v "
+                f"{self.voltage_v:g} drives the base from {self.start_m:g} m",
+                field="position_m",
+            )
+
+    def reached(self, base_m: float) -> bool:
+        """Whether the base at ``base_m`` [m] has reached the bound."""
+        return (base_m - self.bound_m) * self.direction >= 0.0
+
+
 # --------------------------------------------------------------------------- from a request
 
 
@@ -499,6 +548,7 @@ _USES = {
     "accel_m_s2": ("trapezoid", "scurve"),
     "jerk_m_s3": ("scurve",),
     "chirp": ("chirp",),
+    "step": ("step",),
 }
 
 
@@ -509,8 +559,8 @@ def make_profile(request: MoveRequest, start_m: float, limits: LimitsFile) -> Pr
     ----------
     request : MoveRequest
         ``profile``, ``position_m`` (ignored by ``hold`` and ``chirp``, which stay
-        about the start), ``velocity_m_s`` (default 1.0, the seed's ramp),
-        ``accel_m_s2`` (default 10), ``jerk_m_s3`` (default 200), ``chirp``.
+        about the start; the bound of a ``step``), ``velocity_m_s`` (default 1.0, the seed's ramp),
+        ``accel_m_s2`` (default 10), ``jerk_m_s3`` (default 200), ``chirp``, ``step``.
         Defaults are capped at the limits; given values are checked.
     start_m : float
         Current position [m].
@@ -540,6 +590,20 @@ def make_profile(request: MoveRequest, start_m: float, limits: LimitsFile) -> Pr
     v_max, a_max = limits.velocity_max_m_s, limits.accel_max_m_s2
     if kind == "hold":
         return Hold(start_m)
+    if kind == "step":
+        if request.step is None:
+            raise ValidationError("profile step needs step: {voltage_v, duration_s}", field="step")
+        if request.shaper is not None:
+            raise ValidationError(
+                "a shaper does not apply to profile step (the controller is out of the loop)",
+                field="shaper",
+            )
+        _check_travel("position_m", request.position_m, limits)
+        _check_max(
+            "step.voltage_v", abs(request.step.voltage_v), "output_limit_v",
+            limits.output_limit_v, what="|step.voltage_v|",
+        )  # fmt: skip
+        return OpenLoopStep(start_m, request.step, request.position_m)
     if kind == "chirp":
         chirp = Chirp(start_m, request.chirp or ChirpParams())
         amp = chirp.params.amplitude_m

@@ -34,6 +34,7 @@ __all__ = [
     "ShaperFile",
     "SimParams",
     "StatusMsg",
+    "StepParams",
     "SupportModeParams",
     "WatchdogParams",
     "dump_yaml",
@@ -340,7 +341,7 @@ class LimitsFile(FileModel):
 
 # --------------------------------------------------------------------------- wire messages
 
-ProfileName = Literal["ramp", "trapezoid", "scurve", "hold", "chirp"]
+ProfileName = Literal["ramp", "trapezoid", "scurve", "hold", "chirp", "step"]
 
 
 class ChirpParams(_Strict):
@@ -350,6 +351,18 @@ class ChirpParams(_Strict):
     f1_hz: PositiveFloat = 10.0
     amplitude_m: PositiveFloat = 0.01
     duration_s: Annotated[float, Field(gt=0, le=600, allow_inf_nan=False)] = 20.0
+
+
+class StepParams(_Strict):
+    """An open-loop voltage step (the seed's preliminary identification).
+
+    The amplifier gets ``voltage_v`` with the controller out of the loop until
+    ``duration_s`` has passed or the base has reached the move's ``position_m``,
+    whichever comes first; then the loop closes where the base is and holds there.
+    """
+
+    voltage_v: FiniteFloat
+    duration_s: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 1.0
 
 
 class MoveRequest(_Strict):
@@ -367,6 +380,7 @@ class MoveRequest(_Strict):
     tip_mass_kg: PositiveFloat | None = None  # simulated stage only
     tip_offset_m: FiniteFloat | None = None  # simulated stage only: initial tip displacement
     chirp: ChirpParams | None = None
+    step: StepParams | None = None
 
 
 class MoveCommand(MoveRequest):

@@ -126,6 +126,8 @@ class _Move:
     host_deadline_s: float = math.inf
     position_at: Any = None  # the profile's position_at, looked up once
     wall_start_s: float = 0.0  # time.monotonic() at the start (virtual-clock speed)
+    # An open-loop voltage step (common.profiles.OpenLoopStep) while it lasts, else None.
+    open_loop: Any = None
 
 
 class Loop:
@@ -334,6 +336,7 @@ class Loop:
             prev_raw_m=ms.start_m,
             position_at=ms.profile.position_at,
             wall_start_s=time.monotonic(),
+            open_loop=ms.profile if ms.profile.name == "step" else None,
         )
         if cmd.host_id is not None and not ms.host_alive:
             self.move.host_deadline_s = self.t_s + self.active.limits_file.watchdog.timeout_s
@@ -363,6 +366,8 @@ class Loop:
             mv.stop_reason = reason
             mv.stop_code = code
             rel_s = (self.written - 1 - mv.start_tick) * self.period_s
+            if mv.open_loop is not None:  # the loop closes where the base is, and holds
+                self._close_open_loop(mv, rel_s, self.base_m, "stop")
             mv.stop_v_m_s = float(mv.start.profile.velocity_at(rel_s))
             self._event("event", {"t_s": self.t_s, "type": "stop", "reason": reason})
         return {"stopped": True, "move_id": mv.start.cmd.move_id}
@@ -428,6 +433,30 @@ class Loop:
         }
         self._event("event", {"t_s": self.t_s, "type": "move_end", **self.last_move})
         self.recording_until_s = self.t_s  # the dwell is part of the move
+
+    def _open_loop_lasts(self, mv: _Move, step: Any, rel_s: float, base_m: float) -> bool:
+        """Whether an open-loop step goes on this tick; if not, the loop closes here."""
+        if rel_s < step.duration_s and not step.reached(base_m):
+            mv.prev_raw_m = base_m
+            return True
+        self._close_open_loop(
+            mv, rel_s, base_m, "duration" if rel_s >= step.duration_s else "position"
+        )
+        return False
+
+    def _close_open_loop(self, mv: _Move, rel_s: float, base_m: float, why: str) -> None:
+        """End a move's open-loop step: hold ``base_m`` [m] closed-loop for the dwell."""
+        mv.open_loop = None
+        mv.prev_raw_m = base_m
+        mv.position_at = lambda _t_s, hold=base_m: hold
+        mv.arrive_s = rel_s
+        mv.end_s = rel_s + mv.start.cmd.dwell_s
+        self.active.controller.reset()  # bumpless: no error history from before the step
+        self._event(
+            "event",
+            {"t_s": self.t_s, "type": "step_end", "reason": why, "position_m": base_m,
+             "step_s": rel_s},
+        )  # fmt: skip
 
     def _reference(self, mv: _Move, rel_s: float) -> tuple[float, int]:
         """Raw reference [m] of a move at ``rel_s`` after its start, and its flags."""
@@ -497,9 +526,14 @@ class Loop:
         mv = self.move
         if state is _ACTIVE:
             active = self.active
+            step = None
             if mv is not None:
                 rel = (seq - mv.start_tick) * self.period_s
-                if mv.stopping:
+                step = mv.open_loop
+                if step is not None and self._open_loop_lasts(mv, step, rel, base):
+                    ref_raw = base  # the reference is the base: no following error
+                    flags |= _F_MOVING
+                elif mv.stopping:
                     ref_raw, f = self._reference(mv, rel)
                     flags |= f
                 else:
@@ -512,9 +546,10 @@ class Loop:
                     flags |= _F_SHAPED
                 else:
                     ref = ref_raw
+                step = mv.open_loop  # None once the step has ended (above)
             err = ref - base
             ctl = active.controller
-            u_c = ctl.step(err)
+            u_c = ctl.step(err) if step is None else step.voltage_v
             u = safety.clamp(u_c)
             if u != u_c or ctl.saturated:
                 flags |= _F_SAT
