@@ -60,6 +60,46 @@ def run_demo(
     return table
 
 
+def _fit_line(label: str, fit: dict[str, Any] | None, units: dict[str, str]) -> str:
+    """One system-ID result as an HTML list item (or why there is none)."""
+    if not fit:
+        return ""
+    if "error" in fit:
+        return f"<li>{label}: failed ({html.escape(str(fit['error']))})</li>"
+    params = ", ".join(
+        f"{html.escape(k)} {v:.4g} {units.get(k, '')}".rstrip()
+        for k, v in fit.get("params", {}).items()
+    )
+    nrmse = (fit.get("fit") or {}).get("nrmse")
+    at_bounds = (fit.get("fit") or {}).get("at_bounds") or []
+    extra = f"; nrmse {100 * nrmse:.2f} %" if nrmse is not None else ""
+    if at_bounds:
+        extra += f"; at a bound: {html.escape(', '.join(at_bounds))}"
+    return f"<li>{label}: {params}{extra}</li>"
+
+
+def _sysid_html(result: TuneResult) -> str:
+    """The preliminary (open-loop step) and the flexible-model identification."""
+    pre = result.preliminary
+    items = _fit_line(
+        "mass&ndash;damper K_m/(M s&sup2; + b s) from the open-loop step (Table 1)",
+        pre,
+        {"m": "kg", "b": "N·s/m", "k_m": "N/V"},
+    )
+    if pre and "time_constant_s" in pre:
+        items += (
+            f"<li>&rarr; time constant M/b {pre['time_constant_s']:.3f} s, "
+            f"{pre['speed_per_volt_m_s_v']:.3f} m/s per V (M fixed: "
+            f"{html.escape(pre['mass_source'])})</li>"
+        )
+    items += _fit_line(
+        "flexible model, eq. (3), from the unshaped ramp (Table 2; m_t fixed)",
+        result.sysid,
+        {"m_b": "kg", "m_t": "kg", "b_b": "N·s/m", "b_t": "N·s/m", "k_t": "N/m", "k_m": "N/V"},
+    )
+    return f"<p>System identification:</p><ul>{items}</ul>" if items else ""
+
+
 def write_demo_report(
     result: TuneResult, table: dict[str, Any], out_dir: Path, progress: Callable[[str], None]
 ) -> None:
@@ -93,7 +133,9 @@ def write_demo_report(
     (Path(out_dir) / "summary.json").write_text(json.dumps(table, indent=2), encoding="utf-8")
     modes = "".join(
         f"<li>m_t {m['tip_mass_kg']:.3f} kg: f_d {m['damped_freq_hz']:.3f} Hz, "
-        f"&zeta; {m['zeta']:.4f}</li>"
+        f"&zeta; {m['zeta']:.4f}"
+        + (f" ({html.escape(str(m['regime']))} regime)" if m.get("regime") else "")
+        + "</li>"
         for m in result.modes
     )
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>lsctl demo</title>
@@ -105,6 +147,7 @@ def write_demo_report(
 <th>reduction [%]</th><th></th></tr>{"".join(rows)}</table>
 <p>Across tip loads, vibration as % of the unloaded unshaped baseline (the seed's
 Figure 15): <a href="loads/report.html">report</a>.</p>
+{_sysid_html(result)}
 <p>Clock: {html.escape(str(table.get("clock")))}; elapsed {table.get("elapsed_s")} s.</p>
 </body></html>"""
     (Path(out_dir) / "index.html").write_text(page, encoding="utf-8")

@@ -1,6 +1,8 @@
 """``lsctl tune``: the seed's whole lab procedure, automatically, on a live target.
 
-1. deploy the feedback controller (the seed's PD by default) with no shaper;
+1. deploy the feedback controller (the seed's PD by default) with no shaper,
+   then the seed's preliminary system ID: an open-loop voltage step and the
+   mass–damper fit of eq. (1) (Table 1), the mass fixed from the plant file;
 2. free-response identification moves: for each configured tip load, displace
    the tip and record its free response with the compensator running (the
    seed's "Closed-Loop Natural Frequency and Damping Ratio"); measure f_d and ζ
@@ -109,6 +111,12 @@ class TuneConfig:
         pipeline chooses by insensitivity and duration.
     measure_modes : bool
         False: skip the free responses and use the seed's Table 3 values.
+    step_test : bool
+        Begin with the seed's preliminary identification: an open-loop voltage step
+        and the mass–damper fit of eq. (1) (Table 1).
+    step_voltage_v, step_s, step_distance_m : float
+        Its voltage magnitude [V], longest duration [s] and farthest travel [m]
+        (the step ends at whichever comes first; it goes the way there is room).
     sysid : bool
         Identify the flexible model from the unshaped unloaded run.
     shaper_name : str
@@ -131,6 +139,10 @@ class TuneConfig:
     dwell_s: float = 3.0
     method: str = "seed"
     measure_modes: bool = True
+    step_test: bool = True
+    step_voltage_v: float = 2.0
+    step_s: float = 1.5
+    step_distance_m: float = 0.6
     sysid: bool = True
     shaper_name: str = "tuned"
     controller: dict[str, Any] = field(default_factory=lambda: dict(SEED_CONTROLLER))
@@ -147,6 +159,10 @@ class TuneConfig:
                 f"mode_regime {self.mode_regime!r} is not one of {', '.join(DESIGN_REGIMES)}",
                 field="mode_regime",
             )
+        for name in ("step_voltage_v", "step_s", "step_distance_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValidationError(f"{name} {value} must be finite and > 0", field=name)
         if not 0.0 < self.pluck_m <= _MAX_PLUCK_M:
             raise ValidationError(
                 f"pluck_m {self.pluck_m} m is outside (0, {_MAX_PLUCK_M}] m", field="pluck_m"
@@ -172,6 +188,7 @@ class TuneResult:
 
     modes: list[dict[str, Any]]
     modes_source: str
+    preliminary: dict[str, Any] | None
     shaper: dict[str, Any]
     shaper_explanation: str
     loads: list[LoadResult]
@@ -195,6 +212,7 @@ class TuneResult:
             "report_dir": self.report_dir,
             "modes": self.modes,
             "modes_source": self.modes_source,
+            "preliminary_sysid": self.preliminary,
             "sysid": self.sysid,
         }
 
@@ -404,6 +422,70 @@ def _verify(s: _Session, shaper_name: str) -> list[LoadResult]:
     return results
 
 
+def _moving_mass_kg(meta: dict[str, Any]) -> tuple[float, str]:
+    """The moving mass [kg] the mass–damper fit is scaled by, and where it came from:
+    the run's plant file (m_b + the run's tip mass, or a mass–damper's m)."""
+    from common.schemas import load_document
+
+    plant = load_document(meta["plant"], expected_kind="plant")
+    params = plant.params
+    if "m" in params:
+        return float(params["m"]), f"the plant file's m ({plant.name})"
+    tip = float(meta.get("tip_mass_kg") or params["m_t"])
+    return float(params["m_b"]) + tip, f"the plant file's m_b + the tip's {tip:g} kg"
+
+
+def _step_test(s: _Session) -> dict[str, Any]:
+    """Open-loop voltage step, then the mass–damper fit of eq. (1) (the seed's Table 1)."""
+    from pipelines.io import load_run
+    from pipelines.sysid_run import identify_run
+
+    cfg = s.cfg
+    here = s.position_m()
+    sign = -1.0 if here > 0.5 * cfg.distance_m else 1.0  # the way there is room, as _verify
+    volts, bound = sign * cfg.step_voltage_v, here + sign * cfg.step_distance_m
+    s.say(f"open-loop step: {volts:+g} V for up to {cfg.step_s:g} s (ends at {bound:.3f} m)")
+    rec = s.move(
+        "open-loop step",
+        bound,
+        profile="step",
+        step={"voltage_v": volts, "duration_s": cfg.step_s},
+        dwell_s=1.0,
+        tip_mass_kg=cfg.mode_loads_kg[0],
+        shaper=None,
+    )
+    s.say(f"  back to {here:.3f} m")
+    s.move("return after the step", here, profile="ramp", velocity_m_s=0.25, dwell_s=0.5)
+    _df, meta, events = load_run(rec["path"])
+    ends = events[events["type"] == "step_end"] if "type" in events else events.iloc[:0]
+    step_s = float(ends["step_s"].iloc[0]) if len(ends) else cfg.step_s
+    mass_kg, mass_source = _moving_mass_kg(meta)
+    try:
+        result, info = identify_run(
+            rec["path"], "mass-damper", fix={"m": mass_kg}, t_max_s=step_s - 1e-3
+        )
+    except LsctlError as err:
+        s.say(f"  mass-damper fit failed: {err.message}")
+        return {"error": err.message, "run_id": rec["run_id"]}
+    p = result.params
+    out = {
+        **result.as_dict(),
+        "run_id": rec["run_id"],
+        **info,
+        "voltage_v": volts,
+        "step_s": step_s,
+        "mass_source": mass_source,
+        "time_constant_s": p["m"] / p["b"],
+        "speed_per_volt_m_s_v": p["k_m"] / p["b"],
+    }
+    s.say(
+        f"  M {p['m']:.2f} kg (fixed: {mass_source}), b {p['b']:.1f} N·s/m, "
+        f"K_m {p['k_m']:.2f} N/V: time constant {out['time_constant_s']:.3f} s, "
+        f"{out['speed_per_volt_m_s_v']:.3f} m/s per V (nrmse {100 * result.fit['nrmse']:.2f} %)"
+    )
+    return out
+
+
 def _identify(s: _Session, run_id: str) -> dict[str, Any] | None:
     """Flexible-model system ID on one unshaped ramp run, tip mass fixed (appendix)."""
     from pipelines.sysid_run import identify_run
@@ -451,6 +533,7 @@ def tune(client: HostClient, cfg: TuneConfig, progress: Progress = print) -> Tun
     client.upload("controller", cfg.controller)
     client.deploy(s.target, controller=cfg.controller["name"], clear_shaper=True)
 
+    preliminary = _step_test(s) if cfg.step_test else None
     if cfg.measure_modes:
         modes, modes_source = _measure_modes(s), "measured by free response"
     else:
@@ -474,6 +557,7 @@ def tune(client: HostClient, cfg: TuneConfig, progress: Progress = print) -> Tun
     result = TuneResult(
         modes=modes,
         modes_source=modes_source,
+        preliminary=preliminary,
         shaper={
             "name": shaper.name,
             "modes": [m.model_dump(mode="json", exclude_none=True) for m in shaper.modes],

@@ -163,7 +163,9 @@ def register(app: typer.Typer) -> None:
     @app.command("move")
     def move(
         to: float = typer.Option(..., "--to", help="Final position (m)."),
-        profile: str = typer.Option("ramp", "--profile", help="ramp | trapezoid | scurve."),
+        profile: str = typer.Option(
+            "ramp", "--profile", help="ramp | trapezoid | scurve | hold | step (open loop)."
+        ),
         shaper: str | None = typer.Option(None, "--shaper", help="Shaper name (none: unshaped)."),
         velocity: float | None = typer.Option(None, "--velocity", help="Peak velocity (m/s)."),
         accel: float | None = typer.Option(None, "--accel", help="Acceleration (m/s^2)."),
@@ -171,6 +173,12 @@ def register(app: typer.Typer) -> None:
         dwell: float | None = typer.Option(None, "--dwell", help="Recording after arrival (s)."),
         tag: str | None = typer.Option(None, "--tag", help="Label stored with the run."),
         tip_mass: float | None = typer.Option(None, "--tip-mass", help="Sim tip mass (kg)."),
+        voltage: float | None = typer.Option(
+            None, "--voltage", help="Open-loop step voltage (V; sign = direction), with step."
+        ),
+        step_s: float = typer.Option(
+            1.0, "--step-s", help="Longest open-loop step (s); it also ends at --to."
+        ),
         wait: bool = typer.Option(False, "--wait", help="Wait for the end, print metrics."),
         timeout: float = typer.Option(300.0, "--timeout", help="Longest wait (s)."),
         target: str | None = _TARGET_OPT,
@@ -190,6 +198,8 @@ def register(app: typer.Typer) -> None:
         }
         fields = {k: v for k, v in fields.items() if v is not None}
         fields["shaper"] = shaper
+        if voltage is not None:
+            fields["step"] = {"voltage_v": voltage, "duration_s": step_s}
         with _client(host, token) as c:
             started = run_cli(lambda: c.start_move(to, target=target, **fields))
             if not wait:

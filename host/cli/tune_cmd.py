@@ -36,6 +36,13 @@ def tune_cmd(
             help="Decay regime to design for: first (base still moving) or primary (most cycles).",
         ),
     ] = "first",
+    step: Annotated[
+        bool,
+        typer.Option(
+            "--step/--no-step",
+            help="Begin with the open-loop voltage step and its mass-damper fit (Table 1).",
+        ),
+    ] = True,
     table3: Annotated[
         bool, typer.Option("--table3", help="Skip the free responses; use the seed's Table 3.")
     ] = False,
@@ -53,6 +60,7 @@ def tune_cmd(
             measure_modes=not table3,
             pluck_m=pluck,
             mode_regime=mode_regime,
+            step_test=step,
         )
         if load:
             cfg.verify_loads_kg = tuple(load)

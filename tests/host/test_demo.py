@@ -73,12 +73,33 @@ def test_measured_modes_are_near_the_seeds_table3(demo):
     assert [m["regime"] for m in table["modes"]] == ["base_moving", "base_moving"]
 
 
+def test_the_preliminary_step_identifies_the_mass_damper(demo):
+    # the seed's Table 1 procedure (eq. (1), open-loop constant voltage); its time
+    # constant M/b was 13/61 = 0.21 s on the lab's stage. Here the check is the fit's
+    # own consistency: the identified M/b and K_m/b against the run it came from.
+    table, out = demo
+    pre = table["preliminary_sysid"]
+    assert pre["model"] == "mass-damper" and pre["fixed"] == {"m": pytest.approx(12.8 + 1.481)}
+    assert pre["fit"]["nrmse"] < 0.02
+    assert 0.1 < pre["time_constant_s"] < 0.4
+    from pipelines.io import load_run
+
+    df, _, _ = load_run(out / "runs" / f"{pre['run_id']}.mcap")
+    t = df["t_s"].to_numpy() - df["t_s"].iloc[0]
+    base = df["base_m"].to_numpy()
+    during = t < pre["step_s"] - 1e-9
+    v_end = (base[during][-1] - base[during][-201]) / 0.2  # the last 0.2 s of the step
+    assert abs(pre["speed_per_volt_m_s_v"] * pre["voltage_v"] - v_end) < 0.1 * abs(v_end)
+
+
 def test_report_directory_has_runs_reports_and_index(demo):
     table, out = demo
-    assert (out / "index.html").stat().st_size > 500
+    index = (out / "index.html").read_text()
+    assert "from the open-loop step (Table 1)" in index and "from the unshaped ramp" in index
     assert json.loads((out / "summary.json").read_text())["loads"] == table["loads"]
     runs = list((out / "runs").glob("*.mcap"))
-    assert len(runs) == 2 + 2 * len(table["loads"])  # free responses + verification moves
+    # the open-loop step and the move back, free responses, verification moves
+    assert len(runs) == 2 + 2 + 2 * len(table["loads"])
     for row in table["loads"]:
         sub = out / f"m_t-{row['tip_mass_kg']:.3f}"
         assert (sub / "report.html").exists() and (sub / "report.json").exists()

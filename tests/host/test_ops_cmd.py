@@ -84,6 +84,22 @@ def test_exit_codes(run):
     assert run("reset").exit_code == 0
 
 
+def test_an_open_loop_step_from_the_cli(run):
+    st = json.loads(run("status", "--json").stdout)
+    here = st["position_m"]
+    to = here + 0.2 if here < 0.7 else here - 0.2
+    volts = "1.5" if to > here else "-1.5"
+    r = run("move", "--to", str(to), "--profile", "step", "--voltage", volts,
+            "--step-s", "0.4", "--dwell", "0.2", "--wait", "--json")  # fmt: skip
+    assert r.exit_code == 0, r.output
+    rec = json.loads(r.stdout)
+    assert rec["state"] == "done" and rec["request"]["step"]["voltage_v"] == float(volts)
+    moved = json.loads(run("status", "--json").stdout)["position_m"] - here
+    assert 0.01 < abs(moved) <= 0.21 and (moved > 0) == (to > here)
+    r = run("move", "--to", str(to), "--profile", "step")  # no --voltage
+    assert r.exit_code == EXIT_CODES["usage"] and "profile step needs step" in r.output
+
+
 def test_wrong_token_and_unreachable_host(stack):
     runner = CliRunner()
     r = runner.invoke(
