@@ -434,8 +434,9 @@ class Loop:
         self._event("event", {"t_s": self.t_s, "type": "move_end", **self.last_move})
         self.recording_until_s = self.t_s  # the dwell is part of the move
 
-    def _open_loop_lasts(self, mv: _Move, step: Any, rel_s: float, base_m: float) -> bool:
-        """Whether an open-loop step goes on this tick; if not, the loop closes here."""
+    def _open_loop_lasts(self, mv: _Move, rel_s: float, base_m: float) -> bool:
+        """Whether a move's open-loop step goes on this tick; if not, the loop closes here."""
+        step = mv.open_loop
         if rel_s < step.duration_s and not step.reached(base_m):
             mv.prev_raw_m = base_m
             return True
@@ -529,8 +530,8 @@ class Loop:
             step = None
             if mv is not None:
                 rel = (seq - mv.start_tick) * self.period_s
-                step = mv.open_loop
-                if step is not None and self._open_loop_lasts(mv, step, rel, base):
+                if mv.open_loop is not None and self._open_loop_lasts(mv, rel, base):
+                    step = mv.open_loop
                     ref_raw = base  # the reference is the base: no following error
                     flags |= _F_MOVING
                 elif mv.stopping:
@@ -546,7 +547,6 @@ class Loop:
                     flags |= _F_SHAPED
                 else:
                     ref = ref_raw
-                step = mv.open_loop  # None once the step has ended (above)
             err = ref - base
             ctl = active.controller
             u_c = ctl.step(err) if step is None else step.voltage_v
