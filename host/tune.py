@@ -40,6 +40,8 @@ __all__ = [
     "TuneConfig",
     "TuneResult",
     "check_not_clipped",
+    "cover_rigid_modes",
+    "rigid_modes",
     "tune",
 ]
 
@@ -113,7 +115,15 @@ class TuneConfig:
         False: skip the free responses and use the seed's Table 3 values.
     step_test : bool
         Begin with the seed's preliminary identification: an open-loop voltage step
-        and the mass–damper fit of eq. (1) (Table 1).
+        and the mass–damper fit of eq. (1) (Table 1). Its model closed with the
+        controller gives the rigid-body closed-loop mode, in which the base lags
+        the reference and swings about its end under the controller; a move
+        excites it as much as the tip's mode.
+    rigid_v_tol : float
+        The shaper designed for the tip modes gets a ZV of its own at that
+        rigid-body mode when it leaves more than this residual vibration there
+        [-] (0.05: 5 %). On the seed's stage the mode sits close below the loaded
+        tip's and its ZVD covers it; on a stiffer tip it does not.
     step_voltage_v, step_s, step_distance_m : float
         Its voltage magnitude [V], longest duration [s] and farthest travel [m]
         (the step ends at whichever comes first; it goes the way there is room).
@@ -143,6 +153,7 @@ class TuneConfig:
     step_voltage_v: float = 2.0
     step_s: float = 1.5
     step_distance_m: float = 0.6
+    rigid_v_tol: float = 0.05
     sysid: bool = True
     shaper_name: str = "tuned"
     controller: dict[str, Any] = field(default_factory=lambda: dict(SEED_CONTROLLER))
@@ -159,7 +170,7 @@ class TuneConfig:
                 f"mode_regime {self.mode_regime!r} is not one of {', '.join(DESIGN_REGIMES)}",
                 field="mode_regime",
             )
-        for name in ("step_voltage_v", "step_s", "step_distance_m"):
+        for name in ("step_voltage_v", "step_s", "step_distance_m", "rigid_v_tol"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValidationError(f"{name} {value} must be finite and > 0", field=name)
@@ -477,13 +488,82 @@ def _step_test(s: _Session) -> dict[str, Any]:
         "mass_source": mass_source,
         "time_constant_s": p["m"] / p["b"],
         "speed_per_volt_m_s_v": p["k_m"] / p["b"],
+        "closed_loop_modes": rigid_modes(p, cfg.controller),
     }
     s.say(
         f"  M {p['m']:.2f} kg (fixed: {mass_source}), b {p['b']:.1f} N·s/m, "
         f"K_m {p['k_m']:.2f} N/V: time constant {out['time_constant_s']:.3f} s, "
         f"{out['speed_per_volt_m_s_v']:.3f} m/s per V (nrmse {100 * result.fit['nrmse']:.2f} %)"
     )
+    for m in out["closed_loop_modes"]:
+        s.say(
+            f"  closed loop with {cfg.controller.get('name', 'the controller')}: rigid-body "
+            f"mode f_d {m['damped_freq_hz']:.3f} Hz, zeta {m['zeta']:.3f}"
+        )
     return out
+
+
+def rigid_modes(mass_damper: dict[str, float], controller: dict[str, Any]) -> list[dict]:
+    """Oscillatory modes of the mass–damper ``{m, b, k_m}`` closed with ``controller``.
+
+    Parameters
+    ----------
+    mass_damper : dict
+        ``m`` [kg], ``b`` [N·s/m], ``k_m`` [N/V] (eq. (1) of the seed).
+    controller : dict
+        A controller document (``kind: controller``).
+
+    Returns
+    -------
+    list of dict
+        ``{"freq_hz", "damped_freq_hz", "zeta"}`` per decaying oscillatory mode.
+    """
+    from common.models import MassDamperParams
+    from common.models.closed_loop import closed_loop_modes
+    from common.schemas import parse_document
+
+    params = MassDamperParams(m=mass_damper["m"], b=mass_damper["b"], k_m=mass_damper["k_m"])
+    ctrl = parse_document(controller, expected_kind="controller")
+    return [m.as_dict() for m in closed_loop_modes(params, ctrl).modes if 0.0 < m.zeta < 1.0]
+
+
+def cover_rigid_modes(
+    shaper: ShaperFile, rigid: Sequence[dict], v_tol: float
+) -> tuple[ShaperFile, str]:
+    """Add a ZV for each rigid-body mode ``shaper`` leaves above ``v_tol``.
+
+    Parameters
+    ----------
+    shaper : ShaperFile
+        The shaper designed for the tip modes.
+    rigid : sequence of dict
+        :func:`rigid_modes`' modes (``freq_hz`` [Hz], ``damped_freq_hz`` [Hz], ``zeta``).
+    v_tol : float
+        Tolerable residual vibration [-].
+
+    Returns
+    -------
+    (ShaperFile, str)
+        The shaper (unchanged when every mode is covered) and what was decided, for
+        the explanation.
+    """
+    from common.shapers import design_shaper
+    from common.shapers.sensitivity import residual_vibration
+
+    seq = design_shaper(shaper)
+    specs, notes = list(shaper.modes), []
+    for m in rigid:
+        v = float(residual_vibration(seq, m["freq_hz"], m["zeta"]))
+        where = f"rigid-body mode ({m['damped_freq_hz']:.3f} Hz, zeta {m['zeta']:.3f})"
+        if v > v_tol:
+            specs.append(ModeSpec(method="zv", damped_freq_hz=m["damped_freq_hz"], zeta=m["zeta"]))
+            notes.append(f"ZV at the closed-loop {where}, where the rest left {100 * v:.0f} %")
+        else:
+            notes.append(f"the closed-loop {where} is covered ({100 * v:.1f} % left)")
+    if len(specs) == len(shaper.modes):
+        return shaper, "; ".join(notes)
+    why = "; ".join(filter(None, [shaper.description, *notes]))
+    return ShaperFile(name=shaper.name, modes=specs, description=why), "; ".join(notes)
 
 
 def _identify(s: _Session, run_id: str) -> dict[str, Any] | None:
@@ -547,6 +627,11 @@ def tune(client: HostClient, cfg: TuneConfig, progress: Progress = print) -> Tun
         progress(f"modes: {modes_source}")
 
     shaper, why = _design(cfg, modes)
+    if preliminary and preliminary.get("closed_loop_modes"):
+        shaper, rigid_why = cover_rigid_modes(
+            shaper, preliminary["closed_loop_modes"], cfg.rigid_v_tol
+        )
+        why = f"{why}; {rigid_why}"
     progress(f"shaper {shaper.name}: {why}")
     client.upload("shaper", dump_yaml(shaper))
     (out_dir / f"{shaper.name}.yaml").write_text(dump_yaml(shaper), encoding="utf-8")

@@ -43,6 +43,14 @@ def tune_cmd(
             help="Begin with the open-loop voltage step and its mass-damper fit (Table 1).",
         ),
     ] = True,
+    rigid_v_tol: Annotated[
+        float,
+        typer.Option(
+            "--rigid-v-tol",
+            help="Residual vibration [-] above which the rigid-body closed-loop mode "
+            "gets a ZV of its own.",
+        ),
+    ] = 0.05,
     table3: Annotated[
         bool, typer.Option("--table3", help="Skip the free responses; use the seed's Table 3.")
     ] = False,
@@ -61,6 +69,7 @@ def tune_cmd(
             pluck_m=pluck,
             mode_regime=mode_regime,
             step_test=step,
+            rigid_v_tol=rigid_v_tol,
         )
         if load:
             cfg.verify_loads_kg = tuple(load)

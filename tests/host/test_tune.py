@@ -200,3 +200,74 @@ def test_a_clipped_free_response_is_refused_with_the_pluck_named():
     with pytest.raises(ValidationError):
         check_not_clipped(clipped, {"plant": bare, "driver": "sim"}, 1.481, 0.05)
     check_not_clipped(clipped, {"plant": bare, "driver": "zenoh-io"}, 1.481, 0.05)
+
+
+# ----------------------------------------------------------------- the rigid-body mode
+
+
+def _v_closed_form(impulses: list[tuple[float, float]], f_d_hz: float, zeta: float) -> float:
+    """Residual vibration of an impulse train on a mode (Singhose's V, normalised)."""
+    wn = 2 * math.pi * f_d_hz / math.sqrt(1 - zeta * zeta)
+    wd = 2 * math.pi * f_d_hz
+    t_end = max(t for t, _ in impulses)
+    c = sum(a * math.exp(-zeta * wn * (t_end - t)) * math.cos(wd * t) for t, a in impulses)
+    s = sum(a * math.exp(-zeta * wn * (t_end - t)) * math.sin(wd * t) for t, a in impulses)
+    return math.hypot(c, s)
+
+
+def test_rigid_modes_of_the_step_model_with_the_seed_pd():
+    # independent reference: eq. (1) ZOH-discretised by scipy at 1 kHz, closed with
+    # eq. (2) C(z) = 2750 (z - 0.95)/z, the closed loop's poles mapped s = ln(z)/T
+    import scipy.signal as sig
+
+    from host.tune import SEED_CONTROLLER, rigid_modes
+
+    m, b, k_m = 14.28, 73.84, 11.14
+    numd, dend, _ = sig.cont2discrete(([k_m], [m, b, 0.0]), 1e-3, method="zoh")
+    numd = np.trim_zeros(numd.ravel(), "f")
+    open_num = np.polymul([2750.0, -2612.5], numd)
+    open_den = np.polymul([1.0, 0.0], dend)
+    char = np.polyadd(open_den, open_num)
+    s = np.log(np.roots(char).astype(complex)) / 1e-3
+    osc = [p for p in s if p.imag > 1e-6]
+    assert len(osc) == 1
+    (mode,) = rigid_modes({"m": m, "b": b, "k_m": k_m}, SEED_CONTROLLER)
+    assert mode["damped_freq_hz"] == pytest.approx(osc[0].imag / (2 * math.pi), rel=1e-6)
+    assert mode["zeta"] == pytest.approx(-osc[0].real / abs(osc[0]), rel=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("tip_modes", "added"),
+    [
+        # the seed's stage as the demo measures it: the loaded tip's ZVD covers the
+        # rigid-body mode 16 % below it
+        (((2.558, 0.0614), (1.839, 0.0799)), False),
+        # a tip twice as stiff: its modes are far above the rigid-body one
+        (((3.834, 0.0497), (2.946, 0.0801)), True),
+    ],
+)
+def test_a_rigid_body_mode_the_shaper_leaves_gets_its_own_zv(tip_modes, added):
+    from common.schemas import ModeSpec, ShaperFile
+    from host.tune import cover_rigid_modes
+
+    rigid = {"freq_hz": 1.548 / math.sqrt(1 - 0.346**2), "damped_freq_hz": 1.548, "zeta": 0.346}
+    (f1, z1), (f2, z2) = tip_modes
+    shaper = ShaperFile(
+        name="t",
+        modes=[
+            ModeSpec(method="zv", damped_freq_hz=f1, zeta=z1),
+            ModeSpec(method="zvd", damped_freq_hz=f2, zeta=z2),
+        ],
+    )
+    tip_train = [(t1 + t2, a1 * a2) for t1, a1 in _zv(f1, z1) for t2, a2 in _zvd(f2, z2)]
+    v = _v_closed_form(tip_train, rigid["damped_freq_hz"], rigid["zeta"])
+    assert (v > 0.05) is added  # the closed form agrees with the case's premise
+    out, why = cover_rigid_modes(shaper, [rigid], 0.05)
+    if not added:
+        assert out is shaper and "covered" in why
+        return
+    assert [m.method for m in out.modes] == ["zv", "zvd", "zv"]
+    assert out.modes[2].damped_freq_hz == 1.548 and out.modes[2].zeta == 0.346
+    assert f"where the rest left {100 * v:.0f} %" in why
+    full = [(t + t3, a * a3) for t, a in tip_train for t3, a3 in _zv(1.548, 0.346)]
+    assert _v_closed_form(full, 1.548, 0.346) < 1e-9  # a ZV cancels its own mode exactly
