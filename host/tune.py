@@ -67,6 +67,10 @@ SEED_LOADS_KG = {
 }
 
 _METHODS = ("seed", "auto")
+#: Kept between an open-loop step's bound and the travel limits [m] (it coasts past).
+_STEP_MARGIN_M = 0.1
+#: Shortest open-loop step worth fitting [m].
+_STEP_MIN_DISTANCE_M = 0.05
 #: Largest initial tip displacement [m]: twice the seed's 10.1 cm unshaped baseline.
 _MAX_PLUCK_M = 0.2
 
@@ -448,13 +452,27 @@ def _moving_mass_kg(meta: dict[str, Any]) -> tuple[float, str]:
 
 def _step_test(s: _Session) -> dict[str, Any]:
     """Open-loop voltage step, then the mass–damper fit of eq. (1) (the seed's Table 1)."""
+    from host.deploy import known_limits
     from pipelines.io import load_run
     from pipelines.sysid_run import identify_run
 
     cfg = s.cfg
     here = s.position_m()
-    sign = -1.0 if here > 0.5 * cfg.distance_m else 1.0  # the way there is room, as _verify
-    volts, bound = sign * cfg.step_voltage_v, here + sign * cfg.step_distance_m
+    limits = known_limits(s.client.status(s.target))
+    # the way there is more room; the base coasts past the bound while the controller
+    # brakes it (16 mm after 2 V on the seed's stage, 55 mm after 10 V): keep a margin
+    room_up = limits.travel_max_m - here - _STEP_MARGIN_M
+    room_down = here - limits.travel_min_m - _STEP_MARGIN_M
+    sign = 1.0 if room_up >= room_down else -1.0
+    distance = min(cfg.step_distance_m, max(room_up, room_down))
+    if distance < _STEP_MIN_DISTANCE_M:
+        raise StateError(
+            f"no room for the open-loop step at {here:.3f} m within travel "
+            f"[{limits.travel_min_m:g}, {limits.travel_max_m:g}] m (a margin of "
+            f"{_STEP_MARGIN_M:g} m each side): move the stage or pass step_test=False",
+            field="step_distance_m",
+        )
+    volts, bound = sign * cfg.step_voltage_v, here + sign * distance
     s.say(f"open-loop step: {volts:+g} V for up to {cfg.step_s:g} s (ends at {bound:.3f} m)")
     rec = s.move(
         "open-loop step",
