@@ -4,8 +4,10 @@ Each row holds the run's identity (``run_id``, ``stage_id``, ``tag``,
 ``tip_mass_kg``), the analysis outcome (``status`` ``ok``/``failed`` and
 ``reason``), the mode measured from its free response (``damped_freq_hz``,
 ``zeta``), a few move metrics, and the drift of that mode against a reference
-for the same stage and tag: the first successful run of that (stage, tag)
-with a measured mode (drift 0 for that run itself), or a configured reference.
+for the same stage and tag: the earliest successful run of that (stage, tag)
+with a measured mode, by ``run_id`` (stage id, then UTC start: chronological),
+so the table comes out the same whatever order the runs are analysed in
+(drift 0 for that run itself), or a configured reference.
 A drift beyond the tolerance sets ``drift`` — the stage or its load has changed
 and the shaper should be re-tuned.
 
@@ -69,8 +71,8 @@ class DriftConfig:
     zeta_tol_pct : float
         Allowed |ζ − ζ_ref| / ζ_ref [%] (damping estimates scatter more).
     reference : dict, optional
-        ``"<stage_id>/<tag>" -> (damped_freq_hz, zeta)``; otherwise the first
-        successful run of each (stage, tag) is the reference.
+        ``"<stage_id>/<tag>" -> (damped_freq_hz, zeta)``; otherwise the earliest
+        (by ``run_id``) successful run of each (stage, tag) is the reference.
     """
 
     freq_tol_pct: float = 3.0
@@ -113,8 +115,22 @@ def _finite(x) -> bool:
     return x is not None and not pd.isna(x) and math.isfinite(float(x))
 
 
+def _same_group(table: pd.DataFrame, row: Mapping) -> pd.DataFrame:
+    """The other successful rows of ``row``'s (stage, tag) with a measured mode."""
+    return table[
+        (table["stage_id"].fillna("") == (row.get("stage_id") or ""))
+        & (table["tag"].fillna("") == (row.get("tag") or ""))
+        & (table["status"] == "ok")
+        & table["damped_freq_hz"].notna()
+        & (table["run_id"] != row.get("run_id"))
+    ]
+
+
 def drift_of(table: pd.DataFrame, row: Mapping, config: DriftConfig) -> dict:
-    """Reference mode and drift of ``row`` against ``table`` (rows before it).
+    """Reference mode and drift of ``row`` against the other rows of ``table``.
+
+    The reference is the configured one, else the earliest run (by ``run_id``) of
+    the row's (stage, tag) with a measured mode, the row itself included.
 
     Returns
     -------
@@ -133,19 +149,15 @@ def drift_of(table: pd.DataFrame, row: Mapping, config: DriftConfig) -> dict:
     if key in config.reference:
         f_ref, z_ref = config.reference[key]
     else:
-        same = table[
-            (table["stage_id"].fillna("") == (row.get("stage_id") or ""))
-            & (table["tag"].fillna("") == (row.get("tag") or ""))
-            & (table["status"] == "ok")
-            & table["damped_freq_hz"].notna()
-            & (table["run_id"] != row.get("run_id"))
-        ]
-        if same.empty:  # the first measurement of this stage and tag is the reference
+        same = _same_group(table, row)
+        first = same.sort_values("run_id").iloc[0] if len(same) else None
+        if first is None or (
+            _finite(row.get("damped_freq_hz")) and str(row["run_id"]) < str(first["run_id"])
+        ):  # the row is the earliest measurement of this stage and tag: the reference
             if not _finite(row.get("damped_freq_hz")):
                 return out
             f_ref, z_ref = float(row["damped_freq_hz"]), row.get("zeta")
         else:
-            first = same.iloc[0]
             f_ref, z_ref = float(first["damped_freq_hz"]), first["zeta"]
     out["ref_damped_freq_hz"] = f_ref
     out["ref_zeta"] = None if not _finite(z_ref) else float(z_ref)
@@ -179,19 +191,39 @@ def upsert_row(path: str | Path, row: Mapping, config: DriftConfig | None = None
         The whole table after the write.
     """
     p = Path(path)
+    config = config or DriftConfig()
     table = read_table(p)
     rest = table[table["run_id"] != row["run_id"]]
     full = {c: row.get(c) for c in COLUMNS}
     if full.get("status") == "ok":
-        full.update(drift_of(rest, full, config or DriftConfig()))
+        full.update(drift_of(rest, full, config))
     new = pd.DataFrame([full])
     out = _typed(pd.concat([rest, _typed(new)], ignore_index=True) if len(rest) else _typed(new))
+    if full.get("status") == "ok" and _finite(full.get("damped_freq_hz")):
+        out = _rebase_group(out, full, config)
     tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
     out.to_parquet(tmp, index=False)
     with open(tmp, "rb") as f:
         os.fsync(f.fileno())
     os.replace(tmp, p)
     return out
+
+
+def _rebase_group(table: pd.DataFrame, row: Mapping, config: DriftConfig) -> pd.DataFrame:
+    """Recompute the drift of ``row``'s (stage, tag) when ``row`` became its reference
+    (it was analysed after a later run of the group: out of order)."""
+    if _key(row.get("stage_id"), row.get("tag")) in config.reference:
+        return table
+    later = _same_group(table, row)
+    later = later[later["run_id"].astype(str) > str(row["run_id"])]
+    if later.empty or len(_same_group(table, row)) != len(later):
+        return table  # no other row, or an earlier one is the reference already
+    table = table.copy()
+    for i in later.index:
+        other = table.loc[i].to_dict()
+        for k, v in drift_of(table, other, config).items():
+            table.at[i, k] = v
+    return _typed(table)
 
 
 def trend(table: pd.DataFrame, stage_id: str | None = None, tag: str | None = None):
