@@ -469,7 +469,7 @@ def _step_test(s: _Session) -> dict[str, Any]:
         raise StateError(
             f"no room for the open-loop step at {here:.3f} m within travel "
             f"[{limits.travel_min_m:g}, {limits.travel_max_m:g}] m (a margin of "
-            f"{_STEP_MARGIN_M:g} m each side): move the stage or pass step_test=False",
+            f"{_STEP_MARGIN_M:g} m each side): move the stage, or skip the step (--no-step)",
             field="step_distance_m",
         )
     volts, bound = sign * cfg.step_voltage_v, here + sign * distance
