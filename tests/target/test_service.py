@@ -93,6 +93,22 @@ def test_run_metadata_follows_each_deployment(target, tmp_path):
         assert ("pickplace" in shaper_yaml) is shaped
 
 
+def test_status_carries_the_active_limits_a_host_checks_moves_against(target):
+    """host.deploy.known_limits reads status ``limits_file``: a host must check a move
+    against the limits the target enforces, not the defaults."""
+    from host.deploy import known_limits
+
+    _tp, client = target
+    wide = {"kind": "limits", "name": "wide", "travel_min_m": -0.05, "travel_max_m": 2.5}
+    client.call("deploy", {"limits": wide})
+    status = client.call("status")
+    assert status["active"]["limits"] == "wide"
+    assert status["limits_file"]["travel_max_m"] == 2.5
+    assert known_limits(status).travel_max_m == 2.5
+    client.call("deploy", {"limits": {**wide, "name": "tight", "travel_max_m": 0.3}})
+    assert known_limits(client.call("status")).travel_max_m == 0.3
+
+
 @pytest.mark.slow
 def test_real_time_move_has_every_sample(target_factory, tmp_path):
     _tp, client = target_factory(virtual=False, name="rt")
