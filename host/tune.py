@@ -174,6 +174,13 @@ class TuneConfig:
                 f"mode_regime {self.mode_regime!r} is not one of {', '.join(DESIGN_REGIMES)}",
                 field="mode_regime",
             )
+        for name in ("mode_loads_kg", "verify_loads_kg"):
+            loads = tuple(getattr(self, name))
+            if not loads or not all(math.isfinite(m) and m > 0.0 for m in loads):
+                raise ValidationError(
+                    f"{name} {list(loads)} must be one or more finite tip masses > 0 kg",
+                    field=name,
+                )
         for name in ("step_voltage_v", "step_s", "step_distance_m", "rigid_v_tol"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):

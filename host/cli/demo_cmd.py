@@ -23,7 +23,11 @@ def _print_table(table: dict) -> None:
         f"\nshaper {shaper['name']}: {len(shaper.get('impulses') or [])} impulses over "
         f"{(shaper.get('duration_s') or 0) * 1e3:.0f} ms; modes {table['modes_source']}"
     )
-    typer.echo(f"report: {table['report_dir']}/index.html  ({table.get('elapsed_s')} s)")
+    report = Path(table["report_dir"])
+    index = report / "index.html"
+    where = f"report: {index}" if index.exists() else f"results: {report / 'tune.json'}"
+    elapsed = table.get("elapsed_s")
+    typer.echo(where + (f"  ({elapsed} s)" if elapsed is not None else ""))
 
 
 def demo(

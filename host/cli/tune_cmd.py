@@ -24,6 +24,14 @@ def tune_cmd(
             "--load", help="Verification tip mass [kg]; repeat (default 1.481 2.019 2.599)."
         ),
     ] = None,
+    mode_load: Annotated[
+        list[float] | None,
+        typer.Option(
+            "--mode-load",
+            help="Tip mass [kg] of a free response; repeat, unloaded first, loaded last "
+            "(default 1.481 2.599).",
+        ),
+    ] = None,
     method: Annotated[str, typer.Option("--method", help="seed (ZV⊗ZVD) or auto.")] = "seed",
     pluck: Annotated[
         float,
@@ -61,7 +69,11 @@ def tune_cmd(
     from host.tune import TuneConfig, tune
 
     def go() -> dict:
+        extra = {"mode_loads_kg": tuple(mode_load)} if mode_load else {}
+        if load:
+            extra["verify_loads_kg"] = tuple(load)
         cfg = TuneConfig(
+            **extra,
             out_dir=out,
             target=target,
             method=method,
@@ -71,8 +83,6 @@ def tune_cmd(
             step_test=step,
             rigid_v_tol=rigid_v_tol,
         )
-        if load:
-            cfg.verify_loads_kg = tuple(load)
         with HostClient(host) as client:
             return tune(client, cfg, lambda line: typer.echo(line, err=as_json)).table()
 

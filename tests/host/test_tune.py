@@ -154,6 +154,9 @@ def test_modes_from_run_reads_the_chosen_regime():
         ({"pluck_m": 0.0}, "pluck_m"),
         ({"pluck_m": 0.5}, "pluck_m"),
         ({"pluck_m": math.nan}, "pluck_m"),
+        ({"mode_loads_kg": ()}, "mode_loads_kg"),
+        ({"verify_loads_kg": (1.481, -1.0)}, "verify_loads_kg"),
+        ({"step_voltage_v": 0.0}, "step_voltage_v"),
     ],
 )
 def test_config_names_the_bad_field(tmp_path, fields, field):
@@ -177,6 +180,13 @@ def test_cli_refuses_a_bad_option_before_reaching_a_host(tmp_path):
     assert res.exit_code == 2, res.output
     assert "pluck_m 0.5 m is outside (0, 0.2] m" in res.stderr
     assert not (tmp_path / "t").exists()
+    res = runner.invoke(
+        app,
+        ["tune", "--host", "http://127.0.0.1:9", "--out", str(tmp_path / "t"),
+         "--mode-load", "1.481", "--mode-load", "0"],
+    )  # fmt: skip
+    assert res.exit_code == 2, res.output
+    assert "mode_loads_kg [1.481, 0.0] must be one or more finite tip masses > 0 kg" in res.stderr
 
 
 def test_a_clipped_free_response_is_refused_with_the_pluck_named():
@@ -271,3 +281,23 @@ def test_a_rigid_body_mode_the_shaper_leaves_gets_its_own_zv(tip_modes, added):
     assert f"where the rest left {100 * v:.0f} %" in why
     full = [(t + t3, a * a3) for t, a in tip_train for t3, a3 in _zv(1.548, 0.346)]
     assert _v_closed_form(full, 1.548, 0.346) < 1e-9  # a ZV cancels its own mode exactly
+
+
+def test_the_table_points_at_what_was_written(tmp_path, capsys):
+    # lsctl tune writes tune.json (no index.html, no elapsed time); the demo both
+    from host.cli.demo_cmd import _print_table
+
+    table = {
+        "loads": [{"tip_mass_kg": 1.481, "unshaped_vibration_m": 0.1,
+                   "shaped_vibration_m": 0.003, "reduction_pct": 97.0}],
+        "shaper": {"name": "tuned", "impulses": [{}] * 6, "duration_s": 0.739},
+        "modes_source": "measured by free response",
+        "report_dir": str(tmp_path),
+    }  # fmt: skip
+    _print_table(table)
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last == f"results: {tmp_path / 'tune.json'}"
+    (tmp_path / "index.html").write_text("<html></html>")
+    _print_table({**table, "elapsed_s": 6.1})
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last == f"report: {tmp_path / 'index.html'}  (6.1 s)"
