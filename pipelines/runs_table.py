@@ -214,12 +214,11 @@ def _rebase_group(table: pd.DataFrame, row: Mapping, config: DriftConfig) -> pd.
     (it was analysed after a later run of the group: out of order)."""
     if _key(row.get("stage_id"), row.get("tag")) in config.reference:
         return table
-    later = _same_group(table, row)
-    later = later[later["run_id"].astype(str) > str(row["run_id"])]
-    if later.empty or len(_same_group(table, row)) != len(later):
+    group = _same_group(table, row)
+    if group.empty or (group["run_id"].astype(str) < str(row["run_id"])).any():
         return table  # no other row, or an earlier one is the reference already
     table = table.copy()
-    for i in later.index:
+    for i in group.index:
         other = table.loc[i].to_dict()
         for k, v in drift_of(table, other, config).items():
             table.at[i, k] = v

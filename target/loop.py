@@ -27,6 +27,7 @@ measure the host computer, not the simulated stage.
 
 from __future__ import annotations
 
+import functools
 import math
 import queue
 import struct
@@ -85,13 +86,10 @@ class Active:
     shaper: Any | None  # ShaperStepper: step(x) -> x_shaped, reset(x0)
     shaper_duration_s: float = 0.0
 
+    @functools.cached_property
     def limits_json(self) -> dict[str, Any]:
         """The limits file as JSON, for status ``limits_file`` (computed once)."""
-        cached = self.__dict__.get("_limits_json")
-        if cached is None:
-            cached = self.limits_file.model_dump(mode="json")
-            self.__dict__["_limits_json"] = cached
-        return cached
+        return self.limits_file.model_dump(mode="json")
 
     def names(self) -> dict[str, str | None]:
         """Names of the active files, as in status ``active``."""
@@ -751,7 +749,7 @@ class Loop:
             "last_move": dict(self.last_move) if self.last_move else None,
             "active": self.active.names(),
             # what a host checks a move against before sending it (host.deploy.known_limits)
-            "limits_file": self.active.limits_json(),
+            "limits_file": self.active.limits_json,
             "timing": timing if timing is not None else self.stats.summary(),
             "rate_hz": self.rate_hz,
             "virtual_clock": self.virtual,

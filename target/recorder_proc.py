@@ -100,12 +100,15 @@ class RecorderProcess:
             )
             self._reports.start()
 
-    def _send(self, item: tuple) -> None:
+    def _send(self, item: tuple, raw: Any = None) -> None:
+        """Send one command (and ``raw``, a buffer sent as it is, after it)."""
         with self._lock:
             if self._closed:
                 return
             try:
                 self._cmd.send(item)
+                if raw is not None:
+                    self._cmd.send_bytes(raw)
                 self._sent += 1
             except (OSError, ValueError) as err:
                 self._status.update(ok=False, error=f"recorder process gone: {err}")
@@ -122,16 +125,7 @@ class RecorderProcess:
         """
         if not len(samples):
             return
-        raw = np.ascontiguousarray(samples, dtype=SAMPLE_DTYPE).view(np.uint8)
-        with self._lock:
-            if self._closed:
-                return
-            try:
-                self._cmd.send(("samples",))
-                self._cmd.send_bytes(raw)
-                self._sent += 1
-            except (OSError, ValueError) as err:
-                self._status.update(ok=False, error=f"recorder process gone: {err}")
+        self._send(("samples",), np.ascontiguousarray(samples, dtype=SAMPLE_DTYPE).view(np.uint8))
 
     def event(self, event: dict) -> None:
         """Send one ``/events`` message."""

@@ -578,16 +578,16 @@ class TargetService:
                 now = time.monotonic()
                 if now >= next_status:
                     next_status = now + self.cfg.status_period_s
-                    self._status_pub.put(encode_json_lenient(self.status()))
+                    self._publish_status()
             except Exception as err:  # keep publishing; report in status
                 self.info["publisher_error"] = f"{type(err).__name__}: {err}"
         # Final drain after the loop stopped: the last samples and the run's end
         # (stopping: nothing waits for the recorder).
         try:
             self._forward()
-            self._status_pub.put(encode_json_lenient(self.status()))
         except Exception as err:
             self.info["publisher_error"] = f"{type(err).__name__}: {err}"
+        self._publish_status()
 
     def _wait_for_recorder(self) -> None:
         """Virtual clock only: hold off while the recorder is far behind, so that the
