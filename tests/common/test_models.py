@@ -15,7 +15,7 @@ import control
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
-from scipy.signal import dlsim
+from scipy.signal import dlsim, lfilter, ss2tf
 
 from common.controllers import ControllerStepper, DiscreteTF, pd_z, pid
 from common.errors import UnstableError, ValidationError
@@ -245,12 +245,49 @@ def _seed_ramp(n: int = 3501) -> np.ndarray:
     return np.clip(np.arange(n) * T_S, 0.0, 1.0)
 
 
+def _tf_route_tol_m(cl, output: int, peak_m: float) -> float:
+    """Forward-error bound [m] of ``simulate_closed_loop``'s output ``output`` vs a state-space run.
+
+    ``simulate_closed_loop`` runs each output as ``lfilter(num, den)`` of the closed
+    loop. Its poles lie within 0.003 of z = 1 (1.7 and 2.6 Hz at 1 kHz), so
+    den(1) = Σ a_k ≈ 3e-8 while Σ |a_k| ≈ 16: a relative eps in the coefficients (the
+    eigenvalues behind ``np.poly``, each recursion sum) moves the low-frequency gain
+    num(1)/den(1), which carries the ramp-and-hold, by eps·κ relatively, with
+    κ = Σ|a_k|/|Σ a_k| + Σ|b_k|/|Σ b_k| ≈ 5e8 its condition number in the
+    coefficients. An n-term sum has error γ_n ≈ n·eps (Higham, *Accuracy and
+    Stability of Numerical Algorithms*, §3.1), n = the order (5). The state-space
+    references (dlsim, python-control, the steppers) agree with each other to 1e-14 m.
+    Measured on one Xeon: 1.6e-8 m (OpenBLAS SkylakeX), 4.2e-8 (Sandybridge),
+    1.2e-7 (Haswell, Zen); this bound is 5.7e-7 m per metre of peak.
+    """
+    num, den = ss2tf(cl.A, cl.B, cl.C[output : output + 1], cl.D[output : output + 1])
+    num, den = num.ravel(), den.ravel()
+    kappa = np.abs(den).sum() / abs(den.sum()) + np.abs(num).sum() / abs(num.sum())
+    return cl.order * np.finfo(float).eps * kappa * peak_m
+
+
+def _controller_l1_v_per_m(tf: DiscreteTF, n: int = 64) -> float:
+    """Σ |h_k| of the controller's impulse response [V/m]: the bound on |δu|/max|δe|.
+
+    u = C(z) e is linear, so a difference δe in the error (here: −δ base, the
+    simulations' base difference) gives |δu_k| ≤ Σ |h_k| · max |δe| per sample. For the
+    seed's FIR PD that is 2750 + 2612.5 = 5362.5 V/m (its DC gain C(1) = 137.5 V/m is
+    what a slow δe sees, and is what the issue measured: 1.63e-5 V on 1.2e-7 m).
+    """
+    impulse = np.zeros(n)
+    impulse[0] = 1.0
+    return float(np.abs(lfilter(tf.num, tf.den, impulse)).sum())
+
+
 def test_simulation_matches_python_control_forced_response():
     ref = _seed_ramp()
     ours = simulate_closed_loop(FlexibleParams(), SEED_PD, ref)
     resp = control.forced_response(_control_closed_loop(), T=np.arange(ref.size) * T_S, U=ref)
-    assert_allclose(ours.base_m, resp.outputs[0], atol=1e-7)
-    assert_allclose(ours.tip_m, resp.outputs[1], atol=1e-7)
+    cl = closed_loop(plant_discrete(FlexibleParams(), 1000), SEED_PD)
+    for i, name in enumerate(("base_m", "tip_m")):
+        want = resp.outputs[i]
+        tol_m = _tf_route_tol_m(cl, i, float(np.max(np.abs(want))))
+        assert_allclose(getattr(ours, name), want, rtol=0, atol=tol_m, err_msg=name)
     assert_allclose(ours.t_s[-1], 3.5)
 
 
@@ -259,7 +296,13 @@ def test_simulated_controller_output_matches_dlsim():
     ours = simulate_closed_loop(FlexibleParams(), SEED_PD, ref)
     cl = closed_loop(plant_discrete(FlexibleParams(), 1000), SEED_PD)
     _, y, _ = dlsim((cl.A, cl.B, cl.C, cl.D, cl.dt_s), ref)
-    assert_allclose(ours.u_v, y[:, 2], atol=1e-5)  # u peaks near 11 V
+    base_tol_m = _tf_route_tol_m(cl, 0, float(np.max(np.abs(y[:, 0]))))
+    assert_allclose(ours.base_m, y[:, 0], rtol=0, atol=base_tol_m)
+    # ours.u_v = C(z)(ref − ours.base_m), dlsim's = C(z)(ref − its base): u inherits the
+    # base's difference through C, |δu| ≤ Σ|h_k| · base tolerance (3.4e-3 V; u peaks
+    # near 11 V). The filter's own rounding, eps · Σ|h_k| · max|e|, is 1e-13 V.
+    u_tol_v = _controller_l1_v_per_m(SEED_PD) * base_tol_m
+    assert_allclose(ours.u_v, y[:, 2], rtol=0, atol=u_tol_v)
     # the seed's unshaped ramp overshoots the tip: 10.1 cm measured (Vib0); the linear
     # model's is the same order (appendix: Vib0 = max(yt(1001:end)-1))
     vib0 = float(np.max(ours.tip_m[1000:] - 1.0))
@@ -306,9 +349,15 @@ def test_steppers_in_a_loop_reproduce_the_simulation():
         u[k] = ctrl.step(r - plant.base_m)
         plant.step(u[k])
     sim = simulate_closed_loop(FlexibleParams(), SEED_PD, ref)
-    assert_allclose(base, sim.base_m, atol=1e-7)
-    assert_allclose(tip, sim.tip_m, atol=1e-7)
-    assert_allclose(u, sim.u_v, atol=1e-5)
+    # the steppers are a state-space recursion like dlsim (they agree to 1e-14 m): the
+    # difference is simulate_closed_loop's transfer-function error, bounded as there
+    cl = closed_loop(plant_discrete(FlexibleParams(), 1000), SEED_PD)
+    base_tol_m = _tf_route_tol_m(cl, 0, float(np.max(np.abs(base))))
+    assert_allclose(base, sim.base_m, rtol=0, atol=base_tol_m)
+    assert_allclose(tip, sim.tip_m, rtol=0, atol=_tf_route_tol_m(cl, 1, float(np.max(tip))))
+    # u from C(z) on each side's base: |δu| ≤ Σ|h_k| · the base's tolerance
+    u_tol_v = _controller_l1_v_per_m(SEED_PD) * base_tol_m
+    assert_allclose(u, sim.u_v, rtol=0, atol=u_tol_v)
 
 
 def test_plant_stepper_equals_dlsim_on_random_input():
