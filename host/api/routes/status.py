@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, HTTPException, Query, Request
 
 from common.errors import LsctlError, StateError
 from host.api.deps import AuthDep, ZenohDep
@@ -13,6 +14,7 @@ from host.api.schemas import CommandOut, ErrorOut, EstopOut, StatusOut, TargetIn
 __all__ = ["router"]
 
 router = APIRouter(tags=["status"])
+log = logging.getLogger("lsctl.host")
 
 TargetQuery = Query(None, description="stage id; may be omitted when one target is online")
 _ERRORS = {
@@ -59,14 +61,45 @@ async def reset(
     return CommandOut(target=stage, result=await zenoh.command(stage, "reset", {}))
 
 
+def _check_estop_origin(request: Request) -> None:
+    """Refuse a browser's cross-site e-stop (a page of another origin): 403.
+
+    ``POST /estop`` needs no token (docs/reliability.md, "E-stop without the token"),
+    so a page on another site could otherwise e-stop the stage through a visitor's
+    browser. Browsers send ``Origin`` on every cross-origin POST; curl and the CLI send
+    none, the console sends its own.
+    """
+    origin = request.headers.get("origin")
+    if origin is None:
+        return
+    own = f"{request.url.scheme}://{request.headers.get('host', '')}"
+    if origin != own:
+        raise HTTPException(
+            403,
+            detail={
+                "type": "AuthError",
+                "message": f"e-stop from a page of another origin ({origin[:80]}) refused",
+                "field": "Origin",
+            },
+        )
+
+
 @router.post("/estop", response_model=EstopOut, responses=_ERRORS)
 async def estop(
-    _auth: AuthDep,
+    request: Request,
     zenoh: ZenohDep,
     body: TargetIn | None = None,
     target: str | None = TargetQuery,
 ) -> EstopOut:
-    """E-stop: FAULT, output 0, amplifier off. Without ``target``: every online target."""
+    """E-stop: FAULT, output 0, amplifier off. Without ``target``: every online target.
+
+    No token needed (any token given is ignored): stopping can only make the stage
+    safer, and a person at the stage must never be kept from it by a login. Reset
+    needs the token. A cross-origin browser request (``Origin`` not this host's) is
+    refused with 403."""
+    _check_estop_origin(request)
+    client = request.client.host if request.client else "?"
+    log.warning("e-stop requested from %s", client)
     name = _target(target, body)
     if name is not None:
         stages = [zenoh.resolve(name)]
