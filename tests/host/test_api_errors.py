@@ -367,9 +367,8 @@ MUTATING = [
     ("POST", "/deploy", {"json": {"shaper": "s1"}}),
     ("POST", "/moves", {"json": {"position_m": 0.2}}),
     ("POST", "/stop", {"json": {}}),
-    ("POST", "/estop", {"json": {}}),
     ("POST", "/reset", {"json": {}}),
-]
+]  # not /estop: it needs no token (docs/reliability.md; tests/host/test_console_api.py)
 AUTH_CASES = [
     ("none", {}, 401),
     ("basic", {"Authorization": "Basic dXNlcjpwYXNz"}, 401),

@@ -33,8 +33,10 @@ def _mutating_operations(base_url: str) -> list[tuple[str, str]]:
 
 
 def test_every_mutating_operation_answers_401_or_403_as_it_should(sstack):
-    ops = _mutating_operations(sstack.base_url)
-    assert len(ops) >= 9  # stop, reset, estop, controllers, shapers, plants, deploy, moves, design
+    # POST /estop needs no token (docs/reliability.md, "E-stop without the token"; tested in
+    # tests/host/test_console_api.py).
+    ops = [op for op in _mutating_operations(sstack.base_url) if op != ("POST", "/estop")]
+    assert len(ops) >= 8  # stop, reset, controllers, shapers, plants, deploy, moves, design
     cases = {
         None: 401,
         "": 401,
