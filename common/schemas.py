@@ -114,15 +114,35 @@ class ModeSpec(_Strict):
             raise ValueError(f"'band_hz' is only allowed with method 'si', not {self.method!r}")
         return self
 
+    @staticmethod
+    def natural_from_damped(damped_freq_hz: float, zeta: float) -> float:
+        """Undamped natural frequency [Hz] of a mode: f_n = f_d / sqrt(1 - ζ²).
+
+        The one place lsctl converts between the two (with :meth:`damped_from_natural`).
+        """
+        return damped_freq_hz / math.sqrt(1.0 - zeta * zeta)
+
+    @staticmethod
+    def damped_from_natural(freq_hz: float, zeta: float) -> float:
+        """Damped natural frequency [Hz] of a mode: f_d = f_n sqrt(1 - ζ²)."""
+        return freq_hz * math.sqrt(1.0 - zeta * zeta)
+
     @property
     def natural_freq_hz(self) -> float:
         """Undamped natural frequency [Hz] (from ``damped_freq_hz`` when that was given)."""
         if self.freq_hz is not None:
             return self.freq_hz
         if self.damped_freq_hz is not None:
-            return self.damped_freq_hz / math.sqrt(1.0 - self.zeta**2)
+            return self.natural_from_damped(self.damped_freq_hz, self.zeta)
         lo, hi = self.band_hz  # type: ignore[misc]
         return 0.5 * (lo + hi)
+
+    @property
+    def damped_hz(self) -> float:
+        """Damped natural frequency [Hz] (``damped_freq_hz`` as given when it was)."""
+        if self.damped_freq_hz is not None:
+            return self.damped_freq_hz
+        return self.damped_from_natural(self.natural_freq_hz, self.zeta)
 
 
 class ShaperFile(FileModel):

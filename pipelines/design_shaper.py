@@ -88,7 +88,7 @@ class MeasuredMode:
     @property
     def freq_hz(self) -> float:
         """Undamped natural frequency [Hz]."""
-        return self.damped_freq_hz / math.sqrt(1 - self.zeta**2)
+        return ModeSpec.natural_from_damped(self.damped_freq_hz, self.zeta)
 
 
 @dataclass(frozen=True)
@@ -122,7 +122,7 @@ def _as_mode(m: MeasuredMode | Mapping, source: str, freq_tol: float) -> Measure
     if "damped_freq_hz" in m and m["damped_freq_hz"] is not None:
         fd = float(m["damped_freq_hz"])
     elif "freq_hz" in m:
-        fd = float(m["freq_hz"]) * math.sqrt(1 - float(m["zeta"]) ** 2)
+        fd = ModeSpec.damped_from_natural(float(m["freq_hz"]), float(m["zeta"]))
     else:
         raise ValidationError("a mode needs damped_freq_hz or freq_hz", field="damped_freq_hz")
     return MeasuredMode(
@@ -243,7 +243,8 @@ def _design_family(
         if np.max(v) <= v_tol:
             break
         k = int(np.argmax(v))
-        fill = MeasuredMode(f_all[k] * math.sqrt(1 - z_all[k] ** 2), float(z_all[k]), 0.0, "fill")
+        fd = ModeSpec.damped_from_natural(float(f_all[k]), float(z_all[k]))
+        fill = MeasuredMode(fd, float(z_all[k]), 0.0, "fill")
         specs = [*specs, _spec(ladder[0], fill, v_tol)]
         lines.append(
             f"{ladder[0].upper()} added at {fill.damped_freq_hz:.4g} Hz between the conditions, "

@@ -207,7 +207,7 @@ def shaper_summary(shaper: ShaperFile, n_points: int = 301) -> dict:
         row = {"method": mode.method, "freq_hz": f, "damped_freq_hz": None, "zeta": mode.zeta}
         row.update({"v_at_mode": None, "insensitivity_5pct": None})
         if f is not None:
-            row["damped_freq_hz"] = f * math.sqrt(1 - mode.zeta**2)
+            row["damped_freq_hz"] = mode.damped_from_natural(f, mode.zeta)
             row["v_at_mode"] = float(residual_vibration(seq, f, mode.zeta))
             row["insensitivity_5pct"] = insensitivity(seq, f, mode.zeta, 0.05)
         modes.append(row)

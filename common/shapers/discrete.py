@@ -204,9 +204,7 @@ def mode_damped_period_s(mode: ModeSpec) -> float | None:
     """
     if mode.method in ("custom", "si"):
         return None
-    if mode.damped_freq_hz is not None:
-        return 1.0 / mode.damped_freq_hz
-    return 1.0 / (mode.natural_freq_hz * math.sqrt(1.0 - mode.zeta**2))
+    return 1.0 / mode.damped_hz
 
 
 def discretize_shaper(shaper: ShaperFile, sample_rate_hz: float, method: str | None = None) -> Taps:
