@@ -61,6 +61,7 @@ from common.models import (
     modes,
     plant_discrete,
 )
+from pipelines.sysid_bounds import BOUND_PRESETS, check_bounds
 from pipelines.sysid_fit import (
     FLEXIBLE_KEYS,
     MASS_DAMPER_KEYS,
@@ -83,6 +84,7 @@ __all__ = [
     "SEED_CONTROLLER",
     "SysIdResult",
     "appendix_x0_clipped",
+    "default_bounds_flexible",
     "identify_flexible",
     "identify_mass_damper",
     "simulate_base_m",
@@ -245,6 +247,10 @@ def identify_flexible(
     constraint_on: Literal["plant", "closed-loop"] = "plant",
     constraint_weight: float = 100.0,
     max_nfev: int = 400,
+    bounds_preset: str = "appendix",
+    clamp_v: float | None = None,
+    controller_limit_v: float | None = None,
+    anti_windup: bool = True,
 ) -> SysIdResult:
     """Identify the flexible two-mass model from a closed-loop ramp run.
 
@@ -264,7 +270,8 @@ def identify_flexible(
         Parameters known independently (``{"m_t": 1.481}``, weighed); they
         override their bounds.
     bounds : dict, optional
-        ``name -> (low, high)`` overriding :data:`APPENDIX_BOUNDS`.
+        ``name -> (low, high)`` over the preset's; an empty interval
+        (low >= high) is a ValidationError naming the parameter.
     x0 : dict, optional
         Start; default the appendix's ``X0`` clipped into the bounds.
     freq_constraint_hz : float, optional
@@ -279,10 +286,25 @@ def identify_flexible(
         Penalty weight w (see the module docstring).
     max_nfev : int
         Cap on simulations of the optimiser.
+    bounds_preset : {"appendix", "default"}
+        ``"appendix"``: :data:`APPENDIX_BOUNDS` (the seed's box, this function's
+        default for the appendix's procedure); ``"default"``: physical and wide
+        (:func:`default_bounds_flexible`), what ``lsctl analyze sysid`` uses.
+    clamp_v : float, optional
+        The amplifier clamp [V] the run had (its limits' ``output_limit_v``).
+        When given, the closed loop is simulated with it (and the controller's
+        own ``controller_limit_v`` with ``anti_windup``); otherwise it is linear.
+    controller_limit_v : float, optional
+        The controller's output limit [V]; default ``clamp_v``.
+    anti_windup : bool
+        Whether the controller back-calculates its state at its limit.
 
     Returns
     -------
     SysIdResult
+        ``fit.at_bounds`` names each parameter that ended at a bound and the
+        bound (``"b_b at its upper bound 45"``), ``fit.bounds_hit`` maps it to
+        ``"lower"``/``"upper"``, ``fit.sources`` says ``"ramp"`` or ``"fixed"``.
     """
     rate, s, filled = _check_rate_and_series(t_s, {"ref_m": ref_m, "base_m": base_m})
     ctrl = _controller_at(controller, rate)
@@ -291,7 +313,15 @@ def identify_flexible(
     for k, v in fix.items():
         if not (math.isfinite(v) and (v > 0 or (k in ("b_b", "b_t") and v >= 0))):
             raise ValidationError(f"fix {k}={v} must be finite and > 0", field=k)
-    merged = merge_bounds(FLEXIBLE_KEYS, APPENDIX_BOUNDS, bounds)
+    if bounds_preset not in BOUND_PRESETS:
+        raise ValidationError(
+            f"bounds preset {bounds_preset!r} must be one of {', '.join(BOUND_PRESETS)}",
+            field="bounds",
+        )
+    merged = dict(
+        APPENDIX_BOUNDS if bounds_preset == "appendix" else default_bounds_flexible(fix, x0)
+    )
+    merged.update(check_bounds(FLEXIBLE_KEYS, bounds))
     start = appendix_x0_clipped(merged)
     if x0:
         check_keys(FLEXIBLE_KEYS, x0, "x0")
@@ -326,10 +356,22 @@ def identify_flexible(
                 field="constraint_on",
             )
 
+    if clamp_v is not None:
+        from pipelines.sysid_nl import linear_clamped_simulator
+
+        simulate = linear_clamped_simulator(
+            ref, rate, ctrl, anti_windup=anti_windup, clamp_v=float(clamp_v),
+            controller_limit_v=float(clamp_v if controller_limit_v is None else controller_limit_v),
+        )  # fmt: skip
+    else:
+
+        def simulate(p: PlantParams) -> np.ndarray:
+            return simulate_base_m(p, ref, rate, ctrl)
+
     prob = FitProblem(
         model="flexible-two-mass",
         keys=FLEXIBLE_KEYS,
-        simulate=lambda p: simulate_base_m(p, ref, rate, ctrl),
+        simulate=simulate,
         y_m=y,
         fix=fix,
         bounds=merged,
@@ -351,9 +393,34 @@ def identify_flexible(
     def modes_fn(p: PlantParams) -> list[dict]:
         return [m.as_dict() for m in _closed_loop_modes(p, ctrl, rate)]
 
+    fit["sources"] = {k: ("fixed" if k in fix else "ramp") for k in FLEXIBLE_KEYS}
+    if clamp_v is not None:
+        fit["clamp_v"] = float(clamp_v)
     result = finish_result(prob, full, fit, free, J, s2, modes_fn)
     result.notes.extend(_gap_note(filled))
     return result
+
+
+def default_bounds_flexible(
+    fix: Mapping[str, float] | None = None, x0: Mapping[str, float] | None = None
+) -> dict[str, tuple[float, float]]:
+    """Physical, wide bounds of eq. (3)'s parameters, on the tip mass's scale.
+
+    With m̄ the tip mass [kg] (fixed, else the start's, else the appendix's
+    1.481): m_b ∈ [0.1, 200]·m̄, m_t ∈ [0.05, 20]·m̄, b_b and b_t ∈ [0, 1000·m̄],
+    k_t from the tip's frequency with the base held, 0.3–30 Hz at m̄, k_m ∈
+    [0.01, 1000]·m̄.
+    """
+    mt = float((fix or {}).get("m_t") or (x0 or {}).get("m_t") or 1.481)
+    w_lo, w_hi = 2 * math.pi * 0.3, 2 * math.pi * 30.0
+    return {
+        "m_b": (0.1 * mt, 200.0 * mt),
+        "m_t": (0.05 * mt, 20.0 * mt),
+        "b_b": (0.0, 1000.0 * mt),
+        "b_t": (0.0, 1000.0 * mt),
+        "k_t": (mt * w_lo**2, mt * w_hi**2),
+        "k_m": (0.01 * mt, 1000.0 * mt),
+    }
 
 
 def identify_mass_damper(

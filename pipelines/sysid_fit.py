@@ -15,6 +15,7 @@ from threadpoolctl import threadpool_limits
 from common.errors import ValidationError
 from common.models import FlexibleParams, MassDamperParams, PlantParams
 from common.schemas import PlantFile
+from pipelines.sysid_bounds import bounds_hit, describe_hits
 
 __all__ = [
     "FLEXIBLE_KEYS",
@@ -46,7 +47,8 @@ class SysIdResult:
     Attributes
     ----------
     model : str
-        ``"flexible-two-mass"`` or ``"mass-damper"`` (as in a plant file).
+        ``"flexible-two-mass"`` or ``"mass-damper"`` (as in a plant file), or
+        ``"flexible-nl"`` (the gray-box model of :mod:`pipelines.sysid_nl`).
     params : dict
         Physical parameters (SI, plant-file keys); without a fixed parameter
         their common scale is not identified (see ``scale_source``).
@@ -71,6 +73,11 @@ class SysIdResult:
         ``{"freq_hz", "damped_freq_hz", "zeta"}`` ascending (scale-free).
     notes : list of str
         Human-readable remarks (which combinations were identified, bounds hit).
+    scale_interval_k_m : tuple, optional
+        Without a fixed parameter, the k_m range [N/V] the bounds allow.
+    per_run : list of dict, optional
+        A joint fit over runs (``flexible-nl``): per run ``run_id``, ``m_t``,
+        ``nrmse``, the initial tip state and the closed-loop modes.
     """
 
     model: str
@@ -83,6 +90,7 @@ class SysIdResult:
     modes: list[dict]
     notes: list[str] = field(default_factory=list)
     scale_interval_k_m: tuple[float, float] | None = None
+    per_run: list[dict] | None = None
 
     def as_dict(self) -> dict:
         """The ``--json`` shape: ``{"model", "params", "fit", "identifiable", ...}``."""
@@ -99,6 +107,8 @@ class SysIdResult:
         }
         if self.scale_interval_k_m is not None:
             out["scale_interval_k_m"] = list(self.scale_interval_k_m)
+        if self.per_run is not None:
+            out["per_run"] = self.per_run
         return out
 
     def plant_file(self, name: str = "identified", description: str = "") -> PlantFile:
@@ -108,6 +118,17 @@ class SysIdResult:
         simulates the same closed loop, but its masses are not measured ones.
         """
         text = description or f"identified by lsctl sysid (scale: {self.scale_source})"
+        if self.model == "flexible-nl":
+            # eq. (3)'s parameters at the first run's tip mass; the friction and the
+            # back-EMF line are in the description (a plant file's model is linear)
+            lin = {k: self.params[k] for k in ("m_b", "b_b", "b_t", "k_t", "k_m")}
+            lin["m_t"] = float((self.per_run or [{}])[0].get("m_t", 1.481))
+            extra = ", ".join(
+                f"{k} {self.params[k]:.6g}"
+                for k in ("coulomb_n", "viscous_quadratic_n_s2_m2", "no_load_speed_m_s")
+            )
+            text = description or f"identified by lsctl sysid --model flexible-nl ({extra})"
+            return PlantFile(name=name, model="flexible-two-mass", params=lin, description=text)
         return PlantFile(name=name, model=self.model, params=self.params, description=text)
 
 
@@ -211,12 +232,7 @@ def solve(prob: FitProblem, max_nfev: int) -> tuple[dict, dict, list[str], np.nd
     n_identifiable = len(free) if held else len(free) - 1
     s2 = sse / max(n - n_identifiable, 1)
     nrmse = math.sqrt(sse / ss_tot)
-    tol = 1e-9 * np.where(np.isfinite(span), span, 1.0)
-    at_bound = [
-        k
-        for k, v, a, b, e in zip(free, res.x, lo, hi, tol, strict=True)
-        if v <= a + e or v >= b - e
-    ]
+    hit = bounds_hit(full, prob.bounds, free, rel_tol=1e-9)
     fit = {
         "cost": sse,
         "nrmse": nrmse,
@@ -226,7 +242,9 @@ def solve(prob: FitProblem, max_nfev: int) -> tuple[dict, dict, list[str], np.nd
         "nfev": int(nfev),
         "success": bool(res.success),
         "message": str(res.message),
-        "at_bounds": at_bound,
+        "at_bounds": describe_hits(hit, prob.bounds),
+        "bounds_hit": hit,
+        "bounds": {k: list(prob.bounds[k]) for k in free},
     }
     return full, fit, free, np.asarray(res.jac), s2
 
@@ -301,7 +319,10 @@ def finish_result(
         name = f"{k}/k_m"
         conf[name] = interval(identifiable[name], cov_c[i, i])
     if fit["at_bounds"]:
-        notes.append(f"at a bound: {fit['at_bounds']} (confidence intervals there are rough)")
+        notes.append(
+            "at a bound: " + "; ".join(fit["at_bounds"]) + " (confidence intervals there are "
+            "rough; widen it with --bound NAME=LO:HI)"
+        )
     return SysIdResult(
         model=prob.model,
         params={k: float(full[k]) for k in prob.keys},

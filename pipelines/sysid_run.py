@@ -1,14 +1,21 @@
-"""System identification of a recorded run file (MCAP, CSV, Parquet).
+"""System identification of recorded run files (MCAP, CSV, Parquet).
 
 Loads the run, picks the columns the model needs (``ref_m``/``base_m`` for the
 flexible model's closed-loop ramp, ``u_v``/``base_m`` for the mass–damper's
 open-loop step), finds the controller that was in the loop (the run's metadata,
-else the given file, else the seed's PD) and calls :mod:`pipelines.sysid`.
+else the given file, else the seed's PD) and the clamp (the run's deployed
+limits' ``output_limit_v`` and the controller's), and calls :mod:`pipelines.sysid`.
+
+:func:`identify_runs` is the multi-run entry (``lsctl analyze sysid RUN [RUN ...]``):
+the gray-box ``flexible-nl`` fit of :mod:`pipelines.sysid_nl` jointly over runs,
+each with its own known tip mass, and b_t from free responses when given.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import contextlib
+import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Literal
 
@@ -19,9 +26,21 @@ from common.errors import ValidationError
 from common.schemas import ControllerFile, load_document
 from pipelines.sysid import SEED_CONTROLLER, SysIdResult, identify_flexible, identify_mass_damper
 
-__all__ = ["controller_for_run", "identify_run", "load_table", "parse_fix"]
+__all__ = [
+    "MODELS",
+    "b_t_from_free_runs",
+    "clamp_for_run",
+    "controller_for_run",
+    "identify_run",
+    "identify_runs",
+    "load_table",
+    "parse_fix",
+    "parse_tip_masses",
+]
 
-ModelName = Literal["flexible", "mass-damper"]
+ModelName = Literal["flexible", "mass-damper", "flexible-nl"]
+#: The models ``lsctl analyze sysid --model`` takes.
+MODELS = ("mass-damper", "flexible", "flexible-nl")
 
 
 def load_table(path: str | Path):
@@ -121,6 +140,8 @@ def identify_run(
     t_max_s: float | None = None,
     freq_constraint_hz: float | None = None,
     constraint_on: Literal["plant", "closed-loop"] = "plant",
+    bounds: Mapping[str, tuple[float, float]] | None = None,
+    bounds_preset: str = "default",
 ) -> tuple[SysIdResult, dict]:
     """Identify ``model`` from the run at ``path``.
 
@@ -137,6 +158,9 @@ def identify_run(
         Use only samples with t − t₀ ≤ ``t_max_s`` [s] (the appendix fits 3.5 s).
     freq_constraint_hz, constraint_on
         See :func:`pipelines.sysid.identify_flexible`.
+    bounds, bounds_preset
+        ``name -> (low, high)`` over the preset (``"default"``: physical and
+        wide; ``"appendix"``: the seed's box), flexible model only.
 
     Returns
     -------
@@ -152,14 +176,290 @@ def identify_run(
     if model == "flexible":
         ctrl, source = controller_for_run(meta, controller_path)
         ref = _column(df, "ref_m", model)[keep]
+        ctrl_lim, clamp, aw = clamp_for_run(meta)
         result = identify_flexible(
             t[keep], ref, base, controller=ctrl, fix=fix,
             freq_constraint_hz=freq_constraint_hz, constraint_on=constraint_on,
+            bounds=bounds, bounds_preset=bounds_preset, x0=_x0_from_prior(meta, bounds_preset),
+            clamp_v=clamp, controller_limit_v=ctrl_lim, anti_windup=aw,
         )  # fmt: skip
     elif model == "mass-damper":
         ctrl, source = controller_for_run(meta, controller_path)
         u = _column(df, "u_v", model)[keep]
         result = identify_mass_damper(t[keep], u, base, fix=fix, controller=ctrl)
     else:
-        raise ValidationError(f"model {model!r} must be 'flexible' or 'mass-damper'", field="model")
+        raise ValidationError(f"model {model!r} must be one of {', '.join(MODELS)}", field="model")
     return result, {"controller_source": source, "n_samples": int(keep.sum())}
+
+
+# --------------------------------------------------------------------------- several runs
+
+
+def parse_tip_masses(items: Sequence[str] | None) -> dict[str, float]:
+    """``["RUN=1.481", ...]`` → ``{"RUN": 1.481}`` (``--tip-mass``; RUN is a file stem)."""
+    out: dict[str, float] = {}
+    for item in items or []:
+        name, sep, value = item.rpartition("=")
+        try:
+            if not sep or not name:
+                raise ValueError
+            kg = float(value)
+            if not (math.isfinite(kg) and kg > 0):
+                raise ValueError
+        except ValueError:
+            raise ValidationError(
+                f"--tip-mass {item!r} must be RUN=KG with KG > 0, e.g. stage1-ramp=1.481",
+                field="tip_mass_kg",
+            ) from None
+        out[Path(name.strip()).stem] = kg
+    return out
+
+
+def clamp_for_run(meta: Mapping[str, str]) -> tuple[float, float, bool]:
+    """``(controller limit [V], amplifier clamp [V], anti_windup)`` the run ran with.
+
+    The controller's ``output_limit_v`` (its anti-windup acts there) and the
+    deployed limits' ``output_limit_v`` (the safety clamp), both from the run's
+    metadata; 10 V (the seed's amplifier range) where the run names none.
+    """
+    ctrl_lim, aw = 10.0, True
+    text = meta.get("controller") if meta else None
+    if text:
+        doc = load_document(text, expected_kind="controller")
+        ctrl_lim = float(doc.output_limit_v)  # type: ignore[attr-defined]
+        aw = bool(doc.anti_windup)  # type: ignore[attr-defined]
+    clamp = 10.0
+    text = meta.get("limits") if meta else None
+    if text:
+        with contextlib.suppress(ValidationError):
+            clamp = float(load_document(text, expected_kind="limits").output_limit_v)  # type: ignore[attr-defined]
+    return ctrl_lim, clamp, aw
+
+
+def _prior(meta: Mapping[str, str]) -> dict[str, float]:
+    """The plant file's params the run was made with (the user's belief: a start)."""
+    text = meta.get("plant") if meta else None
+    if not text:
+        return {}
+    try:
+        doc = load_document(text, expected_kind="plant")
+    except ValidationError:
+        return {}
+    if doc.model != "flexible-two-mass":  # type: ignore[attr-defined]
+        return {}
+    return {k: float(v) for k, v in doc.params.items() if v > 0}  # type: ignore[attr-defined]
+
+
+def _x0_from_prior(meta: Mapping[str, str], preset: str) -> dict[str, float] | None:
+    """With the wide default bounds, start from the run's plant file (the user's belief)."""
+    if preset != "default":
+        return None
+    prior = _prior(meta)
+    return prior or None
+
+
+def _tip_mass(path: Path, meta: Mapping[str, str], given: Mapping[str, float] | None) -> float:
+    if given and path.stem in given:
+        return float(given[path.stem])
+    text = (meta or {}).get("tip_mass_kg", "")
+    try:
+        kg = float(text)
+    except (TypeError, ValueError):
+        kg = math.nan
+    if not (math.isfinite(kg) and kg > 0):
+        raise ValidationError(
+            f"run {path.stem!r} has no tip_mass_kg in its metadata; give it with "
+            f"--tip-mass {path.stem}=KG",
+            field="tip_mass_kg",
+        )
+    return kg
+
+
+def b_t_from_free_runs(
+    paths: Sequence[str | Path], tip_mass_kg: Mapping[str, float] | None = None
+) -> tuple[float, list[dict]]:
+    """Spring damping b_t [N·s/m] from free responses' base-stopped decay.
+
+    Each run's decay (:func:`pipelines.free_response.analyze_free_response`) gives,
+    in its ``base_stopped`` regime (the last regime when no split was found),
+    f_d and ζ from the damped-sinusoid fit (the decrement's where the fit
+    failed); b_t = 2 ζ ω_n m_t (:func:`pipelines.sysid_nl.b_t_from_free_response`).
+    The runs' values are averaged.
+
+    Returns
+    -------
+    (float, list of dict)
+        b_t and one ``{"run_id", "m_t", "regime", "damped_freq_hz", "zeta", "b_t"}`` per run.
+    """
+    from pipelines.free_response import analyze_free_response
+    from pipelines.sysid_nl import b_t_from_free_response
+
+    rows = []
+    for p in paths:
+        path = Path(p)
+        df, meta = load_table(path)
+        m_t = _tip_mass(path, meta, tip_mass_kg)
+        out = analyze_free_response(df)
+        regimes = out.get("regimes") or []
+        if not regimes:
+            raise ValidationError(f"free response {path.stem!r} has no decay", field="free")
+        chosen = next((r for r in regimes if r.get("name") == "base_stopped"), regimes[-1])
+        fit = chosen.get("fit") or {}
+        fd = fit.get("damped_freq_hz") or chosen.get("damped_freq_hz")
+        zeta = fit.get("zeta") if fit.get("zeta") is not None else chosen.get("zeta")
+        if fd is None or zeta is None:
+            raise ValidationError(
+                f"free response {path.stem!r}: its {chosen.get('name')} regime gave no f_d and ζ",
+                field="free",
+            )
+        b_t = b_t_from_free_response(float(fd), float(zeta), m_t)
+        rows.append(
+            {
+                "run_id": path.stem,
+                "m_t": m_t,
+                "regime": chosen.get("name"),
+                "damped_freq_hz": float(fd),
+                "zeta": float(zeta),
+                "b_t": b_t,
+            }
+        )
+    if not rows:
+        raise ValidationError("no free responses given", field="free")
+    return float(sum(r["b_t"] for r in rows) / len(rows)), rows
+
+
+def _nl_run(path: Path, given_tips, controller_path, t_max_s):
+    from pipelines.sysid import _check_rate_and_series, _controller_at
+    from pipelines.sysid_nl import NlRun
+
+    df, meta = load_table(path)
+    t = _column(df, "t_s", "flexible-nl")
+    keep = np.ones(t.size, dtype=bool)
+    if t_max_s is not None:
+        keep = (t - t[0]) <= float(t_max_s) + 1e-9
+    ref = _column(df, "ref_m", "flexible-nl")[keep]
+    base = _column(df, "base_m", "flexible-nl")[keep]
+    rate, s, filled = _check_rate_and_series(t[keep], {"ref_m": ref, "base_m": base})
+    ctrl, source = controller_for_run(meta, controller_path)
+    ctrl = _controller_at(ctrl, rate)
+    ctrl_lim, clamp, aw = clamp_for_run(meta)
+    run = NlRun(
+        run_id=path.stem,
+        ref_m=s["ref_m"],
+        base_m=s["base_m"],
+        rate_hz=rate,
+        m_t=_tip_mass(path, meta, given_tips),
+        controller=ctrl,
+        controller_limit_v=ctrl_lim,
+        anti_windup=aw,
+        clamp_v=clamp,
+        prior=_prior(meta),
+    )
+    info = {
+        "run_id": path.stem,
+        "controller_source": source,
+        "n_samples": int(s["base_m"].size),
+        "filled_ticks": filled,
+        "clamp_v": clamp,
+    }
+    return run, info
+
+
+def identify_runs(
+    paths: Sequence[str | Path],
+    model: str,
+    *,
+    tip_mass_kg: Mapping[str, float] | None = None,
+    free: Sequence[str | Path] = (),
+    fix: Mapping[str, float] | None = None,
+    bounds: Mapping[str, tuple[float, float]] | str | None = None,
+    controller_path: str | Path | None = None,
+    t_max_s: float | None = None,
+    bounds_preset: str | None = None,
+) -> tuple[SysIdResult, dict]:
+    """Identify ``model`` from one or more runs (the API behind ``lsctl analyze sysid``).
+
+    Parameters
+    ----------
+    paths : sequence of path
+        Run files. ``flexible-nl`` fits them jointly (shared parameters, each
+        run's tip mass, each run's initial tip state); ``flexible`` and
+        ``mass-damper`` take one run.
+    model : {"flexible-nl", "flexible", "mass-damper"}
+    tip_mass_kg : dict, optional
+        ``run id (file stem) -> kg``, over the runs' ``tip_mass_kg`` metadata.
+    free : sequence of path
+        Free responses; their base-stopped decay gives b_t (``flexible-nl``),
+        reported as ``fit.sources.b_t = "free response"``.
+    fix : dict, optional
+        Parameters held (source ``"fixed"``).
+    bounds : dict or str, optional
+        ``name -> (low, high)`` over the defaults, or a preset name
+        (``"appendix"``: the seed's box; ``"default"``: physical and wide).
+    controller_path : path, optional
+        Controller YAML for runs whose metadata names none.
+    t_max_s : float, optional
+        Use only the first ``t_max_s`` seconds of each run.
+    bounds_preset : {"default", "appendix"}, optional
+        The preset the ``bounds`` mapping is laid over.
+
+    Returns
+    -------
+    (SysIdResult, dict)
+        ``result.as_dict()`` has ``params``, ``fit`` (``nrmse``, ``at_bounds``,
+        ``sources``) and, for ``flexible-nl``, ``per_run``; the dict has
+        ``controller_source``, ``n_samples``, ``runs`` and ``free``.
+    """
+    from pipelines.sysid_nl import identify_flexible_nl
+
+    paths = [Path(p) for p in paths]
+    if isinstance(bounds, str):
+        bounds_preset, bounds = bounds, None
+    preset = bounds_preset or "default"
+    if not paths:
+        raise ValidationError("give at least one run", field="paths")
+    if model != "flexible-nl":
+        if len(paths) != 1:
+            raise ValidationError(
+                f"model {model!r} fits one run; {len(paths)} given (flexible-nl fits several)",
+                field="paths",
+            )
+        if free:
+            raise ValidationError("--free is for --model flexible-nl", field="free")
+        return identify_run(
+            paths[0], model, fix=fix, controller_path=controller_path, t_max_s=t_max_s,
+            bounds=bounds, bounds_preset=preset,
+        )  # type: ignore[arg-type]  # fmt: skip
+    fix = dict(fix or {})
+    sources: dict[str, str] = {}
+    free_rows: list[dict] = []
+    if free:
+        b_t, free_rows = b_t_from_free_runs(free, tip_mass_kg)
+        if "b_t" not in fix:
+            fix["b_t"] = b_t
+            sources["b_t"] = "free response"
+    runs, infos = [], []
+    for p in paths:
+        run, info = _nl_run(p, tip_mass_kg, controller_path, t_max_s)
+        runs.append(run)
+        infos.append(info)
+    result = identify_flexible_nl(
+        runs, fix=fix, bounds=bounds, bounds_preset=preset, sources=sources
+    )
+    result.notes.extend(
+        f"{i['run_id']}: {i['filled_ticks']} skipped tick(s) filled by linear interpolation"
+        for i in infos
+        if i["filled_ticks"]
+    )
+    if free_rows:
+        result.notes.append(
+            "b_t from the free responses' base-stopped decay: "
+            + ", ".join(f"{r['run_id']} {r['b_t']:.4g} N·s/m" for r in free_rows)
+        )
+    sources_ctrl = sorted({i["controller_source"] for i in infos})
+    return result, {
+        "controller_source": ", ".join(sources_ctrl),
+        "n_samples": int(sum(i["n_samples"] for i in infos)),
+        "runs": infos,
+        "free": free_rows,
+    }

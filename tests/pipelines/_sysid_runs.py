@@ -1,0 +1,145 @@
+"""Closed-loop runs of the real simulated stage (target.sim_plant.SimPlant, in process),
+recorded as MCAP by the real target Recorder, for the system-identification tests.
+
+The loop is the target's tick (target/loop.py) without the service: read the
+encoder, e = ref − base, u = ControllerStepper(e) (output limit and anti-windup of
+the controller file), clamp to the limits' ±10 V, plant.step(u). Nothing is
+mocked: the plant is the simulator the ``sim`` driver runs.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from common.controllers import ControllerStepper
+from common.profiles import Ramp
+from common.schemas import ControllerFile, PlantFile, dump_yaml
+from common.wire import FLAG_BITS, SAMPLE_DTYPE
+from target.sim_plant import SimPlant, default_plant
+
+__all__ = ["SEED_PD", "free_response", "ramp_run", "record", "truth"]
+
+SEED_PD = ControllerFile(
+    name="seed-pd", num=[2750.0, -2612.5], den=[1.0, 0.0], sample_rate_hz=1000.0
+)
+
+
+def truth(plant: PlantFile) -> dict[str, float]:
+    """The simulator's true values of the gray-box parameters for ``plant``."""
+    sim = plant.sim
+    true = {**plant.params, **sim.true_params}
+    return {
+        "m_b": true["m_b"],
+        "b_b": true["b_b"],
+        "b_t": true["b_t"],
+        "k_t": true["k_t"],
+        "k_m": true["k_m"],
+        "coulomb_n": sim.friction.coulomb_n,
+        "viscous_quadratic_n_s2_m2": sim.friction.viscous_quadratic_n_s2_m2,
+        "no_load_speed_m_s": sim.amplifier.no_load_speed_m_s or math.inf,
+    }
+
+
+def _loop(plant: SimPlant, ctrl: ControllerStepper, ref: np.ndarray, clamp_v: float = 10.0):
+    n = ref.size
+    out = np.zeros(n, SAMPLE_DTYPE)
+    base = np.empty(n)
+    for k in range(n):
+        b = plant.base_m
+        base[k] = b
+        out["accel_v"][k] = plant.accel_v
+        out["tip_m"][k] = plant.tip_m
+        out["base_true_m"][k] = plant.base_true_m
+        e = ref[k] - b
+        u = ctrl.step(e)
+        u = max(-clamp_v, min(clamp_v, u))
+        out["u_v"][k] = u
+        out["err_m"][k] = e
+        plant.step(u)
+    out["seq"] = np.arange(n)
+    out["t_s"] = np.arange(n) / plant.sample_rate_hz
+    out["ref_raw_m"] = ref
+    out["ref_m"] = ref
+    out["base_m"] = base
+    out["flags"] = FLAG_BITS["recording"]
+    return out
+
+
+def ramp_run(
+    plant_file: PlantFile | None = None,
+    tip_mass_kg: float = 1.481,
+    *,
+    controller: ControllerFile = SEED_PD,
+    distance_m: float = 1.0,
+    velocity_m_s: float = 1.0,
+    dwell_s: float = 3.0,
+):
+    """Samples of one unshaped ramp from rest (the seed's 1 m at 1 m/s, then the dwell)."""
+    plant_file = plant_file or default_plant()
+    plant = SimPlant(plant_file, controller.sample_rate_hz)
+    plant.set_tip_mass(tip_mass_kg)
+    plant.reset()
+    prof = Ramp(0.0, distance_m, velocity_m_s)
+    n = round((prof.duration_s + dwell_s) * controller.sample_rate_hz) + 1
+    t = np.arange(n) / controller.sample_rate_hz
+    ref = np.array([prof.position_at(x) for x in t])
+    ctrl = ControllerStepper.from_file(controller)
+    return _loop(plant, ctrl, ref)
+
+
+def free_response(
+    plant_file: PlantFile | None = None,
+    tip_mass_kg: float = 1.481,
+    *,
+    pluck_m: float = 0.05,
+    duration_s: float = 6.0,
+    controller: ControllerFile = SEED_PD,
+):
+    """Samples of a free response: the tip released from ``pluck_m`` with the base held."""
+    plant_file = plant_file or default_plant()
+    plant = SimPlant(plant_file, controller.sample_rate_hz)
+    plant.set_tip_mass(tip_mass_kg)
+    plant.reset()
+    plant.displace_tip(pluck_m)
+    n = round(duration_s * controller.sample_rate_hz)
+    ctrl = ControllerStepper.from_file(controller)
+    return _loop(plant, ctrl, np.zeros(n))
+
+
+def record(
+    run_dir: Path,
+    run_id: str,
+    samples,
+    *,
+    tip_mass_kg: float,
+    plant_file: PlantFile | None = None,
+    controller: ControllerFile = SEED_PD,
+    move: str = '{"position_m": 1.0, "profile": "ramp"}',
+) -> Path:
+    """Record ``samples`` with the target's Recorder and the target's metadata keys."""
+    from target.recorder import Recorder
+
+    plant_file = plant_file or default_plant()
+    meta = {
+        "run_id": run_id,
+        "stage_id": "stage1",
+        "move_id": run_id.rsplit("-", 1)[-1],
+        "tag": "sysid-test",
+        "sample_rate_hz": repr(controller.sample_rate_hz),
+        "software_version": "0.1.0",
+        "tip_mass_kg": repr(float(tip_mass_kg)),
+        "plant": dump_yaml(plant_file),
+        "controller": dump_yaml(controller),
+        "shaper": "",
+        "move": move,
+    }
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with Recorder(run_dir, fsync=False) as rec:
+        rec.start_run(run_id, meta, time_origin_ns=1_700_000_000_000_000_000)
+        for i in range(0, samples.size, 500):
+            rec.write(samples[i : i + 500])
+        rec.finish_run()
+    return run_dir / f"{run_id}.mcap"
