@@ -554,7 +554,14 @@ def write_index_entry(run_dir: Path, entry: dict, *, fsync: bool = True) -> Path
 
 def _open_writer(run: _Run) -> Writer:
     assert run.file is not None
-    writer = Writer(run.file, compression=CompressionType.ZSTD, chunk_size=4 * 1024 * 1024)
+    # enable_data_crcs: the Data End record carries the CRC-32 of the whole data
+    # section (mcap leaves it 0 by default), so a reader can check the file as a whole.
+    writer = Writer(
+        run.file,
+        compression=CompressionType.ZSTD,
+        chunk_size=4 * 1024 * 1024,
+        enable_data_crcs=True,
+    )
     writer.start(profile=rf.PROFILE, library="lsctl")
     writer.add_metadata(rf.RUN_METADATA_NAME, run.metadata)
     # topic: schema name, schema encoding, schema data, message encoding

@@ -238,6 +238,7 @@ class _ChunkCopier:
     def __init__(self, f) -> None:
         self._f = f
         self._pos = 0
+        self._data_crc = 0  # CRC-32 of the data section so far (magic included)
         self._schemas: dict[int, bytes] = {}
         self._channels: dict[int, bytes] = {}
         self._topics: dict[int, str] = {}
@@ -259,6 +260,7 @@ class _ChunkCopier:
     def _write(self, data: bytes) -> None:
         self._f.write(data)
         self._pos += len(data)
+        self._data_crc = zlib.crc32(data, self._data_crc)
 
     def start(self) -> None:
         self._write(_MAGIC)
@@ -364,7 +366,8 @@ class _ChunkCopier:
         return index
 
     def finish(self) -> None:
-        self._write(_rec(_OP_DATA_END, _U32.pack(0)))
+        # The data section's CRC: every byte before the Data End record.
+        self._write(_rec(_OP_DATA_END, _U32.pack(self._data_crc)))
         summary_start = self._pos
         crc = 0
         groups = []
