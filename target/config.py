@@ -16,6 +16,8 @@ Example ``target.yaml`` (every key optional; unknown keys are errors)::
     cpus: [1]
     switch_interval_us: 50   # GIL hand-over interval (Python's default is 5000)
     zenoh_config: /etc/lsctl/zenoh-target.json5   # TLS, access control (deploy/zenoh/)
+    loop_process: true       # the loop in a process of its own (docs/target.md)
+    loop_cpu: 1
 """
 
 from __future__ import annotations
@@ -77,6 +79,17 @@ class TargetConfig(BaseModel):
     # A Zenoh JSON5 config file the session starts from (TLS certificates, access
     # control); mode, scouting, endpoints and lease above are set over it.
     zenoh_config: Path | None = None
+    # Run the loop in a process of its own (target.loop_proc), meeting this service
+    # process in shared memory (target.shm): no other Python thread shares its GIL.
+    # false: the loop is the main thread of this process, as before.
+    loop_process: bool = False
+    # The CPU the loop process pins itself to (default: ``cpus``, else unpinned).
+    loop_cpu: Annotated[int, Field(ge=0)] | None = None
+    # Loop process: how long without the service's heartbeat before a move in
+    # progress is stopped and faults host_lost [s] (an idle stage holds).
+    host_lost_s: Annotated[float, Field(gt=0, le=60)] = 1.0
+    # Loop process: samples its shared-memory ring holds (a power of two).
+    loop_ring_slots: Annotated[int, Field(ge=1024, le=1 << 22)] = 1 << 17
 
 
 def load_config(path: Path | None, overrides: dict[str, Any]) -> TargetConfig:
