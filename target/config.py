@@ -26,13 +26,13 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from pydantic import ValidationError as PydanticValidationError
 
 from common.errors import ValidationError
 from common.wire import validate_stage_id
 
-__all__ = ["TargetConfig", "load_config"]
+__all__ = ["Cia402Options", "TargetConfig", "load_config", "validate_cia402_options"]
 
 
 class TargetConfig(BaseModel):
@@ -92,6 +92,99 @@ class TargetConfig(BaseModel):
     loop_ring_slots: Annotated[int, Field(ge=1024, le=1 << 22)] = 1 << 17
 
 
+class Cia402Options(BaseModel):
+    """``driver_options`` of the ``cia402`` driver (a CiA 402 drive on CANopen).
+
+    Every key optional; unknown keys are errors. See docs/hardware.md.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    node_id: Annotated[int, Field(ge=1, le=127, strict=True)] = 1
+    # cst: cyclic synchronous torque (mode 10); csv: cyclic synchronous velocity (mode 9)
+    mode: Literal["cst", "csv"] = "cst"
+    # python-can bus: interface, channel, bitrate; bus_options are passed on as they are
+    # (socketcand: host, port; tcp_tune defaults to true there)
+    interface: Annotated[str, Field(min_length=1)] = "socketcan"
+    channel: Annotated[str, Field(min_length=1)] = "can0"
+    bitrate: Annotated[int, Field(ge=10_000, le=1_000_000)] = 1_000_000
+    bus_options: dict[str, Any] = Field(default_factory=dict)
+    # the drive's EDS (default: target/eds/lsctl-drive.eds, the emulator's)
+    eds: Path | None = None
+    # loop volts -> drive target: CST in per mille of the rated torque (0x6071) per V,
+    # CSV in the drive's velocity units (0x60FF) per V
+    target_per_v: Annotated[float, Field(allow_inf_nan=False)] = 300.0
+    # |target| sent at most (drive units): CST per mille, CSV velocity units
+    target_limit: Annotated[int, Field(ge=1, le=2**31 - 1)] = 3000
+    # position actual value (0x6064) counts -> metres
+    m_per_count: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1e-6
+    # the tip accelerometer: the drive's analog input object, and its units -> volts
+    accel_index: Annotated[int, Field(ge=0x1000, le=0xFFFF)] = 0x2205
+    accel_subindex: Annotated[int, Field(ge=0, le=0xFF)] = 1
+    accel_v_per_unit: Annotated[float, Field(allow_inf_nan=False)] = 0.001
+    # which RPDO (controlword, target) and TPDO (statusword, 0x6064, accelerometer)
+    rpdo: Annotated[int, Field(ge=1, le=4)] = 1
+    tpdo: Annotated[int, Field(ge=1, le=4)] = 1
+    # consecutive ticks without a TPDO before a sensor fault
+    io_timeout_ticks: Annotated[int, Field(ge=1, le=100_000)] = 3
+    # how long read() waits for a TPDO that has not arrived [s]
+    tpdo_wait_s: Annotated[float, Field(gt=0, le=1)] = 0.0005
+    # the drive's producer heartbeat [ms] (0: none) and the consumer's timeout [ms]
+    heartbeat_ms: Annotated[int, Field(ge=0, le=65535)] = 50
+    heartbeat_timeout_ms: Annotated[int, Field(ge=1, le=65535)] = 150
+    sdo_timeout_s: Annotated[float, Field(gt=0, le=5)] = 0.3
+    # after a quick stop, disable voltage when the drive has not switched on disabled
+    # by itself within this long [s] (counted in loop periods)
+    quick_stop_timeout_s: Annotated[float, Field(gt=0, le=10)] = 0.5
+
+    @model_validator(mode="after")
+    def _check(self) -> Cia402Options:
+        if self.target_per_v == 0:
+            raise ValueError("target_per_v = 0: the drive would never move")
+        if self.accel_v_per_unit == 0:
+            raise ValueError("accel_v_per_unit = 0: the accelerometer would read 0 V")
+        if self.heartbeat_ms and self.heartbeat_timeout_ms <= self.heartbeat_ms:
+            raise ValueError(
+                f"heartbeat_timeout_ms = {self.heartbeat_timeout_ms} must exceed "
+                f"heartbeat_ms = {self.heartbeat_ms}"
+            )
+        if self.interface == "socketcand":
+            missing = [k for k in ("host", "port") if k not in self.bus_options]
+            if missing:
+                raise ValueError(
+                    "bus_options needs " + " and ".join(missing) + " for interface socketcand"
+                )
+        return self
+
+
+def validate_cia402_options(options: dict[str, Any]) -> Cia402Options:
+    """The ``cia402`` driver's options, checked (no I/O).
+
+    Raises
+    ------
+    ValidationError
+        Unknown key or bad value; the message names each ``driver_options.<key>``
+        and its bound, ``field`` the first.
+    """
+    try:
+        return Cia402Options.model_validate(options)
+    except PydanticValidationError as err:
+        parts = []
+        first = None
+        for e in err.errors():
+            loc = ".".join(str(p) for p in e.get("loc", ()))
+            text = "unknown key" if e.get("type") == "extra_forbidden" else e.get("msg", "")
+            if not loc:  # a cross-field check: its message names the fields
+                text = text.removeprefix("Value error, ")
+                loc = text.split(" ", 1)[0]
+                parts.append(f"driver_options.{text}")
+            else:
+                got = "" if e.get("type") == "extra_forbidden" else f" (got {e.get('input')!r})"
+                parts.append(f"driver_options.{loc}: {text}{got}")
+            first = first or f"driver_options.{loc}"
+        raise ValidationError("cia402 driver: " + "; ".join(parts), field=first) from err
+
+
 def load_config(path: Path | None, overrides: dict[str, Any]) -> TargetConfig:
     """Read ``path`` (YAML) if given, apply ``overrides`` (flags given on the command line).
 
@@ -120,4 +213,6 @@ def load_config(path: Path | None, overrides: dict[str, Any]) -> TargetConfig:
             parts.append(f"{where}: {text}")
         raise ValidationError("target config: " + "; ".join(parts)) from err
     validate_stage_id(cfg.stage_id)
+    if cfg.driver == "cia402":  # refused here, before the driver touches the bus
+        validate_cia402_options(cfg.driver_options)
     return cfg
