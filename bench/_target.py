@@ -27,8 +27,8 @@ from common.wire import (
     alive_key,
     cmd_key,
     decode_batch,
-    decode_json,
     decode_reply,
+    decode_status,
     encode_json,
     status_key,
 )
@@ -112,7 +112,7 @@ class TargetSession:
                         return st
                     next_ask = now + poll_s
                 try:
-                    st = decode_json(published.get(timeout=max(0.0, next_ask - now)))
+                    st = decode_status(published.get(timeout=max(0.0, next_ask - now)))
                 except queue.Empty:
                     continue
                 if ended(st):

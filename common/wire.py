@@ -1,12 +1,15 @@
-"""The wire between target and host: key expressions and payload codecs, defined once.
+"""The wire between target and host: key expressions, encodings and payload codecs.
 
-Key expressions for stage id ``<id>``::
+docs/wire.md is the contract (every key, who declares it, every payload's schema,
+the batch layout byte by byte); this module is its implementation. Key
+expressions for stage id ``<id>``::
 
-    lsctl/<id>/telemetry        telemetry batches (binary, see :func:`encode_batch`)
-    lsctl/<id>/status           status JSON, published at ~10 Hz and answered on query
-    lsctl/<id>/cmd/<verb>       command queryables, JSON in, JSON reply
-    lsctl/<id>/runs/<run_id>    run file chunks (query payload JSON {"offset", "length"},
-                                reply raw bytes)
+    lsctl/<id>/telemetry        telemetry batches (:data:`ENCODING_BATCH`, :func:`encode_batch`)
+    lsctl/<id>/status           status publications, ~10 Hz: the ``cmd/status`` reply envelope
+    lsctl/<id>/cmd/**           one command queryable; a query runs a verb only on the
+                                concrete key lsctl/<id>/cmd/<verb> (JSON in, JSON reply)
+    lsctl/<id>/runs/**          run file chunks (query payload JSON {"offset", "length"},
+                                reply raw bytes, :data:`ENCODING_OCTETS`)
     lsctl/<id>/alive            liveliness token of the target
     lsctl-host/<host_id>/alive  liveliness token of a host (the target's watchdog)
 
@@ -30,21 +33,29 @@ from common.errors import LsctlError, ValidationError, error_from_dict
 __all__ = [
     "BATCH_MAGIC",
     "CMD_VERBS",
+    "ENCODING_BATCH",
+    "ENCODING_JSON",
+    "ENCODING_OCTETS",
     "FLAG_BITS",
     "SAMPLE_DTYPE",
     "SAMPLE_FIELDS",
     "WIRE_VERSION",
     "alive_key",
     "cmd_key",
+    "cmd_prefix",
+    "concrete_key",
     "decode_batch",
     "decode_json",
     "decode_reply",
+    "decode_status",
     "encode_batch",
     "encode_json",
     "encode_json_lenient",
     "encode_reply_error",
     "encode_reply_ok",
+    "encode_status",
     "host_alive_key",
+    "is_concrete",
     "run_key",
     "runs_prefix",
     "sim_fault_key",
@@ -52,11 +63,19 @@ __all__ = [
     "status_key",
     "telemetry_key",
     "validate_stage_id",
+    "verb_from_key",
 ]
 
 WIRE_VERSION = 1
 BATCH_MAGIC = b"LSTB"
 _HEADER = struct.Struct("<4sHI")
+
+#: Zenoh encoding of every JSON payload (commands, replies, status).
+ENCODING_JSON = "application/json"
+#: Zenoh encoding of a telemetry batch (:func:`encode_batch`), version in the schema part.
+ENCODING_BATCH = f"application/x-lsctl-batch;v={WIRE_VERSION}"
+#: Zenoh encoding of a run-file chunk (raw bytes of the ``.mcap`` file).
+ENCODING_OCTETS = "application/octet-stream"
 
 #: One telemetry sample; SI units in the names. ``tip_m`` and ``base_true_m`` are
 #: ground truth from the simulator only (NaN from real hardware).
@@ -137,6 +156,52 @@ def cmd_key(stage_id: str, verb: str) -> str:
     if verb not in CMD_VERBS:
         raise ValidationError(f"unknown command verb {verb!r}; known: {', '.join(CMD_VERBS)}")
     return f"lsctl/{validate_stage_id(stage_id)}/cmd/{verb}"
+
+
+def cmd_prefix(stage_id: str) -> str:
+    """Key expression of the one command queryable of a stage (every verb, and any key
+    under ``cmd/``, so that an unknown verb or a wildcard is answered, not ignored)."""
+    return f"lsctl/{validate_stage_id(stage_id)}/cmd/**"
+
+
+def is_concrete(key_expr: str) -> bool:
+    """Whether ``key_expr`` names exactly one key: no ``*``, ``**`` or ``$*`` in it."""
+    return "*" not in str(key_expr)
+
+
+def verb_from_key(stage_id: str, key_expr: str) -> str:
+    """The verb a command query names, or ValidationError (field ``key_expr``).
+
+    A command runs only on a concrete key ``lsctl/<stage_id>/cmd/<verb>`` with a verb
+    of :data:`CMD_VERBS`; a wildcard (``*``, ``**``, ``$*``) in any chunk, the stage
+    chunk included, or a key naming no verb is refused, and the message lists the
+    concrete keys that run a command.
+    """
+    key = str(key_expr)
+    prefix = f"lsctl/{validate_stage_id(stage_id)}/cmd/"
+    verb = key[len(prefix) :] if key.startswith(prefix) else ""
+    if is_concrete(key) and verb in CMD_VERBS:
+        return verb
+    why = "is not a concrete key" if not is_concrete(key) else "names no command verb"
+    keys = ", ".join(f"{prefix}{v}" for v in CMD_VERBS)
+    raise ValidationError(
+        f"key expression {key!r} {why}: nothing was run; commands run only on one of "
+        f"the concrete keys {keys}",
+        field="key_expr",
+    )
+
+
+def concrete_key(key_expr: str) -> str:
+    """A concrete key that ``key_expr`` matches: each ``*`` chunk as ``_``, each ``$*``
+    removed (it matches the empty string), each ``**`` chunk left out (it matches no
+    chunk). What a refused wildcard query is answered on when none of the queryable's
+    own keys matches it."""
+    chunks = []
+    for chunk in str(key_expr).split("/"):
+        if chunk == "**":
+            continue
+        chunks.append("_" if chunk == "*" else (chunk.replace("$*", "") or "_"))
+    return "/".join(chunks) or "_"
 
 
 def runs_prefix(stage_id: str) -> str:
@@ -266,6 +331,16 @@ def _constant_at(doc: str, pos: int) -> str:
 def encode_reply_ok(result: dict | None = None) -> bytes:
     """Command reply on success: ``{"ok": true, "result": {...}}``."""
     return encode_json_lenient({"ok": True, "result": result or {}})
+
+
+def encode_status(status: dict) -> bytes:
+    """A status publication: the same envelope as the ``cmd/status`` reply."""
+    return encode_reply_ok(status)
+
+
+def decode_status(payload: bytes | bytearray | memoryview) -> dict:
+    """The status object of a publication (:func:`encode_status`)."""
+    return decode_reply(payload)
 
 
 def encode_reply_error(err: LsctlError) -> bytes:

@@ -9,6 +9,12 @@ the event loop's thread, so it needs no locks. No Zenoh call here blocks the
 loop: opening and closing the session run in a worker thread; ``session.get``
 with a callback handler only enqueues the query.
 
+Encodings (docs/wire.md): status and command replies must be ``application/json``
+(the status publication is the ``cmd/status`` reply envelope), telemetry
+``application/x-lsctl-batch;v=1``; anything else is dropped and logged once per
+stage and encoding. A reply labelled JSON to a run-file query is the target's
+error reply and is raised as its lsctl error.
+
 Presence: a target is online while its liveliness token ``lsctl/<id>/alive``
 exists and, once it has published status, while that status is younger than
 ``offline_after_s`` (a SIGSTOPped target keeps its token until the lease runs
@@ -107,7 +113,7 @@ class TargetInfo:
 @dataclass
 class _Pending:
     future: asyncio.Future
-    chunks: list[bytes] = field(default_factory=list)
+    chunks: list[tuple[bytes, str]] = field(default_factory=list)  # (payload, encoding)
     error: bytes | None = None
 
 
@@ -161,6 +167,7 @@ class ZenohClient:
         self._worker: threading.Thread | None = None
         self._watch_task: asyncio.Task | None = None
         self._status_inflight: dict[str, asyncio.Future] = {}
+        self._warned: set[tuple[str, str]] = set()  # (key, encoding) already logged
         self._listeners: dict[str, list[Listener]] = {
             "status": [],
             "online": [],
@@ -238,7 +245,20 @@ class ZenohClient:
         self._post(self._alive_changed, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
     def _on_status(self, sample: Any) -> None:
-        self._post(self._status_received, str(sample.key_expr), sample.payload.to_bytes())
+        key = str(sample.key_expr)
+        if self._encoding_ok(key, sample.encoding, wire.ENCODING_JSON):
+            self._post(self._status_received, key, sample.payload.to_bytes())
+
+    def _encoding_ok(self, key: str, encoding: Any, expected: str) -> bool:
+        """Whether a sample is labelled ``expected``; else it is logged (once) and dropped."""
+        got = str(encoding)
+        if got == expected:
+            return True
+        stage = key.split("/")[1] if key.count("/") >= 2 else key
+        if (stage, got) not in self._warned:  # set.add is atomic: any thread may call this
+            self._warned.add((stage, got))
+            log.warning("dropped samples on %s: encoding %r, expected %r", key, got, expected)
+        return False
 
     def _telemetry_worker(self, sub: Any) -> None:
         while True:
@@ -246,8 +266,11 @@ class ZenohClient:
                 sample = sub.recv()
             except Exception:  # the session closed: the channel is empty and closed
                 return
+            key = str(sample.key_expr)
+            if not self._encoding_ok(key, sample.encoding, wire.ENCODING_BATCH):
+                continue
             try:
-                stage = wire.stage_id_from_key(str(sample.key_expr))
+                stage = wire.stage_id_from_key(key)
                 batch = wire.decode_batch(sample.payload.to_bytes())
             except ValidationError as err:
                 log.warning("dropped a telemetry batch: %s", err)
@@ -288,8 +311,8 @@ class ZenohClient:
     def _status_received(self, key: str, payload: bytes) -> None:
         try:
             stage = wire.stage_id_from_key(key)
-            status = wire.decode_json(payload)
-        except ValidationError:
+            status = wire.decode_status(payload)  # the cmd/status reply envelope
+        except LsctlError:
             return
         if not isinstance(status, dict):
             return
@@ -396,13 +419,33 @@ class ZenohClient:
         StateError
             No target answered (it is not there).
         """
-        raw = await self.query(
-            wire.cmd_key(stage, verb), wire.encode_json(payload or {}), timeout_s
-        )
+        key = wire.cmd_key(stage, verb)
+        raw, encoding = await self._query(key, wire.encode_json(payload or {}), timeout_s)
+        if encoding != wire.ENCODING_JSON:
+            raise ValidationError(
+                f"reply on {key} has encoding {encoding!r}, expected {wire.ENCODING_JSON!r}",
+                field="encoding",
+            )
         return wire.decode_reply(raw)
 
     async def query(self, key: str, payload: bytes, timeout_s: float | None = None) -> bytes:
         """One Zenoh query resolved into bytes without blocking the loop.
+
+        A reply labelled ``application/json`` that is an error envelope is raised as
+        the target's lsctl error (a run-file query's data is ``application/octet-stream``).
+        """
+        raw, encoding = await self._query(key, payload, timeout_s)
+        if encoding == wire.ENCODING_JSON and raw[:1] == b"{":
+            try:
+                data = wire.decode_json(raw)
+            except ValidationError:
+                data = None
+            if isinstance(data, dict) and data.get("ok") is False:
+                wire.decode_reply(raw)  # raises the target's error
+        return raw
+
+    async def _query(self, key: str, payload: bytes, timeout_s: float | None) -> tuple[bytes, str]:
+        """``(payload, encoding)`` of the first reply to one query.
 
         A query that no queryable took (the target never saw it) is sent again for up
         to :data:`UNREACHABLE_GRACE_S`: routes are re-announced when a link is
@@ -417,7 +460,9 @@ class ZenohClient:
                     raise
                 await asyncio.sleep(0.05)
 
-    async def _query_once(self, key: str, payload: bytes, timeout_s: float | None) -> bytes:
+    async def _query_once(
+        self, key: str, payload: bytes, timeout_s: float | None
+    ) -> tuple[bytes, str]:
         import zenoh
 
         session = self._session
@@ -429,7 +474,7 @@ class ZenohClient:
 
         def on_reply(reply: Any) -> None:  # zenoh thread
             if reply.ok is not None:
-                pending.chunks.append(reply.ok.payload.to_bytes())
+                pending.chunks.append((reply.ok.payload.to_bytes(), str(reply.ok.encoding)))
             else:
                 pending.error = reply.err.payload.to_bytes()
 
@@ -443,6 +488,7 @@ class ZenohClient:
             key,
             zenoh.handlers.Callback(on_reply, on_done),
             payload=payload,
+            encoding=zenoh.Encoding(wire.ENCODING_JSON),
             timeout=timeout_s,
             target=zenoh.QueryTarget.BEST_MATCHING,
         )

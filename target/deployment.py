@@ -6,8 +6,9 @@ controller ``C(z) = 2750 (z − 0.95)/z`` at 1 kHz (``num [2750, -2612.5]``,
 parameters, the default limits, and no shaper.
 
 :func:`build_active` runs off the loop's thread (in the Zenoh callback): it
-checks closed-loop stability against the plant model, builds the shaper and
-checks its amplitudes, and builds fresh steppers. The loop then swaps the
+checks closed-loop stability against the plant model, designs the shaper once
+and checks it at the loop's rate (Nyquist included), and builds fresh steppers
+from what was checked. The loop then swaps the
 result in whole (:meth:`target.loop.Loop.apply_active`); a refused upload
 changes nothing.
 """
@@ -58,13 +59,24 @@ DEFAULT_LIMITS = LimitsFile(name="default")
 def _shaper_stepper(shaper: ShaperFile, rate_hz: float):
     """The shaper's stepper and the time [s] its output takes to settle after its input.
 
-    :func:`common.shapers.validate_shaper` refuses amplitudes that do not sum to 1,
-    modes out of range and over-long shapers.
+    :func:`common.shapers.validate_shaper` designs the shaper once and checks it at
+    the loop's rate: amplitudes that do not sum to 1, modes out of range, over-long
+    shapers and a mode at or above the loop's Nyquist frequency are refused (field
+    ``shaper.modes.<i>...``). The stepper runs the sequence that was checked
+    (``exact``); ``floor`` rounds each mode's own sequence as the seed's appendix
+    does, so it discretises the file mode by mode.
     """
-    from common.shapers import ShaperStepper, validate_shaper
+    from common.shapers import ShaperStepper, discretize_shaper, validate_shaper
 
-    validate_shaper(shaper)
-    stepper = ShaperStepper.from_file(shaper, rate_hz)
+    try:
+        seq = validate_shaper(shaper, rate_hz)
+    except ValidationError as err:
+        field = f"shaper.{err.field}" if err.field else "shaper"
+        raise ValidationError(f"shaper {shaper.name!r}: {err.message}", field=field) from err
+    if shaper.discretization == "exact":
+        stepper = ShaperStepper.from_sequence(seq, rate_hz, "exact")
+    else:
+        stepper = ShaperStepper.from_taps(discretize_shaper(shaper, rate_hz))
     return stepper, (stepper.length - 1) / rate_hz
 
 
@@ -92,8 +104,9 @@ def build_active(
     UnstableError
         The controller's closed loop with the plant model is unstable (poles listed).
     ValidationError
-        Sample rate mismatch, shaper amplitudes not summing to 1, or a shaper
-        given together with ``clear_shaper``.
+        Sample rate mismatch, shaper amplitudes not summing to 1, a shaper mode at
+        or above the loop's Nyquist frequency (``shaper.modes.<i>.freq_hz``), or a
+        shaper given together with ``clear_shaper``.
     """
     from common.controllers import ControllerStepper
     from common.models import check_stability

@@ -247,7 +247,7 @@ class Loop:
         """Run ``fn()`` on the loop's thread between ticks and return its result.
 
         Called from other threads (Zenoh callbacks). An :class:`LsctlError`
-        raised by ``fn`` is raised here.
+        raised by ``fn`` is raised here, without the loop thread's traceback.
 
         Raises
         ------
@@ -264,7 +264,16 @@ class Loop:
             ) from None
         if ok:
             return value
-        raise value
+        # A raised exception held by a local of this frame is a cycle (exception ->
+        # traceback -> frame -> exception) that only the garbage collector breaks; the
+        # traceback also holds the caller's frames, so a Zenoh query in one of them
+        # stayed open, unanswered as far as its sender knew, until the collector ran.
+        err = value.with_traceback(None)
+        del value
+        try:
+            raise err
+        finally:
+            del err
 
     def _drain_mailbox(self) -> None:
         mb = self.mailbox

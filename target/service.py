@@ -12,8 +12,14 @@ Threads:
   the open run and the loop's events in sequence order, and publishes status
   every ``status_period_s``.
 
-Key expressions and codecs come from :mod:`common.wire`; the verbs and their
-payloads are the table in docs/ARCHITECTURE.md.
+Key expressions, encodings and codecs come from :mod:`common.wire`; docs/wire.md
+is the contract. One queryable on ``lsctl/<id>/cmd/**`` answers every command
+query: a verb runs only when the query's key is the concrete
+``lsctl/<id>/cmd/<verb>``; a wildcard anywhere in the key, or a key naming no
+verb, runs nothing and gets one error reply. The run-file and sim-fault
+queryables refuse wildcards the same way. Every query gets exactly one reply from
+each queryable it reaches, on a concrete key, and is finalised (``with query``)
+as soon as that reply is sent.
 """
 
 from __future__ import annotations
@@ -37,21 +43,30 @@ from common import runformat as rf
 from common.errors import LsctlError, NotFoundError, StateError, ValidationError
 from common.schemas import DeployCommand, MoveCommand, dump_yaml
 from common.wire import (
+    CMD_VERBS,
+    ENCODING_BATCH,
+    ENCODING_JSON,
+    ENCODING_OCTETS,
     FLAG_BITS,
     alive_key,
     cmd_key,
+    cmd_prefix,
+    concrete_key,
     decode_json,
     encode_batch,
-    encode_json_lenient,
     encode_reply_error,
     encode_reply_ok,
+    encode_status,
     host_alive_key,
+    is_concrete,
     runs_prefix,
     sim_fault_key,
     status_key,
     telemetry_key,
     validate_run_id,
+    verb_from_key,
 )
+from common.wire_schemas import MAX_CHUNK_BYTES, AckCommand, RunChunkRequest, SimFaultCommand
 from target.config import TargetConfig
 from target.deployment import build_active
 from target.lifecycle import State
@@ -59,8 +74,6 @@ from target.loop import Loop, MoveStart
 
 __all__ = ["MAX_CHUNK_BYTES", "MAX_COMMAND_BYTES", "TargetService", "make_run_id", "zenoh_config"]
 
-#: Largest run-file chunk served per query [bytes].
-MAX_CHUNK_BYTES = 1 << 20
 #: Largest command payload accepted [bytes] (the host's default ``max_body_bytes``).
 MAX_COMMAND_BYTES = 1 << 20
 
@@ -153,6 +166,8 @@ class TargetService:
         self._token: Any = None
         self._telemetry_pub: Any = None
         self._status_pub: Any = None
+        self._json: Any = None  # zenoh.Encoding of JSON replies (set by open)
+        self._octets: Any = None
         self._stop = threading.Event()
         self._drain_lock = threading.Lock()  # virtual clock: the loop drains too
         self._thread: threading.Thread | None = None
@@ -189,23 +204,25 @@ class TargetService:
             zenoh_config(cfg.listen, cfg.connect, cfg.lease_ms, cfg.zenoh_config)
         )
         s = self._session
+        self._json = zenoh.Encoding(ENCODING_JSON)
+        self._octets = zenoh.Encoding(ENCODING_OCTETS)
         self._telemetry_pub = s.declare_publisher(
-            telemetry_key(self.stage_id), congestion_control=zenoh.CongestionControl.BLOCK
+            telemetry_key(self.stage_id),
+            encoding=zenoh.Encoding(ENCODING_BATCH),
+            congestion_control=zenoh.CongestionControl.BLOCK,
         )
-        self._status_pub = s.declare_publisher(status_key(self.stage_id))
+        self._status_pub = s.declare_publisher(status_key(self.stage_id), encoding=self._json)
         if self.recorder is not None:
             # Status at once when a run is closed and listed: a host waiting for the run
             # learns of it then, not at the next period (or its next poll).
             self.recorder.set_on_run_end(self._publish_status)
-        for verb in self._verbs:
-            self._decls.append(
-                s.declare_queryable(cmd_key(self.stage_id, verb), self._handler(verb))
-            )
+        self._decls.append(s.declare_queryable(cmd_prefix(self.stage_id), self._on_command))
         self._decls.append(s.declare_queryable(runs_prefix(self.stage_id), self._on_run_chunk))
         if os.environ.get("LSCTL_SIM_FAULTS") == "1" and hasattr(self.loop.driver, "inject_fault"):
             # Test-only: sensor faults of the simulated stage injected from outside.
-            handler = self._handler("sim_fault", self._cmd_sim_fault)
-            self._decls.append(s.declare_queryable(sim_fault_key(self.stage_id), handler))
+            self._decls.append(
+                s.declare_queryable(sim_fault_key(self.stage_id), self._on_sim_fault)
+            )
         self._decls.append(
             s.liveliness().declare_subscriber(host_alive_key("*"), self._on_host, history=True)
         )
@@ -242,34 +259,80 @@ class TargetService:
 
     # ------------------------------------------------------------------ queries
 
-    def _handler(self, verb: str, fn: Any = None):
-        fn = fn or self._verbs[verb]
-
-        def on_query(query: Any) -> None:
+    def _on_command(self, query: Any) -> None:
+        """The command queryable: a verb runs only on its concrete key."""
+        with query:  # finalised when the reply is out, whatever still refers to it
+            key = str(query.key_expr)
             try:
-                size = len(query.payload) if query.payload is not None else 0
-                if size > MAX_COMMAND_BYTES:
-                    # Refused before it is copied or parsed: megabytes of it would hold
-                    # the GIL long enough to make the loop late.
-                    raise ValidationError(
-                        f"{verb} payload of {size} bytes exceeds {MAX_COMMAND_BYTES} bytes",
-                        field="payload",
-                    )
-                self._quiet_window()
-                raw = query.payload.to_bytes() if query.payload is not None else b""
-                data = decode_json(raw) if raw.strip() else {}
-                if not isinstance(data, dict):
-                    raise ValidationError(f"{verb} payload must be a JSON object")
-                reply = encode_reply_ok(fn(data))
-            except LsctlError as err:
-                reply = encode_reply_error(err)
-            except Exception as err:  # a bug answers as an error, never as silence
-                reply = encode_reply_error(
-                    LsctlError(f"internal error in {verb}: {type(err).__name__}: {err}")
-                )
-            query.reply(query.key_expr, reply)
+                verb = verb_from_key(self.stage_id, key)
+            except ValidationError as err:
+                self._refuse(query, key, err, self._cmd_keys())
+                return
+            self._reply(query, key, self._run(verb, query, self._verbs[verb]))
 
-        return on_query
+    def _on_sim_fault(self, query: Any) -> None:
+        """Test-only queryable of the simulated stage's sensor faults."""
+        with query:
+            key = str(query.key_expr)
+            own = sim_fault_key(self.stage_id)
+            if key != own:
+                err = ValidationError(
+                    f"key expression {key!r} is not a concrete key: nothing was injected; "
+                    f"faults are injected only on {own}",
+                    field="key_expr",
+                )
+                self._refuse(query, key, err, [own])
+                return
+            self._reply(query, key, self._run("sim_fault", query, self._cmd_sim_fault))
+
+    def _cmd_keys(self) -> list[str]:
+        return [cmd_key(self.stage_id, verb) for verb in CMD_VERBS]
+
+    def _run(self, verb: str, query: Any, fn: Any) -> bytes:
+        """The JSON reply to one command (never raises)."""
+        try:
+            size = len(query.payload) if query.payload is not None else 0
+            if size > MAX_COMMAND_BYTES:
+                # Refused before it is copied or parsed: megabytes of it would hold
+                # the GIL long enough to make the loop late.
+                raise ValidationError(
+                    f"{verb} payload of {size} bytes exceeds {MAX_COMMAND_BYTES} bytes",
+                    field="payload",
+                )
+            self._quiet_window()
+            raw = query.payload.to_bytes() if query.payload is not None else b""
+            data = decode_json(raw) if raw.strip() else {}
+            if not isinstance(data, dict):
+                raise ValidationError(f"{verb} payload must be a JSON object")
+            return encode_reply_ok(fn(data))
+        except LsctlError as err:
+            return encode_reply_error(err)
+        except Exception as err:  # a bug answers as an error, never as silence
+            return encode_reply_error(
+                LsctlError(f"internal error in {verb}: {type(err).__name__}: {err}")
+            )
+
+    def _reply(self, query: Any, key: str, payload: bytes, encoding: Any = None) -> None:
+        """One reply on ``key``; a reply Zenoh refuses becomes an error reply."""
+        try:
+            query.reply(key, payload, encoding=encoding or self._json)
+        except Exception as err:
+            self._reply_err(query, LsctlError(f"reply on {key!r} failed: {err}"))
+
+    def _refuse(self, query: Any, key: str, err: LsctlError, own_keys: list[str]) -> None:
+        """One error reply to a query that runs nothing, on a concrete key it matches.
+
+        The key is the first of ``own_keys`` (the queryable's concrete keys) the query
+        matches, else :func:`common.wire.concrete_key` of the query's key: never the
+        wildcard, so a caller's consolidation keeps one reply per queryable.
+        """
+        import zenoh
+
+        asked = zenoh.KeyExpr(key)
+        reply_key = next(
+            (k for k in own_keys if asked.intersects(zenoh.KeyExpr(k))), concrete_key(key)
+        )
+        self._reply(query, reply_key, encode_reply_error(err))
 
     def status(self) -> dict:
         """The status object: the loop's snapshot plus recorder, telemetry and start-up facts."""
@@ -448,49 +511,73 @@ class TargetService:
         return {"runs": runs}
 
     def _cmd_sim_fault(self, data: dict) -> dict:
-        kind = data.get("kind")
-        counts = data.get("counts", 1000)
-        if not isinstance(kind, str) or not isinstance(counts, int) or isinstance(counts, bool):
-            raise ValidationError("sim fault needs 'kind' (str) and 'counts' (int)", field="kind")
+        try:
+            cmd = SimFaultCommand.model_validate(data)
+        except PydanticValidationError as err:
+            raise _pydantic_error(err, "sim fault") from err
         driver = self.loop.driver
         # Between two ticks, on the loop's thread, as any command.
-        self.loop.call(lambda: driver.inject_fault(kind, counts=counts))
-        return {"injected": kind, "counts": counts, "t_s": self.loop.status().get("t_s")}
+        self.loop.call(lambda: driver.inject_fault(cmd.kind, counts=cmd.counts))
+        return {"injected": cmd.kind, "counts": cmd.counts, "t_s": self.loop.status().get("t_s")}
 
     def _cmd_ack(self, data: dict) -> dict:
-        run_id = validate_run_id(str(data.get("run_id", "")))
+        try:
+            cmd = AckCommand.model_validate(data)
+        except PydanticValidationError as err:
+            raise _pydantic_error(err, "ack") from err
+        run_id = validate_run_id(cmd.run_id)
         if self.run_index is None:
             raise NotFoundError(f"run {run_id!r} not found: this target records nothing")
         self.run_index.ack(run_id)
         return {"run_id": run_id, "deleted": True}
 
     def _on_run_chunk(self, query: Any) -> None:
-        try:
-            run_id = validate_run_id(str(query.key_expr).rsplit("/", 1)[-1])
-            if query.payload is not None and len(query.payload) > 4096:
-                raise ValidationError("run chunk payload over 4096 bytes", field="payload")
-            raw = query.payload.to_bytes() if query.payload is not None else b""
-            req = decode_json(raw) if raw.strip() else {}
-            if not isinstance(req, dict):
-                raise ValidationError("run chunk payload must be a JSON object", field="payload")
-            offset = int(req.get("offset", 0))
-            length = int(req.get("length", MAX_CHUNK_BYTES))
-            if offset < 0 or not 0 < length <= MAX_CHUNK_BYTES:
-                raise ValidationError(
-                    f"offset {offset} must be >= 0 and length {length} in 1..{MAX_CHUNK_BYTES}",
-                    field="length",
+        """The run-file queryable: bytes of one complete run on its concrete key."""
+        with query:
+            key = str(query.key_expr)
+            prefix = runs_prefix(self.stage_id).removesuffix("**")
+            if not is_concrete(key):
+                err = ValidationError(
+                    f"key expression {key!r} is not a concrete key: nothing was read; "
+                    f"run files are served on {prefix}<run_id>, one run id of cmd/runs",
+                    field="key_expr",
                 )
-            if self.run_index is None:
-                raise NotFoundError(f"run {run_id!r} not found", field="run_id")
-            query.reply(query.key_expr, self.run_index.read_chunk(run_id, offset, length))
-        except LsctlError as err:
-            query.reply_err(encode_reply_error(err))
-        except (TypeError, ValueError, ArithmeticError, OSError) as err:
-            query.reply_err(encode_reply_error(ValidationError(f"run chunk: {err}")))
-        except Exception as err:  # a bug answers as an error, never as silence
-            query.reply_err(
-                encode_reply_error(LsctlError(f"internal error in run chunk: {type(err).__name__}"))
-            )
+                self._refuse(query, key, err, [prefix + "_"])
+                return
+            # A refused chunk of a concrete key is a Zenoh error reply (ReplyError) with
+            # the JSON error: both kinds of error are told from data by their encoding.
+            try:
+                data = self._run_chunk(query, key.removeprefix(prefix))
+            except LsctlError as err:
+                self._reply_err(query, err)
+            except (TypeError, ValueError, ArithmeticError, OSError) as err:
+                self._reply_err(query, ValidationError(f"run chunk: {err}"))
+            except Exception as err:  # a bug answers as an error, never as silence
+                self._reply_err(
+                    query, LsctlError(f"internal error in run chunk: {type(err).__name__}")
+                )
+            else:
+                self._reply(query, key, data, self._octets)
+
+    def _reply_err(self, query: Any, err: LsctlError) -> None:
+        with contextlib.suppress(Exception):  # the query ends with the block all the same
+            query.reply_err(encode_reply_error(err), encoding=self._json)
+
+    def _run_chunk(self, query: Any, run_id: str) -> bytes:
+        run_id = validate_run_id(run_id)  # one key chunk: no '/' in it
+        if query.payload is not None and len(query.payload) > 4096:
+            raise ValidationError("run chunk payload over 4096 bytes", field="payload")
+        raw = query.payload.to_bytes() if query.payload is not None else b""
+        req = decode_json(raw) if raw.strip() else {}
+        if not isinstance(req, dict):
+            raise ValidationError("run chunk payload must be a JSON object", field="payload")
+        try:
+            chunk = RunChunkRequest.model_validate(req)
+        except PydanticValidationError as err:
+            raise _pydantic_error(err, "run chunk") from err
+        if self.run_index is None:
+            raise NotFoundError(f"run {run_id!r} not found", field="run_id")
+        return self.run_index.read_chunk(run_id, chunk.offset, chunk.length)
 
     def _on_host(self, sample: Any) -> None:
         import zenoh
@@ -544,7 +631,7 @@ class TargetService:
         if pub is None:
             return
         try:
-            pub.put(encode_json_lenient(self.status()))
+            pub.put(encode_status(self.status()))
         except Exception as err:
             self.info["publisher_error"] = f"{type(err).__name__}: {err}"
 

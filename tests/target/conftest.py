@@ -22,8 +22,8 @@ from common.wire import (
     alive_key,
     cmd_key,
     decode_batch,
-    decode_json,
     decode_reply,
+    decode_status,
     encode_json,
     host_alive_key,
     status_key,
@@ -131,7 +131,7 @@ class TargetClient:
         self._decls.append(
             self.session.declare_subscriber(
                 status_key(self.stage_id),
-                lambda s: got.append(decode_json(s.payload.to_bytes())),
+                lambda s: got.append(decode_status(s.payload.to_bytes())),
             )
         )
         return got
