@@ -347,6 +347,44 @@ class LoopClient:
             return value
         raise (value if isinstance(value, LsctlError) else error_from_dict(value))
 
+    # The in-process Loop's commands, each run between two ticks of the loop process.
+    remote = True  # TargetService: call these directly, not through Loop.call
+
+    def start_move(self, ms: Any) -> dict:
+        """Start a validated :class:`target.loop.MoveStart` (its metadata stays here)."""
+        return self.invoke("start_move", ms)
+
+    def stop_move(self) -> dict:
+        """Controlled stop of the move in progress."""
+        return self.invoke("stop_move")
+
+    def estop(self, timeout_s: float = 0.5) -> dict:
+        """E-stop: FAULT now."""
+        return self.invoke("estop", timeout_s=timeout_s)
+
+    def reset(self) -> dict:
+        """FAULT → the state before it."""
+        return self.invoke("reset")
+
+    def apply_active(self, active: Any) -> dict:
+        """Swap in a deployment the service validated: its files and the shaper's taps
+        go to the loop process, which builds fresh steppers and swaps them in between
+        two ticks, all or nothing; then this mirror takes ``active``."""
+        files = {
+            "controller": active.controller_file,
+            "plant": active.plant_file,
+            "limits": active.limits_file,
+            "shaper": active.shaper_file,
+        }
+        taps = active.shaper.taps if active.shaper is not None else None
+        out = self.invoke("apply_files", files, taps, active.shaper_duration_s)
+        self.active = active
+        return out
+
+    def host_presence(self, host_id: str, alive: bool) -> None:
+        """A host's liveliness token came or went (not waited for)."""
+        self.post("host_presence", host_id, alive)
+
     def post(self, name: str, *args: Any) -> None:
         """Send loop command ``name(*args)`` without waiting for its answer."""
         if self.dead:
