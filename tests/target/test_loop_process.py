@@ -152,7 +152,7 @@ def test_deploys_are_swapped_between_ticks_all_or_nothing(start):
     cleared = build_active(c.active, DeployCommand(clear_shaper=True), c.rate_hz)
     with pytest.raises(StateError, match="a move is in progress"):
         c.apply_active(cleared)
-    samples, events = _collect(c)
+    samples, _ = _collect(c)
     rec = samples[(samples["flags"] & _REC) != 0]
     assert np.all(rec["flags"] & _SHAPED)
     assert c.status()["active"]["shaper"] == "pickplace"
