@@ -68,6 +68,10 @@ _STOP_SPEED_M_S = 0.002
 _BRAKE_V_PER_M_S = 200.0
 _SUPPORTED_MODES = {10: "CYCLIC SYNCHRONOUS TORQUE"}
 _SYNC = 0x080
+#: The PDO communication and mapping objects (RPDO 1-4, TPDO 1-4).
+_PDO_CONFIG = frozenset(
+    i for base in (0x1400, 0x1600, 0x1800, 0x1A00) for i in range(base, base + 4)
+)
 _NMT_OPERATIONAL = 5
 
 
@@ -143,6 +147,7 @@ class DriveEmulator:
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
         self.network.subscribe(_SYNC, self._on_sync)
+        self.network.subscribe(0, self._on_nmt)  # after the NMT slave's own handler
         self.server = SocketcandServer(self._on_frame, host=host, port=port, channel=channel)
         self._rpdo: _Mapped | None = None
         self._tpdo: _Mapped | None = None
@@ -169,7 +174,10 @@ class DriveEmulator:
 
     def _on_frame(self, can_id: int, data: bytes) -> None:
         with self.lock:
-            self.network.notify(can_id, bytearray(data), time.time())
+            try:
+                self.network.notify(can_id, bytearray(data), time.time())
+            except Exception as err:  # a bad frame must not end the client's connection
+                print(f"cia402_sim: frame 0x{can_id:03X}: {err!r}", file=sys.stderr, flush=True)
 
     def close(self) -> None:
         """Stop the heartbeat and the server."""
@@ -221,10 +229,8 @@ class DriveEmulator:
             self.mode = mode
         elif index == 0x605A:
             (self.drive.quick_stop_option,) = struct.unpack("<h", data)
-        elif 0x1400 <= index <= 0x1403 or 0x1600 <= index <= 0x1603:
-            self._maps_dirty = True
-        elif 0x1800 <= index <= 0x1803 or 0x1A00 <= index <= 0x1A03 or index == 0x60C2:
-            self._maps_dirty = True
+        elif index in _PDO_CONFIG or index == 0x60C2:
+            self._maps_dirty = True  # re-read when NMT next starts the node
 
     def _stored(self, index: int, subindex: int) -> int:
         obj = self.od[index]
@@ -243,7 +249,7 @@ class DriveEmulator:
             obj = self.od[index]
             var = obj if not hasattr(obj, "subindices") else obj[subindex]
             code = var.STRUCT_TYPES[var.data_type].format.lstrip("<")
-            if struct.calcsize(code) * 8 != bits:
+            if struct.calcsize("<" + code) * 8 != bits:
                 raise ValueError(f"0x{index:04X}:{subindex:02X} mapped with {bits} bits")
             fmt += code
             objects.append((index, subindex))
@@ -286,11 +292,18 @@ class DriveEmulator:
             self._apply_rpdo(bytes(data))
 
     def _apply_rpdo(self, data: bytes) -> None:
-        for (index, _sub), value in zip(self._rpdo.objects, self._rpdo.struct.unpack(data)):
+        m = self._rpdo
+        for (index, _sub), value in zip(m.objects, m.struct.unpack(data), strict=True):
             if index == 0x6040:
                 self._command(value)
             elif index == 0x6071:
                 self._target = value
+
+    def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self.node.nmt.state == "OPERATIONAL" and self._maps_dirty:
+            self._rebuild()  # the PDOs as the master mapped them, before its first RPDO
+        if self.node.nmt.state == "STOPPED" and self.drive.power_enabled:
+            self._command(0x0000)  # NMT stopped: no bus control, disable voltage
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if self.node.nmt.state != "OPERATIONAL":
@@ -305,11 +318,15 @@ class DriveEmulator:
         elif self.drive.follows_target:
             self.stats["syncs_without_rpdo"] += 1
         m = self._tpdo
-        if m is not None and not self._tpdo_stopped and 1 <= m.trans_type <= 240:
-            if self._sync_count % m.trans_type == 0:
-                values = [self._value(i, s) for i, s in m.objects]
-                self._transmit(m.cob_id, m.struct.pack(*values))
-                self.stats["tpdos"] += 1
+        if (
+            m is not None
+            and not self._tpdo_stopped
+            and 1 <= m.trans_type <= 240
+            and self._sync_count % m.trans_type == 0
+        ):
+            values = [self._value(i, s) for i, s in m.objects]
+            self._transmit(m.cob_id, m.struct.pack(*values))
+            self.stats["tpdos"] += 1
         self.sim.step(self._voltage())
         if self.drive.state == st.QUICK_STOP_ACTIVE and (
             abs(self.sim.base_velocity_m_s) < _STOP_SPEED_M_S

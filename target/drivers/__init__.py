@@ -19,6 +19,7 @@ DEFAULT_DRIVER = "sim"
 DRIVERS: dict[str, tuple[str, str]] = {
     "sim": ("target.drivers.sim", "SimDriver"),
     "zenoh-io": ("target.drivers.zenoh_io", "ZenohIODriver"),
+    "cia402": ("target.drivers.cia402", "Cia402Driver"),
 }
 
 
