@@ -54,31 +54,41 @@ def plot_positions(series: Series, path: str | Path) -> Path:
     return _save(fig, path)
 
 
-def plot_tip_deflection(
-    series: list[tuple[str, np.ndarray, np.ndarray, str, float]], path: str | Path
-) -> Path:
-    """Tip deflection past the final position [mm] versus time [s] (Figures 11 and 13).
+#: Time shown before the references' arrival on the tip-deflection plot [s].
+DEFLECTION_LEAD_S = 1.0
 
-    ``series``: ``(label, t_s, deflection_m, source, t_arrival_s)``, ``source`` naming
-    where it came from (``"ground truth"`` or ``"accelerometer"``), ``t_arrival_s``
-    when the reference arrived (the vertical axis is scaled to what follows it).
+
+def plot_tip_deflection(
+    series: list[tuple[str, np.ndarray, np.ndarray, str]], path: str | Path
+) -> Path:
+    """Tip deflection past the final position [mm] of shaped and unshaped runs on one
+    axis (the seed's Figures 11 and 13 overlaid).
+
+    ``series``: ``(label, t_s, deflection_m, source)`` with ``t_s`` the time from the
+    run's own reference arrival [s] (0: where the residual vibration is measured) and
+    ``deflection_m`` in the direction of the move [m]
+    (:func:`pipelines.report.aligned_deflection`); ``source`` says where it came from
+    (``"ground truth"`` or ``"accelerometer"``). The vertical axis is scaled to what
+    follows the arrival; the plot starts :data:`DEFLECTION_LEAD_S` before it.
     """
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    span = 0.0
-    for label, t, x, source, t_arrive in series:
-        x = np.asarray(x)
-        line = ax.plot(t, 1000 * x, label=f"{label} ({source})")[0]
-        ax.axvline(t_arrive, color=line.get_color(), ls=":", lw=1)
-        after = x[np.asarray(t) >= t_arrive]
+    span, t_end = 0.0, 0.0
+    for label, t, x, source in series:
+        t, x = np.asarray(t, dtype=float), np.asarray(x, dtype=float)
+        ax.plot(t, 1000 * x, label=f"{label} ({source})")
+        after = x[t >= 0]
         if after.size:
             span = max(span, float(np.max(np.abs(after))))
+        t_end = max(t_end, float(t[-1]) if t.size else 0.0)
     if span > 0:
         ax.set_ylim(-1500 * span, 1500 * span)
+    ax.set_xlim(-DEFLECTION_LEAD_S, max(t_end, 0.1))
+    ax.axvline(0.0, color="k", ls=":", lw=1, label="reference arrived")
     ax.axhline(0.0, color="k", lw=0.8)
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("tip position - final [mm]")
-    ax.set_title("Tip deflection after the reference arrives (dotted): shaped vs unshaped")
+    ax.set_xlabel("time from the reference's arrival [s]")
+    ax.set_ylabel("tip past the final position [mm]")
+    ax.set_title("Tip deflection: shaped vs unshaped (same direction, aligned at arrival)")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="best")
     return _save(fig, path)

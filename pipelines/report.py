@@ -1,7 +1,8 @@
 """Vibration report of a run, optionally against an unshaped baseline run.
 
 Writes into ``out_dir``: PNG plots (positions, tip deflection shaped vs
-unshaped, vibration versus tip mass — the seed's Figure 15 on the model — and
+unshaped on one axis, aligned at each reference's arrival and in the direction of
+the move, vibration versus tip mass — the seed's Figure 15 on the model — and
 the shaper's V versus mode frequency), ``report.html`` (one self-contained page,
 images embedded as base64) and ``report.json`` (the numbers).
 
@@ -19,6 +20,7 @@ import json
 import math
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +36,15 @@ from pipelines.filters import lowpass, sample_rate_from_time
 from pipelines.metrics import accel_calibration_from_meta, move_metrics
 from pipelines.sensitivity import SEED_PD, frequency_sensitivity, tip_mass_sensitivity
 
-__all__ = ["REPORT_FILES", "build_report", "write_report"]
+__all__ = [
+    "REPORT_FILES",
+    "AlignedDeflection",
+    "aligned_deflection",
+    "build_report",
+    "figure_html",
+    "inline_figures_html",
+    "write_report",
+]
 
 #: Files a report directory holds.
 REPORT_FILES = (
@@ -92,22 +102,82 @@ def _model(meta: dict, plant: PlantFile | None, controller: ControllerFile | Non
     return params, ctrl
 
 
-def _deflection(df: pd.DataFrame, metrics: dict, meta: dict):
-    """(t_s, deflection past the final position [m], source) of a run."""
+@dataclass(frozen=True, eq=False)
+class AlignedDeflection:
+    """A run's tip deflection on the report's common axis.
+
+    Attributes
+    ----------
+    t_s : numpy.ndarray
+        Time from the arrival of the run's (shaped) reference [s]: 0 where the
+        residual-vibration window of :func:`pipelines.metrics.move_metrics` starts.
+    deflection_m : numpy.ndarray
+        Tip position past the final position in the direction of the move [m]: a
+        run moving the other way is flipped, so shaped and unshaped runs overlay.
+    source : str
+        ``"ground truth"`` or ``"accelerometer"``.
+    direction : float
+        +1 for a run moving up, -1 for one moving down (flipped).
+    """
+
+    t_s: np.ndarray
+    deflection_m: np.ndarray
+    source: str
+    direction: float
+
+
+def aligned_deflection(df: pd.DataFrame, metrics: dict, meta: dict) -> AlignedDeflection | None:
+    """Tip deflection of a run aligned at its reference's arrival (time 0), in the
+    direction of the move (the seed's Figures 11 and 13).
+
+    Parameters
+    ----------
+    df : pandas.DataFrame
+        The run's samples (``t_s``; ``tip_m`` or ``accel_v``).
+    metrics : dict
+        Its :func:`~pipelines.metrics.move_metrics` (``final_m``, ``step_m``,
+        ``move_start_s``, ``ref_arrival_s``, ``accel_damped_freq_hz``).
+    meta : dict
+        Its metadata (accelerometer calibration).
+
+    Returns
+    -------
+    AlignedDeflection or None
+        None without ground truth and without a usable accelerometer, or when the
+        reference had not arrived.
+    """
+    if metrics.get("ref_arrival_s") is None:
+        return None
     t = df["t_s"].to_numpy(dtype=float)
+    t_arrive = metrics["move_start_s"] + metrics["ref_arrival_s"]
     final = metrics["final_m"]
     sign = math.copysign(1.0, metrics["step_m"])
     tip = df["tip_m"].to_numpy(dtype=float) if "tip_m" in df.columns else None
     if tip is not None and np.all(np.isfinite(tip)):
-        return t, sign * (tip - final), "ground truth"
+        return AlignedDeflection(t - t_arrive, sign * (tip - final), "ground truth", sign)
     if "accel_v" in df.columns and metrics.get("accel_damped_freq_hz"):
-        i0 = int(np.searchsorted(t, metrics["move_start_s"] + metrics["ref_arrival_s"]))
+        i0 = int(np.searchsorted(t, t_arrive))
         v = lowpass(df["accel_v"].to_numpy(dtype=float), sample_rate_from_time(t))[i0:]
         x = tip_position_from_accel(
             v, accel_calibration_from_meta(meta), metrics["accel_damped_freq_hz"], cutoff_hz=None
         )
-        return t[i0:], sign * x, "accelerometer"
+        return AlignedDeflection(t[i0:] - t_arrive, sign * x, "accelerometer", sign)
     return None
+
+
+def figure_html(path: str | Path, alt: str, caption: str = "") -> str:
+    """A PNG as an inline ``<figure>`` (embedded base64: the page stays self-contained)."""
+    data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
+    cap = f"<figcaption>{html.escape(caption)}</figcaption>" if caption else ""
+    return (
+        f'<figure><img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">{cap}</figure>'
+    )
+
+
+def inline_figures_html(figures: Sequence[tuple[str | Path, str, str]]) -> str:
+    """``figure_html`` of each ``(png_path, alt, caption)`` whose file exists, joined
+    (an index page showing a report's figures inline, not only as links)."""
+    return "\n".join(figure_html(p, alt, cap) for p, alt, cap in figures if Path(p).is_file())
 
 
 def _reduction(run: float | None, base: float | None) -> float | None:
@@ -215,11 +285,6 @@ def _loads(run_path, run, load_paths, summary: dict) -> list[dict]:
     return out
 
 
-def _png_tag(path: Path, alt: str) -> str:
-    data = base64.b64encode(path.read_bytes()).decode("ascii")
-    return f'<figure><img alt="{html.escape(alt)}" src="data:image/png;base64,{data}"></figure>'
-
-
 def _fmt(value, scale: float) -> str:
     return "—" if value is None else f"{value * scale:.4g}"
 
@@ -283,7 +348,7 @@ def _html(summary: dict, images: list[tuple[Path, str]]) -> str:
             ("<h2>Vibration reduction</h2><ul>" + "".join(red_lines) + "</ul>") if base else "",
             sens_line,
             load_table,
-            *(_png_tag(p, alt) for p, alt in images),
+            *(figure_html(p, alt) for p, alt in images),
             f"<p><small>lsctl report, {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}"
             "</small></p></body></html>",
         ]
@@ -338,12 +403,14 @@ def write_report(
     images.append(
         (plots.plot_positions([(k, r[0]) for k, r in labelled], out / "positions.png"), "positions")
     )
-    defl = []
+    defl, summary["tip_deflection"] = [], []
     for (label, r), key in zip(labelled, ("run", "baseline"), strict=False):
-        d = _deflection(r[0], summary[key]["metrics"], r[1])
+        d = aligned_deflection(r[0], summary[key]["metrics"], r[1])
         if d is not None:
-            m = summary[key]["metrics"]
-            defl.append((label, *d, m["move_start_s"] + m["ref_arrival_s"]))
+            defl.append((label, d.t_s, d.deflection_m, d.source))
+            summary["tip_deflection"].append(
+                {"label": label, "run_id": r[2], "source": d.source, "direction": d.direction}
+            )
     if defl:
         images.append(
             (plots.plot_tip_deflection(defl, out / "tip_deflection.png"), "tip deflection")

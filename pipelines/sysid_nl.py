@@ -72,6 +72,9 @@ NL_KEYS = (
     "viscous_quadratic_n_s2_m2",
     "no_load_speed_m_s",
 )
+#: Optional extra parameters (``extra=``): the break-away force and the Stribeck
+#: speed over which sliding friction falls from it to Coulomb.
+NL_EXTRA_KEYS = ("stiction_n", "stribeck_velocity_m_s")
 #: The ones eq. (3) has too.
 NL_LINEAR_KEYS = ("m_b", "b_b", "b_t", "k_t", "k_m")
 
@@ -156,6 +159,8 @@ def default_bounds_nl(runs: Sequence[NlRun]) -> dict[str, tuple[float, float]]:
         "coulomb_n": (0.0, 100.0 * mt * 9.81),
         "viscous_quadratic_n_s2_m2": (0.0, 1000.0 * mt),
         "no_load_speed_m_s": (max(1.02 * v_peak, 1e-3), 1000.0),
+        "stiction_n": (0.0, 100.0 * mt * 9.81),
+        "stribeck_velocity_m_s": (1e-4, 0.2),
     }
 
 
@@ -223,7 +228,8 @@ def _sim(pr: _Prepared, p: Mapping[str, float], d0: float, w0: float) -> np.ndar
     simulate_cl(
         phi, gam, pr.ref, x0, pr.num, pr.den, pr.z0, float(r.controller_limit_v),
         1.0 if r.anti_windup else 0.0, float(r.clamp_v), p["k_m"], p["k_t"], p["b_t"],
-        p.get("coulomb_n", 0.0), p.get("viscous_quadratic_n_s2_m2", 0.0), inv, pr.out,
+        p.get("coulomb_n", 0.0), p.get("viscous_quadratic_n_s2_m2", 0.0), inv,
+        p.get("stiction_n", 0.0), p.get("stribeck_velocity_m_s", 0.0), pr.out,
     )  # fmt: skip
     return pr.out
 
@@ -245,19 +251,26 @@ def simulate_nl(
 
 
 def _start(runs: Sequence[NlRun], bounds, fix, x0) -> dict[str, float]:
-    """Start: the user's x0, else the runs' plant-file belief (``prior``), else generic."""
+    """Start: the user's x0, else the rigid-body regression of the data
+    (:func:`pipelines.sysid_nlstart.rigid_start`), else the runs' plant-file belief
+    (``prior``), else generic values on the tip mass's scale."""
+    from pipelines.sysid_nlstart import rigid_start
+
     mt = _mean_tip(runs)
     lo, hi = bounds["no_load_speed_m_s"]
     prior = dict(runs[0].prior or {})
+    prior.update(rigid_start(runs))
     start = {
         "m_b": prior.get("m_b", 8.0 * mt),
         "b_b": prior.get("b_b", 30.0 * mt),
         "b_t": prior.get("b_t", 1.0 * mt),
         "k_t": prior.get("k_t", mt * (2 * math.pi * 2.0) ** 2),
         "k_m": prior.get("k_m", 8.0 * mt),
-        "coulomb_n": 1.0,
-        "viscous_quadratic_n_s2_m2": 1.0,
-        "no_load_speed_m_s": min(max(3.0 * lo / 1.02, 1.0), hi),
+        "coulomb_n": prior.get("coulomb_n", 1.0),
+        "viscous_quadratic_n_s2_m2": prior.get("viscous_quadratic_n_s2_m2", 1.0),
+        "no_load_speed_m_s": prior.get("no_load_speed_m_s", min(max(3.0 * lo / 1.02, 1.0), hi)),
+        "stiction_n": 1.2 * prior.get("coulomb_n", 1.0),
+        "stribeck_velocity_m_s": 0.01,
     }
     start.update({k: float(v) for k, v in (x0 or {}).items()})
     for k, (a, b) in bounds.items():
@@ -270,10 +283,10 @@ def _start(runs: Sequence[NlRun], bounds, fix, x0) -> dict[str, float]:
 class _Problem:
     """Residuals of the joint fit in scaled coordinates (each parameter / its scale)."""
 
-    def __init__(self, runs, fix, bounds, start):
+    def __init__(self, runs, fix, bounds, start, keys=NL_KEYS):
         self.prep = [_prepare(r) for r in runs]
         self.fix = dict(fix)
-        self.free = [k for k in NL_KEYS if k not in self.fix]
+        self.free = [k for k in keys if k not in self.fix]
         self.bounds = bounds
         self.scale = np.array(
             [max(abs(start[k]), 1e-3 * (bounds[k][1] - bounds[k][0]), 1e-9) for k in self.free]
@@ -378,6 +391,7 @@ def identify_flexible_nl(
     x0: Mapping[str, float] | None = None,
     sources: Mapping[str, str] | None = None,
     max_nfev: int = 600,
+    extra: Sequence[str] = ("stiction_n",),
 ) -> SysIdResult:
     """Joint gray-box fit over closed-loop runs (see the module docstring).
 
@@ -411,7 +425,7 @@ def identify_flexible_nl(
     if not runs:
         raise ValidationError("no runs to identify from", field="runs")
     fix = {k: float(v) for k, v in (fix or {}).items()}
-    unknown = [k for k in fix if k not in NL_KEYS]
+    unknown = [k for k in fix if k not in NL_KEYS + NL_EXTRA_KEYS]
     if unknown:
         raise ValidationError(
             f"unknown fix parameter(s) {unknown}; the model takes {list(NL_KEYS)}", field="fix"
@@ -423,14 +437,30 @@ def identify_flexible_nl(
         raise ValidationError(
             f"bounds preset {bounds_preset!r} must be 'default' or 'appendix'", field="bounds"
         )
+    keys = NL_KEYS + tuple(k for k in NL_EXTRA_KEYS if k in extra)
     merged = (default_bounds_nl if bounds_preset == "default" else appendix_bounds_nl)(runs)
-    merged.update(check_bounds(NL_KEYS, bounds))
+    merged.update(check_bounds(keys, bounds))
     start = _start(runs, merged, fix, x0)
-    prob = _Problem(runs, fix, merged, start)
+    prob = _Problem(runs, fix, merged, start, keys)
     x = prob.vector(start, [(0.0, 0.0)] * len(runs))
     nl = len(prob.free)
     with threadpool_limits(1, user_api="blas"):
-        x, res = prob.solve(x, max_nfev)
+        # 1. smooth: no Coulomb/stiction (the stick-slip switching makes the cost
+        #    piecewise; far from the optimum it traps the optimiser)
+        friction = [prob.free.index(k) for k in ("coulomb_n", "stiction_n") if k in prob.free]
+        fr_start = x[friction].copy()
+        x[friction] = prob.lo[friction]
+        smooth = np.ones(x.size, dtype=bool)
+        smooth[friction] = False
+        ks = _kt_scan(prob, x, _mean_tip(runs))
+        if ks:  # the spring from the start's best scan point, before anything else moves
+            i = prob.free.index("k_t")
+            x[i] = ks[0] / prob.scale[i]
+        x, res = prob.solve(x, max_nfev, smooth)
+        # 2. everything, friction from a small fraction of its start
+        if friction:
+            x[friction] = np.maximum(0.25 * fr_start, prob.lo[friction])
+            x, res = prob.solve(x, max_nfev)
         best_x, best_cost = x, float(res.cost)
         for k in _kt_scan(prob, x, _mean_tip(runs)):
             i = prob.free.index("k_t")
@@ -450,10 +480,10 @@ def identify_flexible_nl(
                 best_x, best_cost, res = xx, float(r2.cost), r2
         # polish
         x, res = prob.solve(best_x, max_nfev)
-    return _result(prob, runs, x, res, merged, fix, dict(sources or {}), t0)
+    return _result(prob, runs, x, res, merged, fix, dict(sources or {}), t0, keys)
 
 
-def _result(prob: _Problem, runs, x, res, merged, fix, sources, t0) -> SysIdResult:
+def _result(prob: _Problem, runs, x, res, merged, fix, sources, t0, keys) -> SysIdResult:
     p, tips = prob.unpack(x)
     r = np.asarray(res.fun)
     sse = float(r @ r)
@@ -487,7 +517,7 @@ def _result(prob: _Problem, runs, x, res, merged, fix, sources, t0) -> SysIdResu
             }
         )
     src = {}
-    for k in NL_KEYS:
+    for k in keys:
         src[k] = sources.get(k, "fixed") if k in fix else "ramps"
     fit = {
         "cost": sse,
@@ -501,7 +531,7 @@ def _result(prob: _Problem, runs, x, res, merged, fix, sources, t0) -> SysIdResu
         "message": str(res.message),
         "at_bounds": describe_hits(hit, merged),
         "bounds_hit": hit,
-        "bounds": {k: list(merged[k]) for k in NL_KEYS},
+        "bounds": {k: list(merged[k]) for k in keys},
         "sources": src,
         "fit_time_s": time.perf_counter() - t0,
     }
@@ -516,7 +546,7 @@ def _result(prob: _Problem, runs, x, res, merged, fix, sources, t0) -> SysIdResu
     identifiable = {f"{k}/k_m": p[k] / p["k_m"] for k in NL_LINEAR_KEYS if k != "k_m"}
     return SysIdResult(
         model="flexible-nl",
-        params={k: float(p[k]) for k in NL_KEYS},
+        params={k: float(p[k]) for k in keys},
         scale_source="known tip mass and clamp",
         fixed=dict(fix),
         identifiable=identifiable,
@@ -580,7 +610,7 @@ def linear_clamped_simulator(
         simulate_cl(
             phi, gam, pr.ref, np.zeros(4), pr.num, pr.den, pr.z0, run.controller_limit_v,
             1.0 if run.anti_windup else 0.0, run.clamp_v, p.k_m, p.k_t, p.b_t, 0.0, 0.0, 0.0,
-            pr.out,
+            0.0, 0.0, pr.out,
         )  # fmt: skip
         return pr.out.copy()
 

@@ -28,7 +28,6 @@ import math
 
 import numba
 import numpy as np
-from scipy.linalg import expm
 
 __all__ = ["controller_steady_state", "discretise", "simulate_cl"]
 
@@ -63,8 +62,38 @@ def discretise(
     M[3, 2] = -k_t / m_t
     M[3, 3] = -b_t / m_t
     M[1, 4] = 1.0 / m_b
-    E = expm(M * dt_s)
+    E = _expm(M * dt_s)
     return np.ascontiguousarray(E[:4, :4]), np.ascontiguousarray(E[:4, 4])
+
+
+@_njit
+def _expm(a):  # pragma: no cover - compiled; tests compare it with scipy.linalg.expm
+    """Matrix exponential by scaling and squaring of a Taylor series (small matrices).
+
+    Scaled to a 1-norm ≤ 1/2, 18 terms leave a truncation below 0.5¹⁹/19! ≈ 1e-23
+    relative: exact to rounding. scipy.linalg.expm costs ~1 ms of overhead on a
+    5×5 matrix, which an identification calling it thousands of times cannot afford.
+    """
+    n = a.shape[0]
+    norm = 0.0
+    for j in range(n):
+        col = 0.0
+        for i in range(n):
+            col += abs(a[i, j])
+        norm = max(norm, col)
+    sq = 0
+    while norm > 0.5:
+        norm *= 0.5
+        sq += 1
+    x = a / (2.0**sq)
+    term = np.eye(n)
+    out = np.eye(n)
+    for k in range(1, 19):
+        term = term @ x / k
+        out += term
+    for _ in range(sq):
+        out = out @ out
+    return out
 
 
 def controller_steady_state(num: np.ndarray, den: np.ndarray, err0_m: float) -> np.ndarray:
@@ -90,7 +119,7 @@ def controller_steady_state(num: np.ndarray, den: np.ndarray, err0_m: float) -> 
 @_njit
 def simulate_cl(  # pragma: no cover - compiled (the tests run it against references)
     phi, gam, ref, x0, num, den, z0, u_ctrl, anti_windup, u_max, k_m, k_t, b_t, f_c, c_q,
-    inv_v_nl, y_out,
+    inv_v_nl, f_s, v_s, y_out,
 ):  # fmt: skip
     """Simulate the closed loop; writes the base position [m] per tick into ``y_out``.
 
@@ -113,6 +142,10 @@ def simulate_cl(  # pragma: no cover - compiled (the tests run it against refere
     k_m, k_t, b_t, f_c, c_q, inv_v_nl : float
         Motor gain [N/V], spring [N/m] and its damping [N·s/m], Coulomb [N],
         quadratic viscous [N·s²/m²], 1/no-load speed [s/m] (0: no back-EMF line).
+    f_s, v_s : float
+        Break-away force [N] (≥ ``f_c``: the base stays stuck below it) and the
+        Stribeck speed [m/s] over which sliding friction falls from ``f_s`` to
+        ``f_c`` (0: at once).
     y_out : ndarray
         Output, same length as ``ref``.
 
@@ -129,7 +162,9 @@ def simulate_cl(  # pragma: no cover - compiled (the tests run it against refere
     yt = x0[2]
     vt = x0[3]
     f_full = k_m * u_max
-    stuck = f_c > 0.0 and vb == 0.0
+    if f_s < f_c:
+        f_s = f_c
+    stuck = f_s > 0.0 and vb == 0.0
     at = yb
     peak = 0.0
     for k in range(n):
@@ -162,13 +197,17 @@ def simulate_cl(  # pragma: no cover - compiled (the tests run it against refere
             f_m = f_cmd
         if stuck:
             f_ext = f_m + k_t * (yt - yb) + b_t * (vt - vb)
-            if -f_c <= f_ext <= f_c:
+            if -f_s <= f_ext <= f_s:
                 f_fr = f_ext
             else:
                 stuck = False
-                f_fr = f_c if f_ext > 0.0 else -f_c
+                f_fr = f_s if f_ext > 0.0 else -f_s
         elif vb != 0.0:
-            f_fr = (f_c if vb > 0.0 else -f_c) + c_q * vb * (vb if vb > 0.0 else -vb)
+            mag = f_c
+            if v_s > 0.0 and f_s > f_c:
+                r = vb / v_s
+                mag = f_c + (f_s - f_c) * math.exp(-r * r)
+            f_fr = (mag if vb > 0.0 else -mag) + c_q * vb * (vb if vb > 0.0 else -vb)
         else:
             f_fr = 0.0
         f = f_m - f_fr
@@ -181,9 +220,9 @@ def simulate_cl(  # pragma: no cover - compiled (the tests run it against refere
         if stuck:
             yb = at
             vb = 0.0
-        elif f_c > 0.0 and vb * v_old <= 0.0:
+        elif f_s > 0.0 and vb * v_old <= 0.0:
             f_ext = f_m + k_t * (yt - yb) + b_t * (vt - vb)
-            if -f_c <= f_ext <= f_c:
+            if -f_s <= f_ext <= f_s:
                 stuck = True
                 at = yb
                 vb = 0.0

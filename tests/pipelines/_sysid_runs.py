@@ -20,7 +20,7 @@ from common.schemas import ControllerFile, PlantFile, dump_yaml
 from common.wire import FLAG_BITS, SAMPLE_DTYPE
 from target.sim_plant import SimPlant, default_plant
 
-__all__ = ["SEED_PD", "free_response", "ramp_run", "record", "truth"]
+__all__ = ["SEED_PD", "feasible_ramp", "free_response", "random_stage", "ramp_run", "record", "truth"]
 
 SEED_PD = ControllerFile(
     name="seed-pd", num=[2750.0, -2612.5], den=[1.0, 0.0], sample_rate_hz=1000.0
@@ -40,10 +40,49 @@ def truth(plant: PlantFile) -> dict[str, float]:
         "coulomb_n": sim.friction.coulomb_n,
         "viscous_quadratic_n_s2_m2": sim.friction.viscous_quadratic_n_s2_m2,
         "no_load_speed_m_s": sim.amplifier.no_load_speed_m_s or math.inf,
+        "stiction_n": max(sim.friction.stiction_n, sim.friction.coulomb_n),
     }
 
 
+def random_stage(seed: int) -> tuple[PlantFile, float]:
+    """A plausible stage drawn from issue 15's ranges, and its unloaded tip mass [kg].
+
+    Tip 0.8–2.4 kg; the tip's mode with the base held 1.6–4.2 Hz, ζ 0.004–0.04;
+    m_b 9–18 kg; K_m 0.8–1.25 × the seed's K_m/m_b (13/12.8 N/V/kg) times m_b, and at
+    least 1.1× what 1 m/s needs against friction and the back-EMF line at 10 V;
+    b_b 35–95 N·s/m; Coulomb 0–6 N, stiction 1.4× Coulomb. The rest (quadratic
+    viscous, back-EMF line, frame mode, sensors) as the default stage. ``params``
+    stay Table 2 (the user's belief); the truth is in ``sim:``.
+    """
+    rng = np.random.default_rng(seed)
+    base = default_plant()
+    m_t = rng.uniform(0.8, 2.4)
+    f_hz = rng.uniform(1.6, 4.2)
+    zeta = rng.uniform(0.004, 0.04)
+    m_b = rng.uniform(9.0, 18.0)
+    b_b = rng.uniform(35.0, 95.0)
+    f_c = rng.uniform(0.0, 6.0)
+    k_t = m_t * (2 * math.pi * f_hz) ** 2
+    b_t = 2 * zeta * math.sqrt(k_t * m_t)
+    sim = base.sim
+    c_q, v_nl = sim.friction.viscous_quadratic_n_s2_m2, sim.amplifier.no_load_speed_m_s
+    need = (b_b + f_c + c_q) / (10.0 * (1.0 - 1.0 / v_nl))
+    k_m = max(rng.uniform(0.8, 1.25) * 13.0 / 12.8 * m_b, 1.1 * need)
+    friction = sim.friction.model_copy(update={"coulomb_n": f_c, "stiction_n": 1.4 * f_c})
+    new_sim = sim.model_copy(
+        update={
+            "friction": friction,
+            "tip_mass_kg": m_t,
+            "true_params": {"m_b": m_b, "b_b": b_b, "b_t": b_t, "k_t": k_t, "k_m": k_m},
+            "noise_seed": seed,
+        }
+    )
+    return base.model_copy(update={"sim": new_sim, "name": f"family-{seed}"}), m_t
+
+
 def _loop(plant: SimPlant, ctrl: ControllerStepper, ref: np.ndarray, clamp_v: float = 10.0):
+    """The target's tick over ``ref``; raises OverflowError when the encoder over-speeds
+    (the target would trip ``encoder_overspeed``: such a run does not exist)."""
     n = ref.size
     out = np.zeros(n, SAMPLE_DTYPE)
     base = np.empty(n)
@@ -59,6 +98,8 @@ def _loop(plant: SimPlant, ctrl: ControllerStepper, ref: np.ndarray, clamp_v: fl
         out["u_v"][k] = u
         out["err_m"][k] = e
         plant.step(u)
+        if not plant.ok:
+            raise OverflowError(f"encoder over-speed at tick {k}")
     out["seq"] = np.arange(n)
     out["t_s"] = np.arange(n) / plant.sample_rate_hz
     out["ref_raw_m"] = ref
@@ -88,6 +129,17 @@ def ramp_run(
     ref = np.array([prof.position_at(x) for x in t])
     ctrl = ControllerStepper.from_file(controller)
     return _loop(plant, ctrl, ref)
+
+
+def feasible_ramp(plant_file: PlantFile, tip_mass_kg: float, **kw):
+    """``(samples, velocity)``: the fastest of 1.0, 0.85, 0.7, 0.55 m/s whose ramp does
+    not over-speed the encoder (what tune's ``--velocity auto`` does)."""
+    for v in (1.0, 0.85, 0.7, 0.55):
+        try:
+            return ramp_run(plant_file, tip_mass_kg, velocity_m_s=v, **kw), v
+        except OverflowError:
+            continue
+    raise OverflowError("no feasible ramp velocity")
 
 
 def free_response(
