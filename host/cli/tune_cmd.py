@@ -32,7 +32,45 @@ def tune_cmd(
             "(default 1.481 2.599).",
         ),
     ] = None,
-    method: Annotated[str, typer.Option("--method", help="seed (ZV⊗ZVD) or auto.")] = "seed",
+    method: Annotated[
+        str,
+        typer.Option(
+            "--method", help="seed (ZV⊗ZVD) or auto (model-based, when the pipeline has it)."
+        ),
+    ] = "seed",
+    move_m: Annotated[
+        float, typer.Option("--move-m", help="Verification move length [m] (the seed: 1).")
+    ] = 1.0,
+    velocity: Annotated[
+        str,
+        typer.Option(
+            "--velocity",
+            help="Verification move velocity [m/s], or auto: 1 m/s unless that is predicted "
+            "to trip, then the fastest feasible. An explicit velocity predicted to trip is "
+            "refused.",
+        ),
+    ] = "auto",
+    profile: Annotated[
+        str, typer.Option("--profile", help="Verification move profile: ramp, trapezoid, scurve.")
+    ] = "ramp",
+    controller: Annotated[
+        str,
+        typer.Option(
+            "--controller",
+            help="keep (the seed's PD) or design (placed on the step test's model so the "
+            "predicted moves stay within limits).",
+        ),
+    ] = "keep",
+    form: Annotated[
+        str, typer.Option("--form", help="Designed controller form: pd or lead.")
+    ] = "pd",
+    encoder_max_speed: Annotated[
+        float | None,
+        typer.Option(
+            "--encoder-max-speed",
+            help="Encoder card speed limit [m/s] (default: the plant file's, else 1.25).",
+        ),
+    ] = None,
     pluck: Annotated[
         float,
         typer.Option("--pluck", help="Initial tip displacement of the free responses [m]."),
@@ -69,9 +107,10 @@ def tune_cmd(
     from host.tune import TuneConfig, tune
 
     def go() -> dict:
-        extra = {"mode_loads_kg": tuple(mode_load)} if mode_load else {}
+        extra: dict = {"mode_loads_kg": tuple(mode_load)} if mode_load else {}
         if load:
             extra["verify_loads_kg"] = tuple(load)
+        extra.update(_velocity_fields(velocity))
         cfg = TuneConfig(
             **extra,
             out_dir=out,
@@ -82,6 +121,11 @@ def tune_cmd(
             mode_regime=mode_regime,
             step_test=step,
             rigid_v_tol=rigid_v_tol,
+            distance_m=move_m,
+            profile=profile,
+            controller_mode=controller,
+            design_form=form,
+            encoder_max_speed_m_s=encoder_max_speed,
         )
         with HostClient(host) as client:
             return tune(client, cfg, lambda line: typer.echo(line, err=as_json)).table()
@@ -93,6 +137,20 @@ def tune_cmd(
         from host.cli.demo_cmd import _print_table
 
         _print_table(table)
+
+
+def _velocity_fields(text: str) -> dict:
+    """``--velocity``: ``auto`` or a speed [m/s]."""
+    from common.errors import ValidationError
+
+    if text.strip().lower() == "auto":
+        return {"velocity_auto": True}
+    try:
+        return {"velocity_m_s": float(text), "velocity_auto": False}
+    except ValueError:
+        raise ValidationError(
+            f"velocity {text!r} is neither 'auto' nor a speed in m/s", field="velocity_m_s"
+        ) from None
 
 
 def register(app: typer.Typer) -> None:
