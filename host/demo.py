@@ -100,6 +100,28 @@ def _sysid_html(result: TuneResult) -> str:
     return f"<p>System identification:</p><ul>{items}</ul>" if items else ""
 
 
+def _inline_figures(result: TuneResult, out_dir: Path) -> str:
+    """The index's inline figures (pipelines.report.inline_figures_html): each load's
+    tip deflection, shaped over unshaped aligned at the reference's arrival, and the
+    seed's Figure 15 across the loads."""
+    from pipelines.report import inline_figures_html
+
+    per_load = [
+        (
+            out_dir / f"m_t-{load.tip_mass_kg:.3f}" / "tip_deflection.png",
+            f"tip deflection at {load.tip_mass_kg:.3f} kg",
+            f"Tip mass {load.tip_mass_kg:.3f} kg: tip deflection, shaped and unshaped",
+        )
+        for load in result.loads
+    ]
+    fig15 = (
+        out_dir / "loads" / "tip_mass_sensitivity.png",
+        "vibration versus tip mass",
+        "Vibration versus tip mass, % of the unshaped baseline (the seed's Figure 15)",
+    )
+    return inline_figures_html([*per_load, fig15])
+
+
 def write_demo_report(
     result: TuneResult, table: dict[str, Any], out_dir: Path, progress: Callable[[str], None]
 ) -> None:
@@ -131,6 +153,7 @@ def write_demo_report(
         load_paths=[runs / f"{load.shaped_run_id}.mcap" for load in result.loads[1:]],
     )
     (Path(out_dir) / "summary.json").write_text(json.dumps(table, indent=2), encoding="utf-8")
+    figures = _inline_figures(result, Path(out_dir))
     modes = "".join(
         f"<li>m_t {m['tip_mass_kg']:.3f} kg: f_d {m['damped_freq_hz']:.3f} Hz, "
         f"&zeta; {m['zeta']:.4f}"
@@ -147,6 +170,7 @@ def write_demo_report(
 <th>reduction [%]</th><th></th></tr>{"".join(rows)}</table>
 <p>Across tip loads, vibration as % of the unloaded unshaped baseline (the seed's
 Figure 15): <a href="loads/report.html">report</a>.</p>
+{figures}
 {_sysid_html(result)}
 <p>Clock: {html.escape(str(table.get("clock")))}; elapsed {table.get("elapsed_s")} s.</p>
 </body></html>"""

@@ -168,7 +168,7 @@ def aligned_deflection(df: pd.DataFrame, metrics: dict, meta: dict) -> AlignedDe
 def figure_html(path: str | Path, alt: str, caption: str = "") -> str:
     """A PNG as an inline ``<figure>`` (embedded base64: the page stays self-contained)."""
     data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
-    cap = f"<figcaption>{html.escape(caption)}</figcaption>" if caption else ""
+    cap = f"<figcaption>{html.escape(caption, quote=False)}</figcaption>" if caption else ""
     return (
         f'<figure><img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">{cap}</figure>'
     )

@@ -158,3 +158,71 @@ def test_report_of_a_csv_run_without_baseline(runs, tmp_path):
     assert summary["baseline"] is None and summary["reduction_pct"]["residual_vibration"] is None
     assert summary["run"]["metrics"]["residual_vibration_m"] < 0.01
     assert isinstance(pd.read_json(tmp_path / "out" / "report.json", typ="series"), pd.Series)
+
+
+def _frame(ref_raw: np.ndarray, shaper, start_m: float = 0.0, sign: float = 1.0) -> pd.DataFrame:
+    """A linear-model move from ``start_m`` by ``sign`` x 1 m (its mirror when sign < 0)."""
+    ref = shape_reference(ref_raw, shaper, 1000.0)
+    sim = simulate_closed_loop(FlexibleParams(m_t=1.481), SEED_PD, ref)
+    return pd.DataFrame(
+        {
+            "t_s": sim.t_s + 10.0,  # a run's clock does not start at 0
+            "ref_raw_m": start_m + sign * ref_raw,
+            "ref_m": start_m + sign * ref,
+            "base_m": start_m + sign * sim.base_m,
+            "tip_m": start_m + sign * sim.tip_m,
+        }
+    )
+
+
+def test_aligned_deflection_starts_at_the_arrival_and_follows_the_move():
+    from pipelines.metrics import move_metrics
+    from pipelines.report import aligned_deflection
+
+    ramp = _ramp(6.0, start_s=0.5)
+    up = _frame(ramp, None)
+    down = _frame(ramp, None, start_m=1.0, sign=-1.0)  # the same move the other way
+    shaped = _frame(ramp, PICKPLACE, start_m=1.0, sign=-1.0)
+    series = {}
+    for name, df in (("up", up), ("down", down), ("shaped", shaped)):
+        m = move_metrics(df)
+        a = aligned_deflection(df, m, {})
+        # time 0 is the sample where the (shaped) reference arrived, the metric's window
+        i0 = int(np.argmin(np.abs(a.t_s)))
+        assert a.t_s[i0] == pytest.approx(0.0, abs=1e-9)
+        t_arrive = m["move_start_s"] + m["ref_arrival_s"]
+        assert df["t_s"].iloc[i0] == pytest.approx(t_arrive, abs=1e-9)
+        # and the residual vibration is the largest deflection from there on
+        assert np.max(a.deflection_m[i0:]) == pytest.approx(m["residual_vibration_m"], rel=1e-12)
+        series[name] = a
+    assert series["up"].direction == 1.0 and series["down"].direction == -1.0
+    # flipped: the run moving down overlays the one moving up exactly
+    np.testing.assert_allclose(series["down"].deflection_m, series["up"].deflection_m, atol=1e-12)
+    np.testing.assert_array_equal(series["down"].t_s, series["up"].t_s)
+    # the shaped reference arrives later (the 747 ms ZV x ZVD): aligned, it starts earlier
+    lag_s = series["up"].t_s[0] - series["shaped"].t_s[0]
+    assert lag_s == pytest.approx(0.747, abs=2e-3)
+    # both show a deflection past the final position of the same sign after arrival
+    after = series["up"].t_s >= 0
+    assert np.max(series["up"].deflection_m[after]) > 10 * np.max(
+        series["shaped"].deflection_m[series["shaped"].t_s >= 0]
+    )
+
+
+def test_report_says_what_the_overlay_shows(runs, tmp_path):
+    shaped, unshaped, _loaded = runs
+    summary = write_report(shaped, unshaped, tmp_path / "r", n_mass_points=5)
+    assert [d["label"] for d in summary["tip_deflection"]] == ["run", "baseline"]
+    assert all(d["source"] == "ground truth" for d in summary["tip_deflection"])
+    assert (tmp_path / "r" / "tip_deflection.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_figure_html_is_inline(tmp_path):
+    from pipelines.plots import plot_tip_deflection
+    from pipelines.report import figure_html
+
+    t = np.linspace(-1, 2, 301)
+    png = plot_tip_deflection([("a", t, 1e-3 * np.sin(t), "ground truth")], tmp_path / "x.png")
+    tag = figure_html(png, "tip deflection", "m_t 1.481 kg")
+    assert tag.startswith('<figure><img alt="tip deflection" src="data:image/png;base64,')
+    assert "<figcaption>m_t 1.481 kg</figcaption>" in tag
