@@ -266,7 +266,7 @@ class TargetService:
             try:
                 verb = verb_from_key(self.stage_id, key)
             except ValidationError as err:
-                self._refuse(query, key, err, self._cmd_keys())
+                self._refuse(query, key, err, self._cmd_keys(), f"lsctl/{self.stage_id}/cmd")
                 return
             self._reply(query, key, self._run(verb, query, self._verbs[verb]))
 
@@ -319,18 +319,29 @@ class TargetService:
         except Exception as err:
             self._reply_err(query, LsctlError(f"reply on {key!r} failed: {err}"))
 
-    def _refuse(self, query: Any, key: str, err: LsctlError, own_keys: list[str]) -> None:
+    def _refuse(
+        self, query: Any, key: str, err: LsctlError, own_keys: list[str], prefix: str = ""
+    ) -> None:
         """One error reply to a query that runs nothing, on a concrete key it matches.
 
         The key is the first of ``own_keys`` (the queryable's concrete keys) the query
-        matches, else :func:`common.wire.concrete_key` of the query's key: never the
-        wildcard, so a caller's consolidation keeps one reply per queryable.
+        matches, else a concrete key under ``prefix`` (the queryable is ``prefix/**``)
+        that it matches, else :func:`common.wire.concrete_key` of the query's key:
+        never the wildcard, so a caller's consolidation keeps one reply per queryable.
         """
         import zenoh
 
+        candidates = list(own_keys)
+        if prefix:
+            chunks = key.split("/")
+            depth = prefix.count("/") + 1
+            candidates += [f"{prefix}/_", f"{prefix}/{concrete_key(chunks[-1])}"]
+            if len(chunks) > depth:
+                candidates.append(f"{prefix}/{concrete_key('/'.join(chunks[depth:]))}")
+            candidates.append(prefix)
         asked = zenoh.KeyExpr(key)
         reply_key = next(
-            (k for k in own_keys if asked.intersects(zenoh.KeyExpr(k))), concrete_key(key)
+            (k for k in candidates if asked.intersects(zenoh.KeyExpr(k))), concrete_key(key)
         )
         self._reply(query, reply_key, encode_reply_error(err))
 
@@ -542,7 +553,7 @@ class TargetService:
                     f"run files are served on {prefix}<run_id>, one run id of cmd/runs",
                     field="key_expr",
                 )
-                self._refuse(query, key, err, [prefix + "_"])
+                self._refuse(query, key, err, [], prefix.removesuffix("/"))
                 return
             # A refused chunk of a concrete key is a Zenoh error reply (ReplyError) with
             # the JSON error: both kinds of error are told from data by their encoding.
