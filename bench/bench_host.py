@@ -29,6 +29,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import json
+import os
 import secrets
 import tempfile
 import threading
@@ -41,7 +42,7 @@ from bench._util import percentile
 
 __all__ = ["run"]
 
-MOVES = 200
+MOVES = int(os.environ.get("LSCTL_BENCH_HOST_MOVES", "200"))
 CLIENTS = 50
 ROUND_S = 3.0
 ROUNDS = 3
@@ -181,6 +182,8 @@ def _move_latency(base_url: str, token: str, endpoint: str, stage: str) -> dict:
         "first_tick_ms": stats(lat_ms),
         "direct_zenoh_first_tick_ms": stats(direct_ms),
         "host_over_direct_p50": percentile(lat_ms, 50) / percentile(direct_ms, 50),
+        "host_over_direct_p99": percentile(lat_ms, 99) / percentile(direct_ms, 99),
+        "meets_2x_direct_p99": percentile(lat_ms, 99) <= 2.0 * percentile(direct_ms, 99),
         "http_202_ms": {"p50": percentile(rtt_ms, 50), "p99": percentile(rtt_ms, 99)},
         "target_p99_ms": TARGET_P99_MS,
         "meets_target": bool(lat_ms) and percentile(lat_ms, 99) <= TARGET_P99_MS,
@@ -248,35 +251,62 @@ def _throughput(base_url: str) -> dict:
     return result
 
 
-def run() -> dict:
-    """Start a target and a host, measure, stop them; the results as a dict."""
+_LAYOUT_ARGS = {"single": ["--no-loop-process"], "split": ["--loop-process"]}
+
+
+def _one_stack(layout: str, with_load: bool) -> dict:
+    """A target (``layout``) and a host: move latency, and the load test if asked."""
     from host.stack import LocalStack, StackConfig
 
     token = secrets.token_urlsafe(16)
     with tempfile.TemporaryDirectory(prefix="lsctl-bench-host-") as tmp:
-        stack = LocalStack(StackConfig(data_dir=Path(tmp), stage_id="bench1", token=token))
+        stack = LocalStack(
+            StackConfig(
+                data_dir=Path(tmp), stage_id="bench1", token=token,
+                target_args=list(_LAYOUT_ARGS[layout]),
+            )
+        )  # fmt: skip
         try:
-            stack.start(timeout_s=60.0)
-            moves = _move_latency(stack.base_url, token, stack.zenoh_endpoint, "bench1")
-            load = _throughput(stack.base_url)
+            stack.start(timeout_s=90.0)
+            out = {"moves": _move_latency(stack.base_url, token, stack.zenoh_endpoint, "bench1")}
+            if with_load:
+                out["load"] = _throughput(stack.base_url)
         finally:
             stack.stop()
-    fl = moves["first_tick_ms"]
-    summary = (
-        f"POST /moves -> first tick: p50 {fl['p50']:.2f} ms, p99 {fl['p99']:.2f} ms, "
-        f"max {fl['max']:.2f} ms over {moves['measured']} moves "
-        f"(target p99 <= {TARGET_P99_MS:g} ms: {'met' if moves['meets_target'] else 'NOT met'}); "
-        f"202 reply p50 {moves['http_202_ms']['p50']:.2f} ms; baseline cmd/move straight over "
-        f"Zenoh: p50 {moves['direct_zenoh_first_tick_ms']['p50']:.2f} ms, p99 "
-        f"{moves['direct_zenoh_first_tick_ms']['p99']:.2f} ms (host / direct p50 = "
-        f"{moves['host_over_direct_p50']:.2f})\n"
-        f"{CLIENTS} clients: GET /status {load['status']['rps']:.0f} req/s "
-        f"(p50 {load['status']['p50_ms']:.1f} ms, p99 {load['status']['p99_ms']:.1f} ms), "
-        f"GET /health {load['health']['rps']:.0f} req/s (p50 {load['health']['p50_ms']:.1f} ms, "
-        f"p99 {load['health']['p99_ms']:.1f} ms): status/health = "
-        f"{load['status_over_health_rps']:.2f}"
-    )
-    return {"summary": summary, "moves": moves, "load": load}
+    return out
+
+
+def run() -> dict:
+    """Both target layouts in turn (``LSCTL_BENCH_HOST_LAYOUTS``, default single,split),
+    each with a target and a host of its own; the results as a dict."""
+    import os
+
+    layouts = os.environ.get("LSCTL_BENCH_HOST_LAYOUTS", "single,split").split(",")
+    results = {name: _one_stack(name, with_load=k == 0) for k, name in enumerate(layouts)}
+    lines = []
+    for name, res in results.items():
+        moves = res["moves"]
+        fl, dz = moves["first_tick_ms"], moves["direct_zenoh_first_tick_ms"]
+        lines.append(
+            f"{name}: POST /moves -> first tick: p50 {fl['p50']:.2f} ms, p99 {fl['p99']:.2f} ms, "
+            f"max {fl['max']:.2f} ms over {moves['measured']} moves "
+            f"(p99 <= {TARGET_P99_MS:g} ms: {'met' if moves['meets_target'] else 'NOT met'}); "
+            f"202 reply p50 {moves['http_202_ms']['p50']:.2f} ms; cmd/move straight over "
+            f"Zenoh: p50 {dz['p50']:.2f} ms, p99 {dz['p99']:.2f} ms (host / direct p50 "
+            f"{moves['host_over_direct_p50']:.2f}, p99 {moves['host_over_direct_p99']:.2f})"
+        )
+    first = results[layouts[0]]
+    load = first.get("load")
+    if load:
+        lines.append(
+            f"{CLIENTS} clients ({layouts[0]}): GET /status {load['status']['rps']:.0f} req/s "
+            f"(p50 {load['status']['p50_ms']:.1f} ms, p99 {load['status']['p99_ms']:.1f} ms), "
+            f"GET /health {load['health']['rps']:.0f} req/s (p50 "
+            f"{load['health']['p50_ms']:.1f} ms, p99 {load['health']['p99_ms']:.1f} ms): "
+            f"status/health = {load['status_over_health_rps']:.2f}"
+        )
+    return {"summary": "\n".join(lines), "layouts": results,
+            "moves": first["moves"], "load": load}  # fmt: skip
 
 
 if __name__ == "__main__":

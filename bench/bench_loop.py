@@ -1,13 +1,23 @@
-"""Real-time loop: 60 s at 1 kHz with telemetry and recording, against a naive
-``time.sleep(0.001)`` loop measured in the same run.
+"""Real-time loop: the target at 1 kHz with telemetry and recording, against the
+machine's floor measured in the same run, for both process layouts alternately.
 
-The target is a real ``python -m target`` process (sim stage, default
-SCHED_FIFO when permitted) running one slow move for the whole interval, so
-every tick is recorded and streamed; the figures come from the per-tick
-``late_us`` / ``tet_us`` fields it streamed (all ticks), and the overrun count
-from its status. The baseline then runs ``time.sleep(0.001)`` in a loop in this
-process for the same time: its mean period is the drift, its period spread the
-jitter. ``LSCTL_BENCH_LOOP_S`` sets the duration (default 60).
+Each target is a real ``python -m target`` process (sim stage, SCHED_FIFO when
+permitted) running one slow move for the whole interval, so every tick is
+recorded and streamed; the figures come from the per-tick ``late_us`` /
+``tet_us`` fields it streamed (all ticks), and the overrun count from its
+status. Two layouts alternate round by round: ``single`` (the loop is the main
+thread of the target process, ``--no-loop-process``) and ``split`` (the loop in
+a process of its own, ``--loop-process``, target/loop_proc.py). The floor
+(``bench/_floor.py``: the same wait at the same priority in a process that does
+nothing else) runs half before and half after each round; each target is
+compared with its round's floor. A naive ``time.sleep(0.001)`` loop is measured
+once for scale. ``LSCTL_BENCH_LOOP_S`` sets each target run's duration (default
+20), ``LSCTL_BENCH_LOOP_ROUNDS`` the rounds (default 2),
+``LSCTL_BENCH_LOOP_LAYOUTS`` the layouts (default ``single,split``).
+
+Goals (the loop-process issue): lateness p99 <= 2x the floor's (the floor taken
+as at least 5 us) and p99.9 <= 2x the floor's (at least 20 us); overruns per
+minute <= 2x the floor's misses + 2; TET p99 <= 50 us; drift within +-20 ppm.
 """
 
 from __future__ import annotations
@@ -57,13 +67,9 @@ def _naive(duration_s: float) -> dict:
     }
 
 
-def run() -> dict:
-    """Measure the target's loop (telemetry + recording on) and the naive baseline."""
-    duration_s = float(os.environ.get("LSCTL_BENCH_LOOP_S", "60"))
+def _measure_target(duration_s: float, extra: list[str]) -> dict:
+    """One target process, one slow move of ``duration_s`` [s]: its per-tick figures."""
     rec_flag = FLAG_BITS["recording"]
-    floor_before = _floor(duration_s / 2)  # the machine changes by the minute: half
-    config = os.environ.get("LSCTL_BENCH_LOOP_CONFIG")  # a target YAML to try settings
-    extra = ["--config", config] if config else None
     with target_session(virtual=False, stage_id="benchloop", extra=extra) as ts:
         col = Collector()
         sub = ts.subscribe(telemetry_key(ts.stage_id), col)
@@ -88,7 +94,7 @@ def run() -> dict:
     seq = rec["seq"].astype(np.int64)
     overruns = st["timing"]["overruns"] - before["timing"]["overruns"]
     t = rec["t_s"]
-    target = {
+    return {
         "ticks": len(rec),
         "duration_s": float(t[-1] - t[0]),
         "sequence_gaps": int(np.count_nonzero(np.diff(seq) != 1)),
@@ -102,40 +108,84 @@ def run() -> dict:
         "rt": st.get("rt"),
         "recorder": {k: st["recorder"].get(k) for k in ("samples_written", "dropped_samples")},
     }
-    naive = _naive(duration_s)
-    floor = _pool(floor_before, _floor(duration_s / 2))  # ... before, half after
+
+
+def _against(target: dict, floor: dict) -> dict:
+    """Ratios and goals of one target run against its round's floor."""
+    fl = floor["lateness_us"]
+    p99_floor = max(fl["p99"], 5.0)
+    p999_floor = max(fl["p99.9"], 20.0)
+    allowed_overruns = 2.0 * floor["missed_per_minute"] + 2.0
     ratios = {
-        "lateness_p99_vs_floor": target["lateness_us"]["p99"]
-        / max(floor["lateness_us"]["p99"], 1e-3),
-        "lateness_p99.9_vs_floor": target["lateness_us"]["p99.9"]
-        / max(floor["lateness_us"]["p99.9"], 1e-3),
-        "overruns_per_minute_vs_floor_missed": target["overruns_per_minute"]
-        / max(floor["missed_per_minute"], 1e-3),
+        "lateness_p99_vs_floor": target["lateness_us"]["p99"] / p99_floor,
+        "lateness_p99.9_vs_floor": target["lateness_us"]["p99.9"] / p999_floor,
+        "overruns_per_minute_vs_allowed": target["overruns_per_minute"] / allowed_overruns,
     }
     goals = {
-        "lateness_p99_le_20us": target["lateness_us"]["p99"] <= 20.0,
-        "tet_p99_le_100us": target["tet_us"]["p99"] <= 100.0,
-        "overruns_per_minute_le_1": target["overruns_per_minute"] <= 1.0,
+        "lateness_p99_le_2x_floor": ratios["lateness_p99_vs_floor"] <= 2.0,
+        "lateness_p99.9_le_2x_floor": ratios["lateness_p99.9_vs_floor"] <= 2.0,
+        "overruns_le_2x_floor_plus_2_per_min": target["overruns_per_minute"] <= allowed_overruns,
+        "tet_p99_le_50us": target["tet_us"]["p99"] <= 50.0,
+        "drift_within_20ppm": abs(target["schedule_drift_ppm"]) <= 20.0,
     }
-    summary = (
-        f"target {target['ticks']} ticks: lateness p50/p99/p99.9/max "
-        f"{target['lateness_us']['p50']:.1f}/{target['lateness_us']['p99']:.1f}/"
-        f"{target['lateness_us']['p99.9']:.1f}/{target['lateness_us']['max']:.0f} us, "
-        f"TET p50/p99/max {target['tet_us']['p50']:.1f}/{target['tet_us']['p99']:.1f}/"
-        f"{target['tet_us']['max']:.0f} us, overruns {target['overruns']}, "
-        f"schedule drift {target['schedule_drift_ppm']:+.2f} ppm\n"
+    return {"ratios": ratios, "goals": goals}
+
+
+_LAYOUT_ARGS = {"single": ["--no-loop-process"], "split": ["--loop-process"]}
+
+
+def run() -> dict:
+    """Both layouts, alternating round by round, each against its round's floor."""
+    duration_s = float(os.environ.get("LSCTL_BENCH_LOOP_S", "20"))
+    rounds = int(os.environ.get("LSCTL_BENCH_LOOP_ROUNDS", "2"))
+    layouts = os.environ.get("LSCTL_BENCH_LOOP_LAYOUTS", "single,split").split(",")
+    config = os.environ.get("LSCTL_BENCH_LOOP_CONFIG")  # a target YAML to try settings
+    base = ["--config", config] if config else []
+    runs: list[dict] = []
+    for k in range(rounds):
+        order = layouts if k % 2 == 0 else layouts[::-1]
+        floor_before = _floor(duration_s / 2)
+        measured = {name: _measure_target(duration_s, base + _LAYOUT_ARGS[name]) for name in order}
+        floor = _pool(floor_before, _floor(duration_s / 2))
+        for name in order:
+            runs.append({"round": k, "layout": name, "target": measured[name], "floor": floor,
+                         **_against(measured[name], floor)})  # fmt: skip
+    naive = _naive(min(duration_s, 10.0))
+    by_layout = {}
+    for name in layouts:
+        mine = [r for r in runs if r["layout"] == name]
+        by_layout[name] = {
+            "lateness_p99_us": [r["target"]["lateness_us"]["p99"] for r in mine],
+            "lateness_p99.9_us": [r["target"]["lateness_us"]["p99.9"] for r in mine],
+            "overruns_per_minute": [r["target"]["overruns_per_minute"] for r in mine],
+            "tet_p99_us": [r["target"]["tet_us"]["p99"] for r in mine],
+            "drift_ppm": [r["target"]["schedule_drift_ppm"] for r in mine],
+            "floor_lateness_p99_us": [r["floor"]["lateness_us"]["p99"] for r in mine],
+            "floor_lateness_p99.9_us": [r["floor"]["lateness_us"]["p99.9"] for r in mine],
+            "floor_missed_per_minute": [r["floor"]["missed_per_minute"] for r in mine],
+            "goals_met": [all(r["goals"].values()) for r in mine],
+        }
+    lines = []
+    for r in runs:
+        t, f, q = r["target"], r["floor"], r["ratios"]
+        missed = [g for g, ok in r["goals"].items() if not ok]
+        lines.append(
+            f"round {r['round']} {r['layout']:>6}: lateness p50/p99/p99.9/max "
+            f"{t['lateness_us']['p50']:.1f}/{t['lateness_us']['p99']:.1f}/"
+            f"{t['lateness_us']['p99.9']:.1f}/{t['lateness_us']['max']:.0f} us "
+            f"(floor {f['lateness_us']['p99']:.1f}/{f['lateness_us']['p99.9']:.1f}), "
+            f"TET p99 {t['tet_us']['p99']:.1f} us, overruns {t['overruns']} "
+            f"({t['overruns_per_minute']:.1f}/min, floor {f['missed_per_minute']:.1f}/min), "
+            f"drift {t['schedule_drift_ppm']:+.1f} ppm; p99 {q['lateness_p99_vs_floor']:.2f}x, "
+            f"p99.9 {q['lateness_p99.9_vs_floor']:.2f}x of the floor; goals "
+            + ("met" if not missed else "not met: " + ", ".join(missed))
+        )
+    lines.append(
         f"naive sleep(0.001): mean period {naive['mean_period_us']:.1f} us "
-        f"(drift {naive['drift_pct']:+.1f}%, {naive['behind_schedule_ms_at_end']:.0f} ms behind "
-        f"after {duration_s:.0f} s), jitter p99 {naive['period_jitter_us']['p99']:.0f} us\n"
-        f"machine floor (the same wait, no work): lateness p50/p99/p99.9/max "
-        f"{floor['lateness_us']['p50']:.1f}/{floor['lateness_us']['p99']:.1f}/"
-        f"{floor['lateness_us']['p99.9']:.1f}/{floor['lateness_us']['max']:.0f} us, "
-        f"{floor['missed_per_minute']:.1f} missed ticks/min; target/floor: lateness p99 "
-        f"{ratios['lateness_p99_vs_floor']:.1f}x, overruns "
-        f"{ratios['overruns_per_minute_vs_floor_missed']:.1f}x"
+        f"(drift {naive['drift_pct']:+.1f}%), jitter p99 {naive['period_jitter_us']['p99']:.0f} us"
     )
-    return {"duration_s": duration_s, "target": target, "naive": naive, "floor": floor,
-            "ratios": ratios, "goals": goals, "summary": summary}  # fmt: skip
+    return {"duration_s": duration_s, "rounds": rounds, "runs": runs, "by_layout": by_layout,
+            "naive": naive, "summary": "\n".join(lines)}  # fmt: skip
 
 
 def _floor(duration_s: float) -> tuple[dict, np.ndarray]:

@@ -8,7 +8,10 @@ the move / wall time between its first and last tick, ``last_move.wall_s``)
 and end to end (simulated time / wall time from the move command until the
 status the target publishes when the run file is closed). For scale, the
 same loop in-process without Zenoh or recording, and the sim driver alone.
-Goal: >= 200x real time. Also the recorder alone, per sample, with the bulk
+Two target layouts alternate (``single``: the loop on the target process's main
+thread; ``split``: the loop in a process of its own, target/loop_proc.py), each
+``LSCTL_BENCH_VIRTUAL_MOVES`` moves (default 3) per round, two rounds.
+Goal: >= 300x real time end to end. Also the recorder alone, per sample, with the bulk
 ``/samples`` writer against one protobuf ``SerializeToString`` and one
 ``add_message`` per sample (same run).
 """
@@ -140,18 +143,21 @@ def _recorder_us_per_sample(n: int = 20000, repeats: int = 5) -> dict:
     }
 
 
-def run() -> dict:
-    """Simulated seconds per wall second, loop and end to end, with recording."""
+_LAYOUT_ARGS = {"single": ["--no-loop-process"], "split": ["--loop-process"]}
+
+
+def _target_moves(extra: list[str], moves: int) -> dict:
+    """``moves`` shaped moves on one target process: loop and end-to-end speeds."""
+    import yaml
+
     loop_x, e2e_x = [], []
-    with target_session(virtual=True, stage_id="benchvirt") as ts:
+    with target_session(virtual=True, stage_id="benchvirt", extra=extra) as ts:
         col = Collector()
         sub = ts.subscribe(telemetry_key(ts.stage_id), col)
         time.sleep(0.5)
         shaper = (REPO / "examples" / "pickplace.yaml").read_text()
-        import yaml
-
         ts.call("deploy", {"shaper": yaml.safe_load(shaper)})
-        for k in range(MOVES):
+        for k in range(moves):
             t0 = time.monotonic()
             ts.call(
                 "move",
@@ -171,32 +177,70 @@ def run() -> dict:
         sub.undeclare()
         samples, _ = col.take()
         recorder = st["recorder"]
-    inproc = _in_process_x()
-    rec = _recorder_us_per_sample()
-    result = {
-        "moves": MOVES,
-        "simulated_s_per_move": last["duration_s"],
-        "loop_x_median": statistics.median(loop_x),
-        "end_to_end_x_median": statistics.median(e2e_x),
+    return {
         "loop_x": loop_x,
         "end_to_end_x": e2e_x,
+        "simulated_s_per_move": last["duration_s"],
         "telemetry_samples": len(samples),
+        "telemetry_gaps": int((samples["seq"][1:] - samples["seq"][:-1] != 1).sum()),
         "recorder_samples_written": recorder.get("samples_written"),
         "recorder_dropped": recorder.get("dropped_samples"),
+    }
+
+
+def run() -> dict:
+    """Simulated seconds per wall second, loop and end to end, with recording, for both
+    layouts alternately; then the in-process loop and the recorder alone."""
+    import os
+
+    moves = int(os.environ.get("LSCTL_BENCH_VIRTUAL_MOVES", "3"))
+    rounds = int(os.environ.get("LSCTL_BENCH_VIRTUAL_ROUNDS", "2"))
+    layouts = os.environ.get("LSCTL_BENCH_VIRTUAL_LAYOUTS", "single,split").split(",")
+    per: dict[str, dict] = {
+        name: {"loop_x": [], "end_to_end_x": [], "runs": []} for name in layouts
+    }
+    for k in range(rounds):
+        for name in layouts if k % 2 == 0 else layouts[::-1]:
+            r = _target_moves(_LAYOUT_ARGS[name], moves)
+            per[name]["loop_x"] += r["loop_x"]
+            per[name]["end_to_end_x"] += r["end_to_end_x"]
+            per[name]["runs"].append(r)
+    med = statistics.median
+    for acc in per.values():
+        acc["loop_x_median"] = med(acc["loop_x"])
+        acc["end_to_end_x_median"] = med(acc["end_to_end_x"])
+    inproc = _in_process_x()
+    quick = os.environ.get("LSCTL_BENCH_VIRTUAL_QUICK") == "1"
+    rec = {} if quick else _recorder_us_per_sample()
+    best = max(per, key=lambda n: per[n]["end_to_end_x_median"])
+    result = {
+        "moves_per_round": moves,
+        "rounds": rounds,
+        "layouts": per,
         **inproc,
         **rec,
-        "goal_200x": statistics.median(e2e_x) >= 200.0,
+        "goal_300x": per[best]["end_to_end_x_median"] >= 300.0,
     }
+    parts = [
+        f"{name}: loop {acc['loop_x_median']:.0f}x, end to end {acc['end_to_end_x_median']:.0f}x"
+        for name, acc in per.items()
+    ]
+    ratio = ""
+    if "single" in per and "split" in per:
+        result["split_over_single_end_to_end"] = (
+            per["split"]["end_to_end_x_median"] / per["single"]["end_to_end_x_median"]
+        )
+        ratio = f" (split/single {result['split_over_single_end_to_end']:.2f})"
     result["summary"] = (
-        f"virtual clock, seed shaped move with recording + telemetry: loop "
-        f"{result['loop_x_median']:.0f}x, end to end {result['end_to_end_x_median']:.0f}x real "
-        f"time (median of {MOVES}); in-process loop without Zenoh/recording "
-        f"{inproc['loop_only_x']:.0f}x; sim driver alone {inproc['sim_driver_us_per_tick']:.1f} "
-        f"us/tick; recorder alone {rec['recorder_us_per_sample']:.1f} us/sample vs "
-        f"{rec['recorder_baseline_per_message_us_per_sample']:.1f} with add_message each "
-        f"({rec['recorder_speedup']:.1f}x; /samples MCAP part {rec['samples_mcap_speedup']:.1f}x, "
-        f"protobuf encoding {rec['samples_encode_us_per_sample']:.2f} vs "
-        f"{rec['samples_encode_baseline_protobuf_runtime_us_per_sample']:.1f} us/sample "
-        f"by the protobuf runtime)"
+        "virtual clock, seed shaped move with recording + telemetry, medians of "
+        f"{moves * rounds} moves a layout: " + "; ".join(parts) + ratio + "; in-process loop "
+        f"without Zenoh/recording {inproc['loop_only_x']:.0f}x; sim driver alone "
+        f"{inproc['sim_driver_us_per_tick']:.1f} us/tick"
     )
+    if rec:
+        result["summary"] += (
+            f"; recorder alone {rec['recorder_us_per_sample']:.1f} us/sample vs "
+            f"{rec['recorder_baseline_per_message_us_per_sample']:.1f} with add_message each "
+            f"({rec['recorder_speedup']:.1f}x)"
+        )
     return result

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -47,6 +48,13 @@ def parse_args(argv: list[str] | None = None) -> TargetConfig:
     )
     p.add_argument("--plant", type=Path, help="plant YAML for the simulated stage and the model")
     p.add_argument(
+        "--loop-process",
+        dest="loop_process",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="run the loop in a process of its own (shared memory with this one)",
+    )
+    p.add_argument(
         "--zenoh-config",
         dest="zenoh_config",
         type=Path,
@@ -54,6 +62,10 @@ def parse_args(argv: list[str] | None = None) -> TargetConfig:
     )
     args = p.parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if k != "config"}
+    env_split = os.environ.get("LSCTL_LOOP_PROCESS")
+    if overrides.get("loop_process") is None and env_split in ("0", "1"):
+        # as a flag given on the command line (a test matrix runs every target split)
+        overrides["loop_process"] = env_split == "1"
     return load_config(args.config, overrides)
 
 
@@ -118,6 +130,8 @@ def run(cfg: TargetConfig, stop: threading.Event | None = None) -> int:
     from target.service import TargetService
 
     stop = stop or threading.Event()
+    if cfg.loop_process:
+        return _run_split(cfg, stop)
     plant = _load_plant(cfg.plant)
     kwargs = dict(cfg.driver_options)
     if cfg.driver == "sim" and plant is not None:
@@ -172,6 +186,66 @@ def run(cfg: TargetConfig, stop: threading.Event | None = None) -> int:
         service.close()
         if recorder is not None:
             recorder.close()
+    return 0
+
+
+def _run_split(cfg: TargetConfig, stop: threading.Event) -> int:
+    """:func:`run` with the loop in a process of its own (``loop_process: true``).
+
+    This process keeps Zenoh, status, commands, telemetry and the recorder hand-off
+    and meets the loop process (:mod:`target.loop_proc`) in shared memory. It attaches
+    to a loop process already serving this stage and data directory (a restarted
+    service), else starts one. SIGINT/SIGTERM end both; if this process is killed,
+    the loop process holds the stage (and stops a move after ``host_lost_s``).
+    """
+    from target.clock import freeze_gc
+    from target.sdnotify import Watchdog, notify
+    from target.service import TargetService
+    from target.shm_client import LoopClient
+
+    run_dir = Path(cfg.data_dir) / "runs"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    fsync = cfg.record_fsync if cfg.record_fsync is not None else not cfg.virtual_clock
+    # The loop process starts (imports, opens the driver) while the recorder waits for a
+    # killed service's recorder to close its run and this process recovers what was left.
+    launched = LoopClient.launch(cfg)
+    recorder, index, recovered = _recording(run_dir, fsync, cfg.recorder_process, cfg.virtual_clock)
+    loop = None
+    service = None
+    watchdog = None
+    try:
+        loop = LoopClient.connect(launched)
+        info = {"recovered_runs": recovered, "driver": cfg.driver, "rt": loop.snap.get("rt")}
+        service = TargetService(loop, cfg, recorder, index, info)
+        watchdog = Watchdog(lambda: None if cfg.virtual_clock else loop.written)
+        service.open()
+        watchdog.start()
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: stop.set())
+        freeze_gc()
+        ready = {
+            "stage_id": cfg.stage_id,
+            "listen": cfg.listen,
+            "virtual_clock": cfg.virtual_clock,
+            "loop_pid": loop.pid,
+            "attached": loop.proc is None,
+        }
+        print("lsctl-target ready " + json.dumps(ready), flush=True)
+        notify("READY=1\nSTATUS=serving " + cfg.stage_id)
+        loop.run(stop)
+    finally:
+        notify("STOPPING=1")
+        if watchdog is not None:
+            watchdog.stop()
+        if loop is not None:
+            loop.shutdown()
+        if service is not None:
+            service.close()
+        if recorder is not None:
+            recorder.close()
+        if loop is not None:
+            loop.close()
     return 0
 
 

@@ -88,6 +88,9 @@ class TargetConfig(BaseModel):
     # Loop process: how long without the service's heartbeat before a move in
     # progress is stopped and faults host_lost [s] (an idle stage holds).
     host_lost_s: Annotated[float, Field(gt=0, le=60)] = 1.0
+    # Loop process: how long it holds the stage with no service attached before it
+    # shuts down (amplifier disabled, driver closed) [s].
+    loop_orphan_s: Annotated[float, Field(gt=0, le=86400)] = 30.0
     # Loop process: samples its shared-memory ring holds (a power of two).
     loop_ring_slots: Annotated[int, Field(ge=1024, le=1 << 22)] = 1 << 17
 
@@ -214,5 +217,7 @@ def load_config(path: Path | None, overrides: dict[str, Any]) -> TargetConfig:
         raise ValidationError("target config: " + "; ".join(parts)) from err
     validate_stage_id(cfg.stage_id)
     if cfg.driver == "cia402":  # refused here, before the driver touches the bus
-        validate_cia402_options(cfg.driver_options)
+        from target.drivers.cia402 import check_options
+
+        check_options(cfg.driver_options)  # the options, then the EDS's objects
     return cfg

@@ -20,6 +20,7 @@ Failure semantics:
 - The service stops beating for ``host_lost_s``: a move in progress is stopped
   (controlled stop) and then faults ``host_lost``; an idle stage holds. A
   service that attaches again carries on with the loop as it is.
+- No service for ``loop_orphan_s`` (default 30 s): the loop process shuts down as below.
 - SIGTERM or a ``shutdown`` command: the move ends ``aborted``, the amplifier
   is disabled, the driver closed, the segment removed.
 - Killed outright: the driver's device closes with the process (the I/O
@@ -220,7 +221,14 @@ class ProcLoop(Loop):
         As :class:`Loop`.
     """
 
-    def __init__(self, *args: Any, segment: Segment, host_lost_s: float = 1.0, **kwargs: Any):
+    def __init__(
+        self,
+        *args: Any,
+        segment: Segment,
+        host_lost_s: float = 1.0,
+        orphan_s: float = 30.0,
+        **kwargs: Any,
+    ):
         super().__init__(*args, ring_size=segment.layout.ring_slots, **kwargs)
         self.segment = segment
         self._hdr = segment.header
@@ -232,6 +240,8 @@ class ProcLoop(Loop):
         self.events = _Events(self)
         self.snap_due = False
         self.host_lost_ns = int(host_lost_s * 1e9)
+        self.orphan_ns = int(orphan_s * 1e9)
+        self._born_ns = time.monotonic_ns()
         self._service_lost = False
         self.stop_requested = False
         self.rt_report: dict = {}
@@ -327,9 +337,13 @@ class ProcLoop(Loop):
     def watch_service(self) -> None:
         """Stop a move whose service went quiet for ``host_lost_s``; then it faults host_lost."""
         hb = self._hdr[H_SERVICE_HB_NS]
+        now = time.monotonic_ns()
+        if now - (hb or self._born_ns) > self.orphan_ns:
+            self.stop_requested = True  # nobody serves this stage any more: shut down
+            return
         if hb == 0:
             return  # no service yet
-        lost = time.monotonic_ns() - hb > self.host_lost_ns
+        lost = now - hb > self.host_lost_ns
         if lost and not self._service_lost:
             self._service_lost = True
             self._event("event", {"t_s": self.t_s, "type": "service_lost"})
@@ -454,6 +468,7 @@ def main(argv: list[str] | None = None) -> int:
         default_active(cfg.rate_hz, plant),
         segment=seg,
         host_lost_s=cfg.host_lost_s,
+        orphan_s=cfg.loop_orphan_s,
         stage_id=cfg.stage_id,
         rate_hz=cfg.rate_hz,
         encoder_max_speed_m_s=cfg.encoder_max_speed_m_s,

@@ -82,6 +82,9 @@ _TIMING_MAX_AGE_S = 0.1  # timing percentiles in status are recomputed at most t
 # Samples queued at the recorder before the virtual clock is held back (as batches:
 # 400 of real time's 50 samples, 20 of the virtual clock's 1000).
 _REC_HIGH_SAMPLES = 20_000
+# The loop in its own process on the virtual clock: how often the publisher looks at
+# its ring [s] (it runs ahead by up to half the ring, and waits for this process).
+_REMOTE_VIRTUAL_POLL_S = 0.002
 
 
 def zenoh_config(
@@ -156,6 +159,10 @@ class TargetService:
         info: dict | None = None,
     ) -> None:
         self.loop = loop
+        # The loop in a process of its own (target.shm_client.LoopClient): its commands
+        # are called directly (each crosses to the loop process), and nothing here needs
+        # to keep out of the loop's way in time.
+        self._remote = bool(getattr(loop, "remote", False))
         self.cfg = cfg
         self.recorder = recorder
         self.run_index = run_index
@@ -226,7 +233,7 @@ class TargetService:
         self._decls.append(
             s.liveliness().declare_subscriber(host_alive_key("*"), self._on_host, history=True)
         )
-        if self.loop.virtual:
+        if self.loop.virtual and not self._remote:
             # The loop ticks far faster than telemetry_period_s: it hands over each batch
             # itself, on its own thread, so the recorder's process works alongside it
             # instead of after it, and no GIL passes between two busy threads.
@@ -365,7 +372,7 @@ class TargetService:
         )
         st["telemetry"] = {
             "published": self.published,
-            "lost": self.lost,
+            "lost": self.lost + getattr(self.loop, "lost", 0),
             "batches": self.batches,
         }
         st["events"] = list(self._recent_events)
@@ -386,7 +393,7 @@ class TargetService:
         if loop.move is not None:
             raise StateError("deploy refused: a move is in progress", field="state")
         active = build_active(loop.active, cmd, loop.rate_hz)
-        result = loop.call(lambda: loop.apply_active(active))
+        result = self._on_loop("apply_active", active)
         self._active_yaml(active)  # now, so that the next move does not wait for it
         return result
 
@@ -485,7 +492,7 @@ class TargetService:
             host_alive=cmd.host_id is None or cmd.host_id in self._hosts,
             prepared_run=prepared,
         )
-        return loop.call(lambda: loop.start_move(ms))
+        return self._on_loop("start_move", ms)
 
     def _run_exists(self, run_id: str) -> bool:
         """Whether any file of run ``run_id`` is on disk (three stats, no directory scan)."""
@@ -495,19 +502,27 @@ class TargetService:
             for suffix in (rf.RUN_SUFFIX, rf.PART_SUFFIX, rf.INDEX_SUFFIX)
         )
 
+    def _on_loop(self, name: str, *args: Any, timeout_s: float = 5.0) -> Any:
+        """Run the loop's command ``name(*args)`` between two ticks and return its result:
+        through :meth:`Loop.call`, or in the loop process (``LoopClient``)."""
+        loop = self.loop
+        if self._remote:
+            return getattr(loop, name)(*args)
+        return loop.call(lambda: getattr(loop, name)(*args), timeout_s=timeout_s)
+
     def _cmd_stop(self, data: dict) -> dict:
-        return self.loop.call(self.loop.stop_move)
+        return self._on_loop("stop_move")
 
     def _cmd_estop(self, data: dict) -> dict:
         try:
-            return self.loop.call(self.loop.estop, timeout_s=0.5)
+            return self._on_loop("estop", timeout_s=0.5)
         except LsctlError:
             # The loop did not answer: cut the amplifier from here, then report.
             self.loop.driver.disable()
             raise
 
     def _cmd_reset(self, data: dict) -> dict:
-        return self.loop.call(self.loop.reset)
+        return self._on_loop("reset")
 
     def _cmd_runs(self, data: dict) -> dict:
         if self.run_index is None:
@@ -528,7 +543,10 @@ class TargetService:
             raise _pydantic_error(err, "sim fault") from err
         driver = self.loop.driver
         # Between two ticks, on the loop's thread, as any command.
-        self.loop.call(lambda: driver.inject_fault(cmd.kind, counts=cmd.counts))
+        if self._remote:
+            driver.inject_fault(cmd.kind, counts=cmd.counts)
+        else:
+            self.loop.call(lambda: driver.inject_fault(cmd.kind, counts=cmd.counts))
         return {"injected": cmd.kind, "counts": cmd.counts, "t_s": self.loop.status().get("t_s")}
 
     def _cmd_ack(self, data: dict) -> dict:
@@ -602,6 +620,9 @@ class TargetService:
             self._hosts.add(host_id)
         else:
             self._hosts.discard(host_id)
+        if self._remote:
+            self.loop.host_presence(host_id, alive)
+            return
         self.loop.mailbox.put(
             (lambda: self.loop.host_presence(host_id, alive), queue.SimpleQueue())
         )
@@ -613,6 +634,8 @@ class TargetService:
         30 % into a loop period, just after a tick, so this thread's GIL use falls
         where the loop sleeps, not where it spins towards its next deadline."""
         t0 = getattr(self.loop.clock, "t0_monotonic_s", None)
+        if self._remote:  # another process: follow it closely on the virtual clock
+            return min(period_s, _REMOTE_VIRTUAL_POLL_S) if self.loop.virtual else period_s
         if self.loop.virtual or not t0:
             return period_s
         tick_s = self.loop.period_s
@@ -624,7 +647,7 @@ class TargetService:
         """Real time: if the loop is about to spin towards its next deadline, wait until
         just after that tick (< 0.4 ms), so a query's Python work does not make it late."""
         t0 = getattr(self.loop.clock, "t0_monotonic_s", None)
-        if self.loop.virtual or not t0:
+        if self.loop.virtual or not t0 or self._remote:
             return
         tick_s = self.loop.period_s
         now = time.monotonic()

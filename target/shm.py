@@ -571,6 +571,8 @@ class Segment:
             shm = shared_memory.SharedMemory(name=name)
         except FileNotFoundError as err:
             raise NotFoundError(f"no loop process shared memory {name!r}", field="loop") from err
+        except ValueError as err:  # created, not sized yet ("cannot mmap an empty file")
+            raise StateError(f"shared memory {name!r} is being created", field="loop") from err
         _untrack(shm)
         hdr = shm.buf[:HEADER_BYTES].cast("Q")
         try:

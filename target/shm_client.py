@@ -156,7 +156,7 @@ class LoopClient:
     """
 
     def __init__(
-        self, segment: Segment, cfg: Any, proc: Any = None, loop_lost_s: float = 0.5
+        self, segment: Segment, cfg: Any, proc: Any = None, loop_lost_s: float = 2.0
     ) -> None:
         self.segment = segment
         self.cfg = cfg
@@ -203,16 +203,19 @@ class LoopClient:
     # ------------------------------------------------------------------ start / stop
 
     @classmethod
-    def start(cls, cfg: Any, timeout_s: float = 60.0) -> LoopClient:
-        """Attach to the loop process serving ``cfg``'s stage and data directory, or
-        start one and attach when it ticks.
+    def start(cls, cfg: Any, timeout_s: float = 300.0) -> LoopClient:
+        """:meth:`launch`, then :meth:`connect`."""
+        return cls.connect(cls.launch(cfg), timeout_s)
+
+    @classmethod
+    def launch(cls, cfg: Any) -> tuple:
+        """Find the loop process serving ``cfg``'s stage and data directory, or start one
+        (returns at once; :meth:`connect` waits for it to tick).
 
         Raises
         ------
         StateError
-            Another live service is attached to the running loop; the loop process
-            exited during start-up (its stderr tail in the message); or it did not
-            tick within ``timeout_s`` [s].
+            Another live service is attached to the running loop.
         """
         name = segment_name(cfg.stage_id, Path(cfg.data_dir))
         with contextlib.suppress(LsctlError):
@@ -227,10 +230,10 @@ class LoopClient:
                         f"process {other} already",
                         field="stage_id",
                     )
-                return cls(seg, cfg)
+                return cfg, name, seg, None
             seg.close()
-        log_path = Path(cfg.data_dir) / "loop-process.log"
-        log = open(log_path, "ab")  # noqa: SIM115 - the child keeps it
+        Path(cfg.data_dir).mkdir(parents=True, exist_ok=True)
+        log = open(Path(cfg.data_dir) / "loop-process.log", "ab")  # noqa: SIM115 - child's
         args = [sys.executable, "-m", "target.loop_proc", "--segment", name,
                 "--config", cfg.model_dump_json(), "--replace"]  # fmt: skip
         env = dict(os.environ)
@@ -240,6 +243,22 @@ class LoopClient:
             start_new_session=True,  # outlives this service (and its Ctrl-C)
         )  # fmt: skip
         log.close()
+        return cfg, name, None, proc
+
+    @classmethod
+    def connect(cls, launched: tuple, timeout_s: float = 300.0) -> LoopClient:
+        """Attach to what :meth:`launch` found or started, once it ticks.
+
+        Raises
+        ------
+        StateError
+            The loop process exited during start-up (its log's tail in the message),
+            or did not tick within ``timeout_s`` [s].
+        """
+        cfg, name, seg, proc = launched
+        if seg is not None:
+            return cls(seg, cfg)
+        log_path = Path(cfg.data_dir) / "loop-process.log"
         deadline = time.monotonic() + timeout_s
         while True:
             code = proc.poll()
@@ -262,7 +281,7 @@ class LoopClient:
                 raise StateError(
                     f"the loop process did not start within {timeout_s} s", field="loop_process"
                 )
-            time.sleep(0.02)
+            time.sleep(0.01)
 
     def kill(self) -> None:
         """End the loop process now (SIGKILL)."""
