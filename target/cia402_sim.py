@@ -389,6 +389,7 @@ class DriveEmulator:
             "transitions": [t[0] for t in d.transitions],
             "base_m": self.sim.base_true_m,
             "clients": self.server.clients,
+            "frames_in": self.server.frames_in,
             **self.stats,
         }
 

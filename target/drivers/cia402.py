@@ -40,7 +40,7 @@ from common.errors import LsctlTimeoutError, StateError, ValidationError
 from target.config import Cia402Options, validate_cia402_options
 from target.drivers.base import Driver, Sensors
 
-__all__ = ["Cia402Driver"]
+__all__ = ["Cia402Driver", "check_options"]
 
 _MODE_CODE = {"cst": 10, "csv": 9}
 _MODE_TARGET = {"cst": 0x6071, "csv": 0x60FF}
@@ -78,6 +78,7 @@ def _socketcand_bus(**kwargs: Any):
     import select
     import socket
 
+    import can
     from can.interfaces.socketcand.socketcand import SocketCanDaemonBus
 
     class Bus(SocketCanDaemonBus):
@@ -87,7 +88,13 @@ def _socketcand_bus(**kwargs: Any):
             if self.closed_by_server:
                 time.sleep(timeout or 0.0)
                 return None, False
-            msg, filtered = super()._recv_internal(timeout)
+            try:
+                msg, filtered = super()._recv_internal(timeout)
+            except can.CanError as err:  # a reset connection, raised on every call
+                if not isinstance(err.__cause__, OSError):
+                    raise
+                self.closed_by_server = True
+                return None, False
             if msg is None:
                 sock = self._SocketCanDaemonBus__socket
                 try:
@@ -100,6 +107,18 @@ def _socketcand_bus(**kwargs: Any):
             return msg, filtered
 
     return Bus(**kwargs)
+
+
+def check_options(options: dict[str, Any]) -> None:
+    """Check ``driver_options`` and the EDS as the driver's constructor does (no bus I/O).
+
+    Raises
+    ------
+    ValidationError
+        As :class:`Cia402Driver`.
+    """
+    drv = Cia402Driver(**options)
+    drv.close()
 
 
 class Cia402Driver(Driver):
@@ -148,7 +167,9 @@ class Cia402Driver(Driver):
         self._cw = _CW_DISABLE_VOLTAGE
         self._tpdo_vals: tuple = (0, 0, 0)
         self._syncs = 0  # SYNCs sent
-        self._rx_sync = 0  # the SYNC count when the last TPDO arrived
+        # TPDOs received, counted from the last resync: the n-th answers the n-th SYNC (one
+        # synchronous TPDO per SYNC), so a late one is never taken for the next SYNC's
+        self._rx_sync = 0
         self._missed = 0  # consecutive ticks without a fresh TPDO
         self._fault = ""  # latched fault reason, cleared by a successful enable
         self._hb_last = 0.0
@@ -196,7 +217,7 @@ class Cia402Driver(Driver):
             )
         obj = od[o.accel_index]
         if hasattr(obj, "subindices"):
-            if o.accel_subindex not in obj:
+            if o.accel_subindex not in obj.subindices:
                 raise ValidationError(
                     f"cia402 driver: driver_options.accel_subindex: the EDS has no {where}",
                     field="driver_options.accel_subindex",
@@ -219,7 +240,7 @@ class Cia402Driver(Driver):
             return  # a malformed TPDO is a missing one
         with self._cond:
             self._tpdo_vals = vals
-            self._rx_sync = self._syncs
+            self._rx_sync += 1
             self.tpdos += 1
             self._cond.notify()
 
@@ -463,11 +484,11 @@ class Cia402Driver(Driver):
         return ""
 
     def _read(self, s: Sensors) -> None:
-        fresh = self._rx_sync == self._syncs
+        fresh = self._rx_sync >= self._syncs
         if not fresh:
             with self._cond:
                 fresh = self._cond.wait_for(
-                    lambda: self._rx_sync == self._syncs, self.options.tpdo_wait_s
+                    lambda: self._rx_sync >= self._syncs, self.options.tpdo_wait_s
                 )
         if fresh:
             self._missed = 0
@@ -555,10 +576,10 @@ class Cia402Driver(Driver):
         self._walk_to_operation_enabled()
         self._cw = _CW_ENABLE_OPERATION
         self._stopping = 0
+        sw = self._sdo_read(0x6041)  # not under the lock: the notifier thread needs it
         with self._cond:
-            sw = self._sdo_read(0x6041)
             self._tpdo_vals = (sw, *self._tpdo_vals[1:])
-            self._rx_sync = self._syncs
+            self._rx_sync = self._syncs  # resync: a TPDO lost earlier no longer lags
         self._fault = ""
         self._missed = 0
 
