@@ -245,7 +245,7 @@ def test_bad_options_name_the_field(options, field):
 
 def test_no_drive_at_the_node_id_times_out_naming_it(emulator):
     drv = get_driver("cia402", **emulator.options(node_id=9, sdo_timeout_s=0.05))
-    with pytest.raises(LsctlTimeoutError, match="driver_options.node_id = 9"):
+    with pytest.raises(LsctlTimeoutError, match=r"driver_options\.node_id = 9"):
         drv.open(1000.0)
     drv.close()
     assert not drv.is_open
@@ -253,7 +253,7 @@ def test_no_drive_at_the_node_id_times_out_naming_it(emulator):
 
 def test_unsupported_mode_is_refused_by_the_drive(emulator):
     drv = get_driver("cia402", **emulator.options(mode="csv"))
-    with pytest.raises(ValidationError, match="driver_options.mode = csv") as info:
+    with pytest.raises(ValidationError, match=r"driver_options\.mode = csv") as info:
         drv.open(1000.0)
     assert info.value.field == "driver_options.mode"
     drv.close()
@@ -263,8 +263,7 @@ def test_bad_target_config_fails_before_any_bus_traffic(fresh_emulator, tmp_path
     cfg = tmp_path / "target.yaml"
     opts = fresh_emulator.options(accel_index=0x2999)
     cfg.write_text(
-        "kind: target\ndriver: cia402\n"
-        f"driver_options: {opts!r}\n".replace("'", '"')
+        f"kind: target\ndriver: cia402\ndriver_options: {opts!r}\n".replace("'", '"')
         + f"data_dir: {tmp_path / 'data'}\nlisten: tcp/127.0.0.1:0\n"
     )
     out = subprocess.run(
