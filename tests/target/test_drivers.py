@@ -2,7 +2,8 @@
 
 ``DriverContract`` holds the tests any driver must pass; ``TestSimDriver`` runs
 them on the simulated stage, ``tests/target/test_zenoh_io.py`` on the remote
-I/O driver, and ``TestHardwareDriver`` on real hardware, only when
+I/O driver, ``tests/target/test_cia402.py`` on the CiA 402 driver against the
+drive emulator, and ``TestHardwareDriver`` on real hardware, only when
 ``LSCTL_HW_DRIVER`` names a registered driver (options as JSON in
 ``LSCTL_HW_OPTIONS``), as python-can's hardware tests do.
 """
@@ -235,10 +236,12 @@ class TestHardwareDriver(DriverContract):
 def test_registry_names():
     assert DRIVERS["sim"] == ("target.drivers.sim", "SimDriver")
     assert DRIVERS["zenoh-io"] == ("target.drivers.zenoh_io", "ZenohIODriver")
+    # its contract run against the drive emulator: tests/target/test_cia402.py
+    assert DRIVERS["cia402"] == ("target.drivers.cia402", "Cia402Driver")
 
 
 def test_unknown_driver_lists_known_names():
-    with pytest.raises(ValidationError, match="sim, zenoh-io") as info:
+    with pytest.raises(ValidationError, match="cia402, sim, zenoh-io") as info:
         get_driver("ethercat")
     assert info.value.field == "driver"
 
