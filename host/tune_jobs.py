@@ -12,6 +12,7 @@ One job runs at a time: tuning is a sequence of moves on one stage.
 
 from __future__ import annotations
 
+import logging
 import secrets
 import threading
 import time
@@ -23,6 +24,8 @@ from typing import Any
 from common.errors import LsctlError, NotFoundError, StateError
 
 __all__ = ["TuneCancelledError", "TuneJob", "TuneJobs"]
+
+log = logging.getLogger("lsctl.host.tune")
 
 #: Files of a job's directory served by ``GET /tune/{id}/files/{name}``, by suffix.
 SERVED_SUFFIXES = {".json": "application/json", ".yaml": "application/yaml", ".html": "text/html"}
@@ -160,6 +163,7 @@ class TuneJobs:
             job.error = err.to_dict()
             job.state = "cancelled" if job.cancel.is_set() else "failed"
         except Exception as err:  # reported to the person, never swallowed
+            log.exception("tune job %s failed", job.id)
             job.error = {"type": type(err).__name__, "message": str(err), "field": None}
             job.state = "failed"
         finally:

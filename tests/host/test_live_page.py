@@ -1,9 +1,9 @@
-"""The live page renders and plots the telemetry stream in headless Chromium.
+"""The console's live plot renders the telemetry stream in headless Chromium.
 
-Chromium (Debian's ``chromium``) loads ``/?events=N`` from a real host while a move
-runs on a real target; the page closes its stream after N events so the virtual
-time budget can run out. The DOM must report the points it received, and the
-screenshot must show the three series in their colours.
+Chromium (Debian's ``chromium``, no driver needed) loads ``/?target=sim1&events=N``
+from a real host while a move runs on a real target; the page closes its stream after
+N events so the virtual time budget can run out. The DOM must report the points it
+received. The plot's pixels are checked in tests/host/test_console.py (Selenium).
 """
 
 from __future__ import annotations
@@ -26,13 +26,6 @@ pytestmark = [
     ),
 ]
 
-#: Series colours of host/static/app.js, told apart by their dominant channel (the lines
-#: are anti-aliased, so a pixel is a blend with white or a neighbouring line).
-COLOURS = {
-    "ref_m": lambda r, g, b: (r > 150) & (g < 120) & (b < 120),  # d62728 red, dashed
-    "base_m": lambda r, g, b: (b > 140) & (r < 120) & (b > g + 20),  # 1f77b4 blue
-    "defl_m": lambda r, g, b: (g > 120) & (r < 120) & (b < 120),  # 2ca02c green
-}
 EVENTS = 25  # stream events the page waits for (~20 ms of telemetry each)
 
 
@@ -61,9 +54,10 @@ def test_live_page_plots_the_stream(stack, client, tmp_path):
     mover = threading.Thread(target=lambda: client.move(pos + 0.2, **SHORT_MOVE))
     mover.start()
     try:
-        dom = _chromium(tmp_path, f"{stack.base_url}/?events={EVENTS}", "--dump-dom")
+        url = f"{stack.base_url}/?target=sim1&events={EVENTS}"
+        dom = _chromium(tmp_path, url, "--dump-dom")
         shot = tmp_path / "page.png"
-        _chromium(tmp_path, f"{stack.base_url}/?events={EVENTS}", f"--screenshot={shot}")
+        _chromium(tmp_path, url, f"--screenshot={shot}")
     finally:
         mover.join(60)
     html = dom.stdout
@@ -71,26 +65,26 @@ def test_live_page_plots_the_stream(stack, client, tmp_path):
     points = int(html.split('data-points="')[1].split('"')[0])
     # The first event is the host's short history; the other EVENTS-1 are live batches.
     assert points > EVENTS
-    assert 'id="target">sim1<' in html
-
-    import matplotlib.image
-
-    image = matplotlib.image.imread(shot)[..., :3] * 255.0
-    plot = image[100:, :]  # below the title and the coloured legend: the canvas
-    r, g, b = plot[..., 0], plot[..., 1], plot[..., 2]
-    for name, is_colour in COLOURS.items():
-        count = int(is_colour(r, g, b).sum())
-        # An empty canvas has none of these colours; ~2.5 s of data draws lines ~220 px long.
-        assert count > 60, f"{name}: {count} pixels of its colour in the plot"
+    assert 'id="live-target">sim1<' in html
+    assert shot.stat().st_size > 10_000  # kept in tmp_path for a look
 
 
 def test_index_and_script_are_served(stack):
+    import re
+
     import httpx
 
     page = httpx.get(stack.base_url + "/")
     assert page.status_code == 200 and "text/html" in page.headers["content-type"]
-    assert '<script src="/static/app.js">' in page.text
+    assert '<script type="module" src="/static/app.js">' in page.text
     script = httpx.get(stack.base_url + "/static/app.js")
-    assert script.status_code == 200 and "EventSource" in script.text
-    # No CDN: nothing is loaded from another origin.
-    assert "://" not in page.text and "://" not in script.text
+    assert script.status_code == 200 and "javascript" in script.headers["content-type"]
+    live = httpx.get(stack.base_url + "/static/js/live.js")
+    assert live.status_code == 200 and "EventSource" in live.text
+    # No CDN: every script and style sheet comes from this host, uPlot with its licence.
+    assert "://" not in page.text and "://" not in script.text and "://" not in live.text
+    for ref in re.findall(r'(?:src|href)="([^"]+)"', page.text):
+        assert ref.startswith(("/static/", "data:")), ref
+    for asset in ("uPlot.iife.min.js", "uPlot.min.css", "LICENSE"):
+        r = httpx.get(f"{stack.base_url}/static/vendor/uplot/{asset}")
+        assert r.status_code == 200 and len(r.content) > 500, asset

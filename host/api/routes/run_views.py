@@ -25,7 +25,7 @@ from common.errors import LsctlError
 from host.api.deps import AuthDep, RunsDep
 from host.api.schemas import ErrorOut, RunOut
 
-__all__ = ["RunSeriesOut", "router", "run_series"]
+__all__ = ["RunMetaOut", "RunSeriesOut", "router", "run_meta", "run_series"]
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 _ERRORS = {404: {"model": ErrorOut}, 422: {"model": ErrorOut}}
@@ -59,6 +59,22 @@ class RunSeriesOut(BaseModel):
     move: dict[str, Any] | None = Field(description="the move request, from the run's metadata")
     shaper: str | None = Field(description="name of the shaper the move ran with (null: none)")
     tip_mass_kg: float | None = Field(description="tip mass of a simulated run [kg]")
+
+
+class RunMetaOut(BaseModel):
+    """What a run was, from its MCAP metadata: the runs table's columns."""
+
+    run_id: str
+    stage_id: str
+    move: dict[str, Any] | None = Field(description="the move request")
+    shaper: str | None = Field(description="the shaper the move ran with (null: unshaped)")
+    controller: str | None
+    plant: str | None
+    tip_mass_kg: float | None = Field(description="tip mass [kg] (the move's, else the plant's)")
+    sample_rate_hz: float | None
+    duration_s: float | None = Field(description="recorded length [s] (samples / rate)")
+    driver: str | None
+    virtual_clock: bool | None
 
 
 def _clean(values: np.ndarray) -> list[float | None]:
@@ -172,6 +188,52 @@ def run_series(
         move = None
     out["move"] = move if isinstance(move, dict) else None
     return out
+
+
+def run_meta(path: Path, samples: int | None) -> dict[str, Any]:
+    """The :class:`RunMetaOut` fields of the run file at ``path`` (its metadata only)."""
+    from common import runformat as rf
+    from pipelines import _mcapscan
+
+    with open(path, "rb") as f:
+        meta = _mcapscan.read_metadata(f, _mcapscan.read_summary(f)).get(rf.RUN_METADATA_NAME, {})
+    try:
+        move = yaml.safe_load(meta.get("move") or "null")
+    except yaml.YAMLError:
+        move = None
+    rate = float(meta["sample_rate_hz"]) if meta.get("sample_rate_hz") else None
+    vclock = meta.get("virtual_clock")
+    return {
+        "run_id": meta.get("run_id", path.stem),
+        "stage_id": meta.get("stage_id", ""),
+        "move": move if isinstance(move, dict) else None,
+        "shaper": _doc_name(meta.get("shaper")),
+        "controller": _doc_name(meta.get("controller")),
+        "plant": _doc_name(meta.get("plant")),
+        "tip_mass_kg": _tip_mass_kg(meta),
+        "sample_rate_hz": rate,
+        "duration_s": samples / rate if samples and rate else None,
+        "driver": meta.get("driver") or None,
+        "virtual_clock": None if vclock in (None, "") else vclock == "true",
+    }
+
+
+@router.get("/{run_id}/meta", response_model=RunMetaOut, responses=_ERRORS)
+async def get_run_meta(run_id: str, request: Request, runs: RunsDep) -> RunMetaOut:
+    """Move, shaper, controller, plant, tip mass and length of a stored run (kept in
+    memory after the first request: a stored run never changes)."""
+    info = runs.info(wire.validate_run_id(run_id))
+    cache = getattr(request.app.state, "run_meta", None)
+    if cache is None:
+        cache = request.app.state.run_meta = {}
+    key = (run_id, info.get("sha256"))
+    if key not in cache:
+        samples = info.get("samples")
+        path = runs.mcap_path(run_id)
+        cache[key] = await asyncio.to_thread(
+            run_meta, path, samples if isinstance(samples, int) else None
+        )
+    return RunMetaOut(**cache[key])
 
 
 @router.get("/{run_id}/series", response_model=RunSeriesOut, responses=_ERRORS)
