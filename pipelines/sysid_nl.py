@@ -382,6 +382,35 @@ def _kt_scan(prob: _Problem, x: np.ndarray, m_t: float, n: int = 48) -> list[flo
     return picked
 
 
+_FRICTION_LEVELS = (0.0, 0.005, 0.015, 0.04)  # Coulomb as a fraction of K_m u_max
+
+
+def _friction_start(prob: _Problem, x, friction, fr_start, runs) -> np.ndarray:
+    """The best of a few Coulomb levels (break-away 1.2× it), each with b_b, c_q, v_nl,
+    k_m and m_b re-solved briefly; the regression's level is one candidate."""
+    p, _ = prob.unpack(x)
+    clamps = [r.clamp_v if math.isfinite(r.clamp_v) else 10.0 for r in runs]
+    f_full = p["k_m"] * float(np.mean(clamps))
+    i_c = prob.free.index("coulomb_n") if "coulomb_n" in prob.free else None
+    levels = [f * f_full for f in _FRICTION_LEVELS]
+    if i_c is not None:
+        levels.append(float(fr_start[friction.index(i_c)] * prob.scale[i_c]))
+    moved = np.zeros(x.size, dtype=bool)
+    for k in ("m_b", "b_b", "k_m", "viscous_quadratic_n_s2_m2", "no_load_speed_m_s"):
+        if k in prob.free:
+            moved[prob.free.index(k)] = True
+    best, best_cost = x, math.inf
+    for level in levels:
+        xx = x.copy()
+        for i in friction:
+            factor = 1.0 if prob.free[i] == "coulomb_n" else 1.2
+            xx[i] = np.clip(factor * level / prob.scale[i], prob.lo[i], prob.hi[i])
+        xx, r = prob.solve(xx, 40, moved)
+        if float(r.cost) < best_cost:
+            best, best_cost = xx, float(r.cost)
+    return best
+
+
 def identify_flexible_nl(
     runs: Sequence[NlRun],
     *,
@@ -422,6 +451,7 @@ def identify_flexible_nl(
         initial tip state.
     """
     t0 = time.perf_counter()
+    c0 = time.process_time()
     if not runs:
         raise ValidationError("no runs to identify from", field="runs")
     fix = {k: float(v) for k, v in (fix or {}).items()}
@@ -457,9 +487,11 @@ def identify_flexible_nl(
             i = prob.free.index("k_t")
             x[i] = ks[0] / prob.scale[i]
         x, res = prob.solve(x, max_nfev, smooth)
-        # 2. everything, friction from a small fraction of its start
+        # 2. friction: a few levels (fractions of the clamp's force K_m u_max), each
+        #    with the speed-dependent terms re-solved around it; then everything from
+        #    the best (the stick-slip cost has local minima in the friction level)
         if friction:
-            x[friction] = np.maximum(0.25 * fr_start, prob.lo[friction])
+            x = _friction_start(prob, x, friction, fr_start, runs)
             x, res = prob.solve(x, max_nfev)
         best_x, best_cost = x, float(res.cost)
         for k in _kt_scan(prob, x, _mean_tip(runs)):
@@ -480,7 +512,9 @@ def identify_flexible_nl(
                 best_x, best_cost, res = xx, float(r2.cost), r2
         # polish
         x, res = prob.solve(best_x, max_nfev)
-    return _result(prob, runs, x, res, merged, fix, dict(sources or {}), t0, keys)
+    out = _result(prob, runs, x, res, merged, fix, dict(sources or {}), t0, keys)
+    out.fit["fit_cpu_s"] = time.process_time() - c0
+    return out
 
 
 def _result(prob: _Problem, runs, x, res, merged, fix, sources, t0, keys) -> SysIdResult:

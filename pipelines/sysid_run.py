@@ -176,7 +176,7 @@ def identify_run(
     if model == "flexible":
         ctrl, source = controller_for_run(meta, controller_path)
         ref = _column(df, "ref_m", model)[keep]
-        ctrl_lim, clamp, aw = clamp_for_run(meta)
+        ctrl_lim, clamp, aw, clamp_source = clamp_for_run(meta, df)
         result = identify_flexible(
             t[keep], ref, base, controller=ctrl, fix=fix,
             freq_constraint_hz=freq_constraint_hz, constraint_on=constraint_on,
@@ -189,7 +189,16 @@ def identify_run(
         result = identify_mass_damper(t[keep], u, base, fix=fix, controller=ctrl)
     else:
         raise ValidationError(f"model {model!r} must be one of {', '.join(MODELS)}", field="model")
-    return result, {"controller_source": source, "n_samples": int(keep.sum())}
+    info = {"controller_source": source, "n_samples": int(keep.sum())}
+    if model == "flexible":
+        info["clamp_v"] = clamp
+        info["clamp_source"] = clamp_source
+        result.notes.append(
+            f"clamp {clamp:g} V ({clamp_source}) in the simulated loop"
+            if clamp is not None
+            else "no clamp known (no limits in the metadata, no u_v plateau): linear loop"
+        )
+    return result, info
 
 
 # --------------------------------------------------------------------------- several runs
@@ -215,12 +224,16 @@ def parse_tip_masses(items: Sequence[str] | None) -> dict[str, float]:
     return out
 
 
-def clamp_for_run(meta: Mapping[str, str]) -> tuple[float, float, bool]:
-    """``(controller limit [V], amplifier clamp [V], anti_windup)`` the run ran with.
+def clamp_for_run(meta: Mapping[str, str], df=None) -> tuple[float, float | None, bool, str]:
+    """``(controller limit [V], amplifier clamp [V] or None, anti_windup, source)``.
 
-    The controller's ``output_limit_v`` (its anti-windup acts there) and the
-    deployed limits' ``output_limit_v`` (the safety clamp), both from the run's
-    metadata; 10 V (the seed's amplifier range) where the run names none.
+    The clamp is the deployed limits' ``output_limit_v`` from the run's metadata
+    (the target records it with every run). A run without it (a CSV, an older
+    file) has its clamp inferred from the recorded command ``u_v`` when that
+    sits at one magnitude for ≥ 5 ticks (``source = "u_v plateau"``); otherwise
+    the clamp is unknown (None) and the fit's loop is linear. The controller's
+    own ``output_limit_v`` and ``anti_windup`` come from its file in the
+    metadata (10 V and on by default, the seed's).
     """
     ctrl_lim, aw = 10.0, True
     text = meta.get("controller") if meta else None
@@ -228,12 +241,19 @@ def clamp_for_run(meta: Mapping[str, str]) -> tuple[float, float, bool]:
         doc = load_document(text, expected_kind="controller")
         ctrl_lim = float(doc.output_limit_v)  # type: ignore[attr-defined]
         aw = bool(doc.anti_windup)  # type: ignore[attr-defined]
-    clamp = 10.0
     text = meta.get("limits") if meta else None
     if text:
         with contextlib.suppress(ValidationError):
-            clamp = float(load_document(text, expected_kind="limits").output_limit_v)  # type: ignore[attr-defined]
-    return ctrl_lim, clamp, aw
+            lim = float(load_document(text, expected_kind="limits").output_limit_v)  # type: ignore[attr-defined]
+            return ctrl_lim, lim, aw, "run metadata (limits)"
+    if df is not None and "u_v" in df.columns:
+        u = np.abs(df["u_v"].to_numpy(dtype=float))
+        u = u[np.isfinite(u)]
+        if u.size:
+            top = float(np.max(u))
+            if top > 0 and int(np.sum(u >= top * (1 - 1e-9))) >= 5:
+                return ctrl_lim, top, aw, "u_v plateau"
+    return ctrl_lim, None, aw, "unknown (linear loop)"
 
 
 def _prior(meta: Mapping[str, str]) -> dict[str, float]:
@@ -342,7 +362,9 @@ def _nl_run(path: Path, given_tips, controller_path, t_max_s):
     rate, s, filled = _check_rate_and_series(t[keep], {"ref_m": ref, "base_m": base})
     ctrl, source = controller_for_run(meta, controller_path)
     ctrl = _controller_at(ctrl, rate)
-    ctrl_lim, clamp, aw = clamp_for_run(meta)
+    ctrl_lim, clamp, aw, clamp_source = clamp_for_run(meta, df)
+    if clamp is None:
+        clamp = float("inf")
     run = NlRun(
         run_id=path.stem,
         ref_m=s["ref_m"],
@@ -360,7 +382,8 @@ def _nl_run(path: Path, given_tips, controller_path, t_max_s):
         "controller_source": source,
         "n_samples": int(s["base_m"].size),
         "filled_ticks": filled,
-        "clamp_v": clamp,
+        "clamp_v": clamp if math.isfinite(clamp) else None,
+        "clamp_source": clamp_source,
     }
     return run, info
 

@@ -29,7 +29,7 @@ from common.errors import (
     ValidationError,
 )
 from host.api.deps import Services
-from host.api.routes import ROUTERS, design, run_views, tune_jobs
+from host.api.routes import ROUTERS, design, run_views, sysid, tune_jobs
 from host.core.config import Settings, token_file
 from host.core.security import BodySizeLimitMiddleware, ensure_token
 from host.moves import MoveTracker
@@ -207,7 +207,7 @@ def create_app(settings: Settings) -> FastAPI:
             status_code=500,
         )
 
-    for router in (*ROUTERS, design.router, run_views.router, tune_jobs.router):
+    for router in (*ROUTERS, design.router, run_views.router, sysid.router, tune_jobs.router):
         app.include_router(router)
     _document_body_errors(app)
 

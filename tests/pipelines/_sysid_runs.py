@@ -16,11 +16,19 @@ import numpy as np
 
 from common.controllers import ControllerStepper
 from common.profiles import Ramp
-from common.schemas import ControllerFile, PlantFile, dump_yaml
+from common.schemas import ControllerFile, LimitsFile, PlantFile, dump_yaml
 from common.wire import FLAG_BITS, SAMPLE_DTYPE
 from target.sim_plant import SimPlant, default_plant
 
-__all__ = ["SEED_PD", "feasible_ramp", "free_response", "random_stage", "ramp_run", "record", "truth"]
+__all__ = [
+    "SEED_PD",
+    "feasible_ramp",
+    "free_response",
+    "ramp_run",
+    "random_stage",
+    "record",
+    "truth",
+]
 
 SEED_PD = ControllerFile(
     name="seed-pd", num=[2750.0, -2612.5], den=[1.0, 0.0], sample_rate_hz=1000.0
@@ -186,6 +194,7 @@ def record(
         "plant": dump_yaml(plant_file),
         "controller": dump_yaml(controller),
         "shaper": "",
+        "limits": dump_yaml(LimitsFile(name="default")),
         "move": move,
     }
     run_dir.mkdir(parents=True, exist_ok=True)

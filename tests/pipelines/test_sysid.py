@@ -100,7 +100,10 @@ def test_flexible_with_tip_mass_fixed_recovers_table2(ramp_run):
     # residual ≈ the 5 µm noise + quantisation (√(5² + 1/12) µm)
     assert res.fit["rmse_m"] == pytest.approx(np.sqrt(5e-6**2 + 1e-12 / 12), rel=0.1)
     assert res.fit["r2"] > 0.9999
-    assert res.fit["at_bounds"] == ["b_b"]  # Table 2's b_b = 45 is the appendix's UB
+    # Table 2's b_b = 45 is the appendix's UB: reported, naming the bound
+    assert res.fit["at_bounds"] == ["b_b at its upper bound 45"]
+    assert res.fit["bounds_hit"] == {"b_b": "upper"}
+    assert any("b_b at its upper bound 45" in n for n in res.notes)
 
 
 @pytest.mark.slow
