@@ -143,9 +143,11 @@ class TuneConfig:
     dwell_s : float
         Recording after a verification move's reference arrived [s].
     method : {"seed", "auto"}
-        ``seed``: ZV at the first measured mode ⊗ ZVD at the last; ``auto``: the
-        model-based choice on the identified flexible model when the pipeline
-        has it (``pipelines.shaper_choice``), else the seed's.
+        ``seed``: ZV at the first measured mode ⊗ ZVD at the last (and a ZV at the
+        rigid-body mode it leaves); ``auto``: the model-based choice on the
+        identified flexible model (:func:`pipelines.shaper_choice.choose_shaper`:
+        the shortest candidate predicted to remove ≥ 96 % at every load), the
+        seed's when no model was identified.
     measure_modes : bool
         False: skip the free responses and use the seed's Table 3 values.
     step_test : bool
@@ -283,6 +285,7 @@ class TuneResult:
     controller: dict[str, Any] = field(default_factory=dict)
     moves: dict[str, Any] = field(default_factory=dict)
     truth: dict[str, float] | None = None
+    shaper_choice: dict[str, Any] | None = None
 
     def table(self) -> dict[str, Any]:
         """DESIGN.md's demo ``--json`` shape (plus ``modes``, ``sysid``, ``controller``,
@@ -306,6 +309,7 @@ class TuneResult:
             "controller": self.controller,
             "moves": self.moves,
             "truth": self.truth,
+            "shaper_choice": self.shaper_choice,
         }
 
 
@@ -383,15 +387,17 @@ def tune(client: HostClient, cfg: TuneConfig, progress: Progress = print) -> Tun
 
     moves = steps.choose_velocity(s, guard)
     unshaped = steps.verify(s, guard, moves, shaper=None)
-    sysid = steps.identify(s, guard, unshaped) if cfg.sysid else None
+    sysid = steps.identify(s, guard, unshaped, modes, controller) if cfg.sysid else None
 
-    shaper, why = steps.design_shaper(s, cfg, modes, preliminary, sysid)
+    s.guard_no_load_speed_m_s = guard.no_load_speed_m_s
+    shaper, why, choice = steps.design_shaper(s, cfg, modes, preliminary, sysid, controller)
     progress(f"shaper {shaper.name}: {why}")
     client.upload("shaper", dump_yaml(shaper))
     (out_dir / f"{shaper.name}.yaml").write_text(dump_yaml(shaper), encoding="utf-8")
     shaper_info = client.get_item("shaper", shaper.name)
     shaped = steps.verify(s, guard, moves, shaper=shaper)
     loads = steps.load_results(unshaped, shaped)
+    shaper_choice = steps.compare_choice(choice, loads)
     moves["checks"] = guard.checks
     moves["limits"] = {
         **asdict(guard.limits),
@@ -418,6 +424,7 @@ def tune(client: HostClient, cfg: TuneConfig, progress: Progress = print) -> Tun
         controller=controller_info,
         moves=moves,
         truth=s.truth,
+        shaper_choice=shaper_choice,
     )
     (out_dir / "tune.json").write_text(
         json.dumps({**result.table(), "loads_detail": [asdict(r) for r in loads]}, indent=2),

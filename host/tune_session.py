@@ -51,6 +51,7 @@ class TuneSession:
         self.truth: dict[str, float] | None = None
         self.free_response_runs: list[str] = []
         self.velocity_m_s = float(cfg.velocity_m_s)
+        self.guard_no_load_speed_m_s: float | None = None
 
     def learn(self, meta: dict[str, Any]) -> None:
         """What a run's metadata tells about the stage: its driver, its plant file and,

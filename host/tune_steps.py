@@ -28,6 +28,7 @@ from pipelines.move_feasibility import (
 __all__ = [
     "add_spring_model",
     "choose_velocity",
+    "compare_choice",
     "design_and_deploy",
     "design_shaper",
     "identify",
@@ -487,7 +488,11 @@ def load_results(unshaped: list[dict[str, Any]], shaped: list[dict[str, Any]]) -
 
 
 def identify(
-    s: TuneSession, guard: MoveGuard, unshaped: list[dict[str, Any]]
+    s: TuneSession,
+    guard: MoveGuard,
+    unshaped: list[dict[str, Any]],
+    modes: list[dict[str, Any]] | None = None,
+    controller: dict[str, Any] | None = None,
 ) -> dict[str, Any] | None:
     """The flexible model from the unshaped verification runs (each run's tip mass known).
 
@@ -498,7 +503,7 @@ def identify(
     simulator's truth beside it.
     """
     from pipelines import sysid_run
-    from pipelines.tune_decisions import compare_to_truth
+    from pipelines.tune_decisions import check_model_modes, compare_to_truth
 
     cfg = s.cfg
     paths = [Path(u["path"]) for u in unshaped]
@@ -535,12 +540,25 @@ def identify(
     if at_bounds:
         s.say(f"  at a bound: {', '.join(map(str, at_bounds))}")
     nrmse = (out.get("fit") or {}).get("nrmse")
-    if (
+    usable = (
         not at_bounds
         and nrmse is not None
         and nrmse < _FIT_NRMSE_MAX
         and all(k in params for k in ("m_b", "b_b", "k_t", "k_m"))
-    ):
+    )
+    if usable and modes:
+        agree, rows = check_model_modes(params, modes, controller)
+        out["mode_check"] = rows
+        if not agree:
+            usable = False
+            s.say(
+                "  not used: its closed-loop tip modes "
+                + ", ".join(f"{r['model_hz']:.2f} Hz" if r["model_hz"] else "none" for r in rows)
+                + " are not the measured "
+                + ", ".join(f"{r['measured_hz']:.2f} Hz" for r in rows)
+            )
+    out["usable"] = bool(usable)
+    if usable:
         fitted = StageModel.from_flexible(params, source=f"the identified {model} model")
         guard.models = [*guard.models, fitted]
     return out
@@ -561,21 +579,77 @@ def design_shaper(
     modes: list[dict[str, Any]],
     preliminary: dict[str, Any] | None,
     sysid: dict[str, Any] | None,
-) -> tuple[ShaperFile, str]:
-    """The seed's ZV ⊗ ZVD for the measured modes, plus a ZV at each rigid-body mode it
-    leaves above ``rigid_v_tol``. ``method="auto"`` uses the model-based choice when the
-    pipeline has it (``pipelines.shaper_choice``), else the seed's."""
+    controller: dict[str, Any],
+) -> tuple[ShaperFile, str, dict[str, Any] | None]:
+    """The shaper, why, and (``method="auto"``) the model-based choice's predictions.
+
+    ``seed``: ZV ⊗ ZVD for the measured modes, plus a ZV at each rigid-body mode it
+    leaves above ``rigid_v_tol``. ``auto``: :func:`pipelines.shaper_choice.choose_shaper`
+    on the identified flexible model with the deployed controller (closed-loop modes
+    at every load, candidates predicted at every load, the shortest removing ≥ 96 %);
+    without an identified model, the seed's choice, and the reason says so.
+    """
     from pipelines.tune_decisions import cover_rigid_modes, seed_shaper
 
+    params = (sysid or {}).get("params") or {}
+    usable = (sysid or {}).get("usable") and all(
+        k in params for k in ("m_b", "b_b", "b_t", "k_t", "k_m")
+    )
+    if cfg.method == "auto" and usable:
+        from pipelines.move_feasibility import shaper_simulator
+        from pipelines.shaper_choice import choose_shaper
+
+        choice = choose_shaper(
+            params,
+            _controller_file(controller),
+            cfg.verify_loads_kg,
+            move_m=cfg.distance_m,
+            velocity_m_s=s.velocity_m_s,
+            profile=cfg.profile,
+            measured_modes=modes if cfg.measure_modes else None,
+            dwell_s=cfg.dwell_s,
+            shaper_name=cfg.shaper_name,
+            simulate=shaper_simulator(
+                float(controller.get("output_limit_v", 10.0)), s.guard_no_load_speed_m_s
+            ),
+        )
+        why = f"method auto (model-based, on the identified {sysid.get('model')} model): "
+        return choice.shaper_file, why + choice.reason, choice.as_dict()
     shaper, why = seed_shaper(modes, cfg.shaper_name)
     if cfg.method == "auto":
         why = (
-            "method auto: the model-based shaper choice is not available in this "
-            f"version (pipelines.shaper_choice); the seed's choice: {why}"
+            "method auto without a credible identified flexible model (see sysid): "
+            f"the seed's choice: {why}"
         )
     if preliminary and preliminary.get("closed_loop_modes"):
         shaper, rigid_why = cover_rigid_modes(
             shaper, preliminary["closed_loop_modes"], cfg.rigid_v_tol
         )
         why = f"{why}; {rigid_why}"
-    return shaper, why
+    return shaper, why, None
+
+
+def _controller_file(controller: dict[str, Any]) -> Any:
+    from common.schemas import parse_document
+
+    return parse_document(controller, expected_kind="controller")
+
+
+def compare_choice(choice: dict[str, Any] | None, loads: list) -> dict[str, Any] | None:
+    """Per load: the chosen shaper's and the seed's predicted reductions, and the measured."""
+    if not choice:
+        return None
+    by_name = {c["name"]: c for c in choice.get("candidates", [])}
+    chosen = by_name.get(choice["chosen"], {})
+    seed = next(
+        (c for name, c in by_name.items() if name == "seed zv(unloaded) x zvd(loaded)"), None
+    )
+    rows = []
+    for i, load in enumerate(loads):
+        row = {"tip_mass_kg": load.tip_mass_kg, "measured_reduction_pct": load.reduction_pct}
+        if chosen.get("predicted"):
+            row["predicted_reduction_pct"] = chosen["predicted"][i]["reduction_pct"]
+        if seed and seed.get("predicted"):
+            row["seed_predicted_reduction_pct"] = seed["predicted"][i]["reduction_pct"]
+        rows.append(row)
+    return {**choice, "per_load": rows}

@@ -28,6 +28,7 @@ from common.errors import ValidationError
 from common.schemas import ModeSpec, ShaperFile
 
 __all__ = [
+    "check_model_modes",
     "check_not_clipped",
     "compare_to_truth",
     "cover_rigid_modes",
@@ -382,3 +383,49 @@ def compare_to_truth(
         err = 100.0 * (float(value) - true) / true if true else math.nan
         out[name] = {"estimate": float(value), "truth": true, "error_pct": err}
     return out
+
+
+def check_model_modes(
+    params: dict[str, float],
+    modes: Sequence[dict[str, Any]],
+    controller: dict[str, Any],
+    rel_tol: float = 0.15,
+) -> tuple[bool, list[dict[str, Any]]]:
+    """Whether an identified flexible model has the measured closed-loop tip modes.
+
+    The model closed with ``controller`` at each free response's tip mass must
+    have an oscillatory mode within ``rel_tol`` of the measured damped frequency;
+    a fit that does not (a spring rate far off, traded against the masses) is
+    not used to predict moves or to choose a shaper.
+
+    Returns
+    -------
+    (bool, list of dict)
+        Whether every mode agrees, and per mode ``tip_mass_kg``, ``measured_hz``,
+        ``model_hz`` (nearest; None when the model has none), ``error_pct``.
+    """
+    from common.schemas import parse_document
+
+    ctrl = parse_document(controller, expected_kind="controller")
+    rows, ok = [], True
+    for mode in modes:
+        f_meas = float(mode["damped_freq_hz"])
+        try:
+            found = _flexible_modes(
+                float(params["m_b"]), float(params["b_b"]), float(params["k_m"]),
+                float(mode["tip_mass_kg"]), float(params["k_t"]),
+                float(params.get("b_t", 0.0)), ctrl,
+            )  # fmt: skip
+        except (ValidationError, ValueError, KeyError):
+            found = []
+        if not found:
+            rows.append({"tip_mass_kg": mode["tip_mass_kg"], "measured_hz": f_meas,
+                         "model_hz": None, "error_pct": None})  # fmt: skip
+            ok = False
+            continue
+        near = min(found, key=lambda m: abs(m.damped_freq_hz - f_meas))
+        err = 100.0 * (near.damped_freq_hz - f_meas) / f_meas
+        ok = ok and abs(err) <= 100.0 * rel_tol
+        rows.append({"tip_mass_kg": mode["tip_mass_kg"], "measured_hz": f_meas,
+                     "model_hz": near.damped_freq_hz, "error_pct": err})  # fmt: skip
+    return ok, rows
