@@ -66,8 +66,9 @@ def _fit_line(label: str, fit: dict[str, Any] | None, units: dict[str, str]) -> 
         return ""
     if "error" in fit:
         return f"<li>{label}: failed ({html.escape(str(fit['error']))})</li>"
+    truth = fit.get("truth") or {}
     params = ", ".join(
-        f"{html.escape(k)} {v:.4g} {units.get(k, '')}".rstrip()
+        f"{html.escape(k)} {v:.4g} {units.get(k, '')}".rstrip() + _truth_text(truth.get(k))
         for k, v in fit.get("params", {}).items()
     )
     nrmse = (fit.get("fit") or {}).get("nrmse")
@@ -76,6 +77,13 @@ def _fit_line(label: str, fit: dict[str, Any] | None, units: dict[str, str]) -> 
     if at_bounds:
         extra += f"; at a bound: {html.escape(', '.join(at_bounds))}"
     return f"<li>{label}: {params}{extra}</li>"
+
+
+def _truth_text(row: dict[str, float] | None) -> str:
+    """`` (truth X, +E %)``: the simulator's value beside an estimate, when known."""
+    if not row:
+        return ""
+    return f" (truth {row['truth']:.4g}, {row['error_pct']:+.1f}&nbsp;%)"
 
 
 def _sysid_html(result: TuneResult) -> str:
@@ -92,12 +100,30 @@ def _sysid_html(result: TuneResult) -> str:
             f"{pre['speed_per_volt_m_s_v']:.3f} m/s per V (M fixed: "
             f"{html.escape(pre['mass_source'])})</li>"
         )
-    items += _fit_line(
-        "flexible model, eq. (3), from the unshaped ramp (Table 2; m_t fixed)",
-        result.sysid,
-        {"m_b": "kg", "m_t": "kg", "b_b": "N·s/m", "b_t": "N·s/m", "k_t": "N/m", "k_m": "N/V"},
+    sysid = result.sysid or {}
+    model = sysid.get("model", "flexible")
+    what = (
+        "eq. (3) with Coulomb friction, c_q v|v| and the back-EMF line, jointly"
+        if model == "flexible-nl"
+        else "eq. (3)"
     )
-    return f"<p>System identification:</p><ul>{items}</ul>" if items else ""
+    items += _fit_line(
+        f"flexible model ({html.escape(str(model))}: {what}) from the unshaped ramps "
+        "(each run's tip mass known)",
+        result.sysid,
+        {
+            "m_b": "kg", "m_t": "kg", "b_b": "N·s/m", "b_t": "N·s/m", "k_t": "N/m",
+            "k_m": "N/V", "coulomb_n": "N", "stiction_n": "N",
+            "viscous_quadratic_n_s2_m2": "N·s²/m²", "no_load_speed_m_s": "m/s",
+        },
+    )  # fmt: skip
+    note = (
+        "<p>(truth: the simulated stage's values, its plant file's <code>sim</code> "
+        "section; the error is the estimate's, in %)</p>"
+        if sysid.get("truth")
+        else ""
+    )
+    return f"<p>System identification:</p><ul>{items}</ul>{note}" if items else ""
 
 
 def _inline_figures(result: TuneResult, out_dir: Path) -> str:
