@@ -15,37 +15,41 @@ flexible-nl extras), the deployed controller and the verification tip masses:
    over the tip band and over the band of every mode, each alone and convolved with
    a ZV or an SI for the rigid-body band.
 3. Each candidate's residual vibration is predicted at every load by simulating the
-   user's move, shaped (with the taps the target runs: :func:`discretize_shaper`)
-   and unshaped, through the closed loop, and measuring it with the seed's metric
-   (:func:`pipelines.metrics.move_metrics`: the largest tip deflection past the
-   final position after the shaped reference has arrived).
+   user's move, shaped (with the taps the target runs) and unshaped, through the
+   closed loop, and measuring it with the seed's metric (the largest tip deflection
+   past the final position after the shaped reference has arrived):
+   :mod:`pipelines.shaper_prediction`.
 4. The choice is the shortest candidate predicted to remove at least
    ``target_reduction_pct`` at every load; when none does, the one with the best
    worst-load reduction, and the reason says so.
 
-The default simulation is the linear model (the nonlinear extras are reported as
-not simulated); ``simulate=`` takes another one with the same signature as
-:func:`simulate_linear` (e.g. a gray-box simulator with friction and back-EMF).
+The default closed loop is the gray-box one (the controller's output limit and the
+amplifier's clamp, and the flexible-nl terms ``params`` has: with none, eq. 3
+clamped); ``simulate=`` takes another (e.g. ``simulate_linear``, unclamped).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-import pandas as pd
-from scipy.signal import lfilter
 
 from common.controllers import DiscreteTF
 from common.errors import LsctlError, ValidationError
-from common.models import FlexibleParams, Mode, closed_loop, modes_from_poles, plant_discrete
-from common.profiles import Profile, make_profile
-from common.schemas import ControllerFile, LimitsFile, ModeSpec, MoveRequest, ShaperFile
-from common.shapers import METHODS, discretize_shaper, validate_shaper
-from pipelines.metrics import move_metrics
-from pipelines.sysid_sim import modal_lsim
+from common.models import Mode, closed_loop, modes_from_poles, plant_discrete
+from common.schemas import ControllerFile, LimitsFile, ModeSpec, ShaperFile
+from common.shapers import METHODS, validate_shaper
+from pipelines.shaper_prediction import (
+    DEFAULT_DWELL_S,
+    NONLINEAR_KEYS,
+    Simulator,
+    gray_box_simulator,
+    linear_params,
+    move_reference,
+    predict_residuals,
+)
 
 __all__ = [
     "Candidate",
@@ -54,17 +58,8 @@ __all__ = [
     "candidate_shapers",
     "choose_shaper",
     "load_modes",
-    "move_reference",
-    "predict_residuals",
-    "simulate_linear",
 ]
 
-#: Parameters of the linear model (eq. 3); m_t is each load's.
-LINEAR_KEYS = ("m_b", "b_b", "b_t", "k_t", "k_m")
-#: The flexible-nl model's extra terms (only a nonlinear ``simulate`` uses them).
-NONLINEAR_KEYS = ("coulomb_n", "viscous_quadratic_n_s2_m2", "no_load_speed_m_s")
-#: Record kept after the shaped reference arrives [s] (the move request's default dwell).
-DEFAULT_DWELL_S = 3.0
 #: Oscillatory closed-loop modes damped more than this are not shaped for [-].
 MAX_SHAPED_ZETA = 0.9
 #: Tolerance of the SI candidates [-] (a 96 % target leaves 4 %). Tighter ones were
@@ -75,9 +70,9 @@ SI_V_TOL = 0.04
 MAX_JOINT_BAND_RATIO = 1.8
 #: Relative widening of a mode band on each side (the model's own uncertainty) [-].
 BAND_MARGIN = 0.03
+#: What the target reduction is checked on (see :func:`choose_shaper`).
+CHOICE_METRICS = ("seed", "two-sided", "both")
 _DURATION_TIE_S = 1e-3
-
-Simulator = Callable[[Mapping[str, float], DiscreteTF, float, np.ndarray], np.ndarray]
 
 
 # --------------------------------------------------------------------------- modes
@@ -130,19 +125,6 @@ def _controller(controller: ControllerFile | DiscreteTF, sample_rate_hz: float) 
     return tf
 
 
-def _linear_params(params: Mapping[str, float], tip_mass_kg: float) -> FlexibleParams:
-    missing = [k for k in LINEAR_KEYS if k not in params]
-    if missing:
-        raise ValidationError(
-            f"params needs {list(LINEAR_KEYS)}; missing {missing}", field="params"
-        )
-    known = (*LINEAR_KEYS, "m_t", *NONLINEAR_KEYS)
-    unknown = [k for k in params if k not in known]
-    if unknown:
-        raise ValidationError(f"params has unknown keys {unknown}", field="params")
-    return FlexibleParams(m_t=float(tip_mass_kg), **{k: float(params[k]) for k in LINEAR_KEYS})
-
-
 def load_modes(
     params: Mapping[str, float], controller: DiscreteTF, tip_mass_kg: float
 ) -> LoadModes:
@@ -161,7 +143,7 @@ def load_modes(
     -------
     LoadModes
     """
-    p = _linear_params(params, tip_mass_kg)
+    p = linear_params(params, tip_mass_kg)
     cl = closed_loop(plant_discrete(p, controller.sample_rate_hz), controller)
     lam, vec = np.linalg.eig(cl.A)
     found = []
@@ -195,9 +177,12 @@ class Candidate:
     duration_s : float
         Its duration [s] (the delay it adds to every move).
     residual_m : tuple of float
-        Predicted residual vibration at each load [m].
+        Predicted residual vibration at each load, the seed's metric [m].
     reduction_pct : tuple of float
-        Predicted reduction against the unshaped move at each load [%].
+        Predicted reduction against the unshaped move at each load, the seed's
+        metric [%].
+    two_sided_residual_m, two_sided_reduction_pct : tuple of float
+        The same with the largest |tip − final| after arrival [m], [%].
     """
 
     name: str
@@ -206,11 +191,21 @@ class Candidate:
     duration_s: float
     residual_m: tuple[float, ...] = ()
     reduction_pct: tuple[float, ...] = ()
+    two_sided_residual_m: tuple[float, ...] = ()
+    two_sided_reduction_pct: tuple[float, ...] = ()
 
     @property
     def worst_reduction_pct(self) -> float:
-        """The smallest reduction over the loads [%]."""
+        """The smallest reduction over the loads, the seed's metric [%]."""
         return min(self.reduction_pct) if self.reduction_pct else math.nan
+
+    def worst(self, metric: str = "seed") -> float:
+        """The smallest reduction over the loads by ``metric`` (:data:`CHOICE_METRICS`) [%]."""
+        seed = self.worst_reduction_pct
+        if metric == "seed":
+            return seed
+        two = min(self.two_sided_reduction_pct) if self.two_sided_reduction_pct else math.nan
+        return two if metric == "two-sided" else min(seed, two)
 
     def as_dict(self, loads_kg: Sequence[float]) -> dict:
         """JSON form with per-load predictions."""
@@ -220,8 +215,21 @@ class Candidate:
             "duration_s": self.duration_s,
             "modes": [m.model_dump(mode="json", exclude_none=True) for m in self.shaper.modes],
             "predicted": [
-                {"tip_mass_kg": float(m), "residual_m": r, "reduction_pct": p}
-                for m, r, p in zip(loads_kg, self.residual_m, self.reduction_pct, strict=True)
+                {
+                    "tip_mass_kg": float(m),
+                    "residual_m": r,
+                    "reduction_pct": p,
+                    "two_sided_residual_m": r2,
+                    "two_sided_reduction_pct": p2,
+                }
+                for m, r, p, r2, p2 in zip(
+                    loads_kg,
+                    self.residual_m,
+                    self.reduction_pct,
+                    self.two_sided_residual_m,
+                    self.two_sided_reduction_pct,
+                    strict=True,
+                )
             ],
             "worst_reduction_pct": self.worst_reduction_pct,
         }
@@ -331,98 +339,6 @@ def candidate_shapers(
     return out, dropped
 
 
-# --------------------------------------------------------------------------- prediction
-
-
-def move_reference(
-    move_m: float,
-    velocity_m_s: float,
-    profile: str,
-    sample_rate_hz: float,
-    *,
-    accel_m_s2: float | None = None,
-    jerk_m_s3: float | None = None,
-) -> Profile:
-    """The move's profile from 0 to ``move_m`` [m] as the target builds it (its defaults
-    for acceleration and jerk); limits are not checked here (the tune's job)."""
-    if not (math.isfinite(move_m) and move_m != 0):
-        raise ValidationError(f"move_m = {move_m!r} must be finite and non-zero", field="move_m")
-    reach = abs(move_m) + 1.0
-    limits = LimitsFile(
-        name="prediction",
-        travel_min_m=-reach,
-        travel_max_m=reach,
-        velocity_max_m_s=max(float(velocity_m_s), 1.25),
-        accel_max_m_s2=max(float(accel_m_s2 or 0.0), 20.0),
-    )
-    request = MoveRequest(
-        position_m=move_m,
-        profile=profile,
-        velocity_m_s=velocity_m_s,
-        accel_m_s2=accel_m_s2,
-        jerk_m_s3=jerk_m_s3,
-    )
-    return make_profile(request, 0.0, limits)
-
-
-def simulate_linear(
-    params: Mapping[str, float], controller: DiscreteTF, tip_mass_kg: float, ref_m: np.ndarray
-) -> np.ndarray:
-    """Linear closed-loop response (eq. 3 with ``controller``) from rest at 0.
-
-    Parameters
-    ----------
-    params : mapping
-        The linear keys (see :data:`LINEAR_KEYS`); others are ignored.
-    controller : DiscreteTF
-    tip_mass_kg : float
-        Tip mass [kg].
-    ref_m : numpy.ndarray
-        Reference [m], one sample per tick.
-
-    Returns
-    -------
-    numpy.ndarray
-        Shape (2, n): base and tip position [m].
-    """
-    p = _linear_params(params, tip_mass_kg)
-    cl = closed_loop(plant_discrete(p, controller.sample_rate_hz), controller)
-    return modal_lsim(cl.A, cl.B, cl.C[:2], cl.D[:2], ref_m)
-
-
-def _residual_m(t: np.ndarray, raw: np.ndarray, ref: np.ndarray, y: np.ndarray) -> float:
-    df = pd.DataFrame({"t_s": t, "ref_raw_m": raw, "ref_m": ref, "base_m": y[0], "tip_m": y[1]})
-    value = move_metrics(df)["residual_vibration_m"]
-    if value is None:
-        raise ValidationError("the shaped reference had not arrived in the record", field="dwell_s")
-    return float(value)
-
-
-def predict_residuals(
-    params: Mapping[str, float],
-    controller: DiscreteTF,
-    loads_kg: Sequence[float],
-    profile: Profile,
-    shaper: ShaperFile | None,
-    *,
-    dwell_s: float = DEFAULT_DWELL_S,
-    simulate: Simulator = simulate_linear,
-) -> list[float]:
-    """Predicted residual vibration [m] of one move at every load, shaped or not.
-
-    The reference is the profile sampled at the loop rate, held at its end for the
-    shaper's duration plus ``dwell_s``, and filtered by the taps the target runs.
-    """
-    rate = controller.sample_rate_hz
-    raw = profile.sample(rate)
-    taps = None if shaper is None else discretize_shaper(shaper, rate)
-    extra = math.ceil((dwell_s + (0.0 if taps is None else taps.duration_s)) * rate)
-    raw = np.concatenate((raw, np.full(extra, raw[-1])))
-    ref = raw if taps is None else lfilter(taps.to_fir(), [1.0], raw)
-    t = np.arange(raw.size) / rate
-    return [_residual_m(t, raw, ref, simulate(params, controller, m, ref)) for m in loads_kg]
-
-
 # --------------------------------------------------------------------------- choice
 
 
@@ -438,13 +354,16 @@ class ShaperChoice:
     candidates : list of Candidate
         Every candidate, shortest first, with its predictions.
     loads_kg : tuple of float
-    unshaped_residual_m : tuple of float
-        Predicted residual of the unshaped move at each load [m].
+    unshaped_residual_m, unshaped_two_sided_m : tuple of float
+        Predicted residual of the unshaped move at each load, by the seed's metric
+        and two-sided [m].
     modes : tuple of LoadModes
         Closed-loop modes at each load.
     meets_target : bool
     reason : str
     target_reduction_pct : float
+    metric : str
+        What the target was checked on (:data:`CHOICE_METRICS`).
     move : dict
         ``move_m``, ``velocity_m_s``, ``profile``, ``sample_rate_hz``.
     notes : list of str
@@ -456,10 +375,12 @@ class ShaperChoice:
     candidates: list[Candidate]
     loads_kg: tuple[float, ...]
     unshaped_residual_m: tuple[float, ...]
+    unshaped_two_sided_m: tuple[float, ...]
     modes: tuple[LoadModes, ...]
     meets_target: bool
     reason: str
     target_reduction_pct: float
+    metric: str
     move: dict
     notes: list[str] = field(default_factory=list)
 
@@ -472,11 +393,21 @@ class ShaperChoice:
             "meets_target": self.meets_target,
             "reason": self.reason,
             "target_reduction_pct": self.target_reduction_pct,
+            "metric": self.metric,
             "move": dict(self.move),
             "loads": [
-                {"tip_mass_kg": m, "unshaped_residual_m": u, "closed_loop_modes": lm.as_dict()}
-                for m, u, lm in zip(
-                    self.loads_kg, self.unshaped_residual_m, self.modes, strict=True
+                {
+                    "tip_mass_kg": m,
+                    "unshaped_residual_m": u,
+                    "unshaped_two_sided_m": u2,
+                    "closed_loop_modes": lm.as_dict(),
+                }
+                for m, u, u2, lm in zip(
+                    self.loads_kg,
+                    self.unshaped_residual_m,
+                    self.unshaped_two_sided_m,
+                    self.modes,
+                    strict=True,
                 )
             ],
             "candidates": [c.as_dict(self.loads_kg) for c in self.candidates],
@@ -505,6 +436,8 @@ def choose_shaper(
     target_reduction_pct: float = 96.0,
     dwell_s: float = DEFAULT_DWELL_S,
     shaper_name: str = "tuned",
+    clamp_v: float | None = None,
+    metric: str = "seed",
     simulate: Simulator | None = None,
 ) -> ShaperChoice:
     """The shortest shaper predicted to remove ``target_reduction_pct`` at every load.
@@ -514,7 +447,8 @@ def choose_shaper(
     params : mapping
         The identified flexible model: ``m_b`` [kg], ``b_b`` [N·s/m], ``b_t`` [N·s/m],
         ``k_t`` [N/m], ``k_m`` [N/V]; optionally ``m_t`` (ignored: each load's is
-        used) and the flexible-nl extras (used only by a nonlinear ``simulate``).
+        used) and the flexible-nl terms (``coulomb_n``, ``viscous_quadratic_n_s2_m2``,
+        ``no_load_speed_m_s``, ``stiction_n``, ``stribeck_velocity_m_s``).
     controller : ControllerFile or DiscreteTF
         The deployed controller, at ``sample_rate_hz``.
     loads_kg : sequence of float
@@ -533,9 +467,17 @@ def choose_shaper(
         Record after the shaped reference arrives [s].
     shaper_name : str
         ``name`` of the returned shaper file.
+    clamp_v : float, optional
+        The amplifier's clamp [V] (the deployed limits' ``output_limit_v``); default
+        the controller file's ``output_limit_v``, else 10 V (the limits' default).
+    metric : {"seed", "two-sided", "both"}
+        The reduction the target applies to: the seed's one-sided metric, the
+        largest |tip − final| after arrival, or the smaller of the two.
     simulate : callable, optional
         ``simulate(params, controller, tip_mass_kg, ref_m) -> (2, n) [base, tip]``;
-        default :func:`simulate_linear`.
+        default the gray-box closed loop
+        (:func:`pipelines.shaper_prediction.gray_box_simulator`) with the controller's
+        output limit and anti-windup and ``clamp_v``.
 
     Returns
     -------
@@ -559,13 +501,31 @@ def choose_shaper(
             f"target_reduction_pct = {target_reduction_pct!r} must be in (0, 100)",
             field="target_reduction_pct",
         )
+    if metric not in CHOICE_METRICS:
+        raise ValidationError(
+            f"metric {metric!r} is not one of {', '.join(CHOICE_METRICS)}", field="metric"
+        )
     tf = _controller(controller, sample_rate_hz)
     loads = tuple(float(m) for m in loads_kg)
-    sim = simulate_linear if simulate is None else simulate
     notes = []
-    extras = [k for k in NONLINEAR_KEYS if k in params]
-    if extras and simulate is None:
-        notes.append(f"linear prediction: {', '.join(extras)} not simulated")
+    if simulate is None:
+        is_file = isinstance(controller, ControllerFile)
+        limit_v = (
+            float(controller.output_limit_v)
+            if is_file
+            else LimitsFile.model_fields["output_limit_v"].default
+        )
+        clamp = limit_v if clamp_v is None else float(clamp_v)
+        simulate = gray_box_simulator(
+            controller_limit_v=limit_v,
+            clamp_v=clamp,
+            anti_windup=bool(controller.anti_windup) if is_file else True,
+        )
+        extras = [k for k in NONLINEAR_KEYS if params.get(k)]
+        notes.append(
+            f"predicted on the closed loop clamped at {min(limit_v, clamp):g} V"
+            + (f" with {', '.join(extras)}" if extras else " (eq. 3, no friction terms)")
+        )
     modes = tuple(load_modes(params, tf, m) for m in loads)
     cands, dropped = candidate_shapers(
         modes, measured_modes, sample_rate_hz=sample_rate_hz, shaper_name=shaper_name
@@ -577,43 +537,59 @@ def choose_shaper(
             "measured mode was given",
             field="measured_modes",
         )
-    prof = move_reference(move_m, velocity_m_s, profile, sample_rate_hz)
-    kw = {"dwell_s": dwell_s, "simulate": sim}
+    prof = move_reference(move_m, velocity_m_s, profile)
+    kw = {"dwell_s": dwell_s, "simulate": simulate}
     unshaped = predict_residuals(params, tf, loads, prof, None, **kw)
     done = []
     for c in cands:
         res = predict_residuals(params, tf, loads, prof, c.shaper, **kw)
-        red = tuple(_reduction(r, u) for r, u in zip(res, unshaped, strict=True))
-        done.append(Candidate(c.name, c.source, c.shaper, c.duration_s, tuple(res), red))
-    done.sort(key=lambda c: (c.duration_s, -c.worst_reduction_pct))
-    good = [c for c in done if c.worst_reduction_pct >= target_reduction_pct]
+        seed, two = zip(*res, strict=True)
+        done.append(
+            Candidate(
+                c.name,
+                c.source,
+                c.shaper,
+                c.duration_s,
+                seed,
+                tuple(_reduction(r, u[0]) for r, u in zip(seed, unshaped, strict=True)),
+                two,
+                tuple(_reduction(r, u[1]) for r, u in zip(two, unshaped, strict=True)),
+            )
+        )
+    done.sort(key=lambda c: (c.duration_s, -c.worst(metric)))
+    good = [c for c in done if c.worst(metric) >= target_reduction_pct]
+    on = "" if metric == "seed" else f" ({metric} metric)"
     if good:
         shortest = good[0].duration_s
         tied = [c for c in good if c.duration_s <= shortest + _DURATION_TIE_S]
-        chosen = max(tied, key=lambda c: c.worst_reduction_pct)
+        chosen = max(tied, key=lambda c: c.worst(metric))
         reason = (
             f"{chosen.name} ({1000 * chosen.duration_s:.0f} ms) is the shortest of "
-            f"{len(done)} candidates predicted to remove >= {target_reduction_pct:g} % at "
-            f"every load: {_pct_list(chosen.reduction_pct)} at "
+            f"{len(done)} candidates predicted to remove >= {target_reduction_pct:g} %{on} "
+            f"at every load: {_pct_list(chosen.reduction_pct)} at "
             f"{' / '.join(f'{m:.3f}' for m in loads)} kg"
         )
     else:
-        chosen = max(done, key=lambda c: (c.worst_reduction_pct, -c.duration_s))
+        chosen = max(done, key=lambda c: (c.worst(metric), -c.duration_s))
         reason = (
-            f"no candidate is predicted to remove {target_reduction_pct:g} % at every "
+            f"no candidate is predicted to remove {target_reduction_pct:g} %{on} at every "
             f"load; {chosen.name} ({1000 * chosen.duration_s:.0f} ms) removes the most at "
             f"its worst load: {_pct_list(chosen.reduction_pct)}"
         )
+    if metric != "seed" or any(v > 99.99 for v in chosen.reduction_pct):
+        reason += f" (two-sided: {_pct_list(chosen.two_sided_reduction_pct)})"
     return ShaperChoice(
         shaper_file=chosen.shaper.model_copy(update={"description": f"{chosen.name}: {reason}"}),
         chosen=chosen,
         candidates=done,
         loads_kg=loads,
-        unshaped_residual_m=tuple(unshaped),
+        unshaped_residual_m=tuple(u[0] for u in unshaped),
+        unshaped_two_sided_m=tuple(u[1] for u in unshaped),
         modes=modes,
         meets_target=bool(good),
         reason=reason,
         target_reduction_pct=float(target_reduction_pct),
+        metric=metric,
         move={
             "move_m": float(move_m),
             "velocity_m_s": float(velocity_m_s),

@@ -1,19 +1,26 @@
-"""The model-based shaper choice (pipelines.shaper_choice).
+"""The model-based shaper choice (pipelines.shaper_choice, pipelines.shaper_prediction).
 
 Reference for the predictions: an independent direct simulation of the same shaped
 move, :func:`pipelines.prediction.simulate_run` (the plant and controller stepped
-sample by sample in the target loop's order, the appendix's ``lsim``; its agreement
-with the target's linear simulated stage is tested in tests/pipelines/test_prediction.py)
-fed by :class:`common.shapers.ShaperStepper` (the target's delay line), and the
-appendix's residual ``max(yt(kc:end) - 1)`` computed here with numpy. Both are
-exact linear recursions of the same model, so they agree to rounding: the tolerance
-is 1e-9 of the unshaped residual (float64 over ~5000 steps of a stable loop).
+sample by sample in the target loop's order, the appendix's ``lsim``, with the
+controller's clamp; its agreement with the target's linear simulated stage is tested
+in tests/pipelines/test_prediction.py) fed by :class:`common.shapers.ShaperStepper`
+(the target's delay line), and the appendix's residual ``max(yt(kc:end) - 1)``
+computed here with numpy. Tolerances:
+
+- ``simulate_linear`` against it unclamped: both exact linear recursions of the same
+  model, so they agree to rounding: 1e-9 of the unshaped residual.
+- the default gray-box loop (clamped, no friction terms) against it clamped: its
+  base is the same exact ZOH recursion; its tip is the base through the tip's
+  dynamics with a first-order hold, whose interpolation error is at most
+  max|ÿ_b| T²/8, and the tip filter's peak gain is ∫|h(t)| dt: the bound is
+  their product (max|ÿ_b| T² from the reference's second differences).
 
 Stages: the seed's Table 2 with its PD (eq. 2), and stages drawn (seeded) from
 issue 15's ranges (tip 0.8-2.4 kg, tip mode with the base held 1.6-4.2 Hz, ζ
-0.004-0.04, m_b 9-18 kg, K_m 0.8-1.25 x the seed's K_m/m_b x m_b, b_b 35-95 N·s/m;
-loads 1, 1.3, 1.7 x the tip), one of them with its tip mode near the closed-loop
-rigid-body mode (~1.8 Hz with the seed's PD).
+0.004-0.04, m_b 9-18 kg, K_m 0.8-1.25 x the seed's K_m/m_b x m_b and enough to
+follow 1 m/s, b_b 35-95 N·s/m; loads 1, 1.3, 1.7 x the tip), one of them with its
+tip mode near the closed-loop rigid-body mode (~1.8 Hz with the seed's PD).
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.signal import impulse
 
 from common.controllers import DiscreteTF
 from common.errors import ValidationError
@@ -31,7 +39,8 @@ from common.models import FlexibleParams
 from common.schemas import ShaperFile, load_document
 from common.shapers import ShaperStepper
 from pipelines.prediction import simulate_run
-from pipelines.shaper_choice import choose_shaper, load_modes, move_reference
+from pipelines.shaper_choice import choose_shaper, load_modes
+from pipelines.shaper_prediction import move_reference, simulate_linear
 
 ROOT = Path(__file__).resolve().parents[2]
 SEED_PD = load_document((ROOT / "examples" / "seed-pd.yaml").read_text(), "controller")
@@ -42,6 +51,10 @@ SEED_LOADS = (1.481, 2.019, 2.599)
 #: The seed's Table 3: free-response modes unloaded and loaded.
 SEED_MODES = ({"damped_freq_hz": 2.500, "zeta": 0.0178}, {"damped_freq_hz": 1.829, "zeta": 0.0582})
 TARGET = 96.0
+#: Headroom of a drawn stage's K_m over the force that holds 1 m/s against b_b at 10 V
+#: (issue 15: K_m "at least enough to follow 1 m/s"; the rest of the 10 V is the
+#: controller's to correct with).
+FOLLOW_MARGIN = 1.2
 
 
 def draw_stage(rng: np.random.Generator, f_held_hz: float | None = None):
@@ -50,11 +63,13 @@ def draw_stage(rng: np.random.Generator, f_held_hz: float | None = None):
     f_hz = rng.uniform(1.6, 4.2) if f_held_hz is None else f_held_hz
     zeta = rng.uniform(0.004, 0.04)
     m_b = rng.uniform(9.0, 18.0)
-    k_m = rng.uniform(0.8, 1.25) * 13.0 / 12.8 * m_b
+    b_b = rng.uniform(35.0, 95.0)
+    # "and at least enough to follow 1 m/s": b_b x 1 m/s within 10 V / FOLLOW_MARGIN
+    k_m = max(rng.uniform(0.8, 1.25) * 13.0 / 12.8 * m_b, FOLLOW_MARGIN * b_b * 1.0 / 10.0)
     k_t = tip * (2 * math.pi * f_hz) ** 2
     params = {
         "m_b": m_b,
-        "b_b": rng.uniform(35.0, 95.0),
+        "b_b": b_b,
         "b_t": 2 * zeta * math.sqrt(k_t * tip),
         "k_t": k_t,
         "k_m": k_m,
@@ -68,11 +83,12 @@ def draw_stage(rng: np.random.Generator, f_held_hz: float | None = None):
     return params, loads, held
 
 
-def direct_residual_m(params, loads, shaper: ShaperFile | None, dwell_s: float = 3.0):
-    """The reference's residual per load: target-order stepping, numpy metric."""
+def direct_simulation(params, loads, shaper: ShaperFile | None, limit_v: float = math.inf):
+    """The reference: per load, (residual [m], max |Δ²y_b| [m], ∫|h_tip| [-]), the
+    residual from target-order stepping and the numpy metric."""
     tf = DiscreteTF.from_file(SEED_PD)
-    rate = tf.sample_rate_hz
-    raw = move_reference(1.0, 1.0, "ramp", rate).sample(rate)
+    rate, dwell_s = tf.sample_rate_hz, 3.0
+    raw = move_reference(1.0, 1.0, "ramp").sample(rate)
     stepper = None if shaper is None else ShaperStepper.from_file(shaper, rate)
     tail = dwell_s + (0.0 if stepper is None else stepper.length / rate)
     raw = np.concatenate((raw, np.full(math.ceil(tail * rate), raw[-1])))
@@ -81,9 +97,17 @@ def direct_residual_m(params, loads, shaper: ShaperFile | None, dwell_s: float =
     out = []
     for m in loads:
         p = FlexibleParams(m_t=m, **params)
-        tip = simulate_run(p, tf, ref)["tip_m"]
-        out.append(max(0.0, float(np.max(tip[arrived:] - raw[-1]))))
+        sim = simulate_run(p, tf, ref, output_limit_v=limit_v)
+        residual = max(0.0, float(np.max(sim["tip_m"][arrived:] - raw[-1])))
+        t = np.arange(0.0, 60.0, 1e-3)
+        _, h = impulse(([p.b_t, p.k_t], [p.m_t, p.b_t, p.k_t]), T=t)
+        gain = float(np.sum(np.abs(h)) * 1e-3)
+        out.append((residual, float(np.max(np.abs(np.diff(sim["base_true_m"], 2)))), gain))
     return out
+
+
+def direct_residual_m(params, loads, shaper: ShaperFile | None):
+    return [r for r, _, _ in direct_simulation(params, loads, shaper)]
 
 
 def check_choice(choice, loads):
@@ -122,11 +146,22 @@ def test_seed_stage_modes_are_the_appendix_closed_loop():
 
 
 def test_prediction_agrees_with_a_direct_simulation(seed_choice):
+    # the default: the clamped loop (the controller file's 10 V)
+    for shaper, predicted in (
+        (None, seed_choice.unshaped_residual_m),
+        (seed_choice.shaper_file, seed_choice.chosen.residual_m),
+    ):
+        ref = direct_simulation(TABLE2, SEED_LOADS, shaper, limit_v=SEED_PD.output_limit_v)
+        for got, (want, d2_max_m, gain) in zip(predicted, ref, strict=True):
+            assert abs(got - want) <= d2_max_m / 8 * gain, (got, want)
+    # unclamped linear: exact to rounding
+    choice = choose_shaper(TABLE2, SEED_PD, SEED_LOADS, simulate=simulate_linear)
     unshaped = direct_residual_m(TABLE2, SEED_LOADS, None)
-    shaped = direct_residual_m(TABLE2, SEED_LOADS, seed_choice.shaper_file)
+    shaped = direct_residual_m(TABLE2, SEED_LOADS, choice.shaper_file)
     tol = 1e-9 * max(unshaped)
-    np.testing.assert_allclose(seed_choice.unshaped_residual_m, unshaped, rtol=0, atol=tol)
-    np.testing.assert_allclose(seed_choice.chosen.residual_m, shaped, rtol=0, atol=tol)
+    np.testing.assert_allclose(choice.unshaped_residual_m, unshaped, rtol=0, atol=tol)
+    np.testing.assert_allclose(choice.chosen.residual_m, shaped, rtol=0, atol=tol)
+    assert all(r >= TARGET for r in choice.chosen.reduction_pct)
 
 
 def test_as_dict_is_json_with_per_load_predictions(seed_choice):
@@ -191,7 +226,35 @@ def test_refusals():
     assert err.value.field == "target_reduction_pct"
 
 
-def test_nonlinear_extras_are_named_when_not_simulated():
-    extras = {"coulomb_n": 4.0, "viscous_quadratic_n_s2_m2": 10.0, "no_load_speed_m_s": 3.5}
-    choice = choose_shaper({**TABLE2, **extras}, SEED_PD, SEED_LOADS[:1])
-    assert any("not simulated" in n for n in choice.notes)
+def _sim_stage_truth() -> dict[str, float]:
+    """The default simulated stage's truth (examples/sim-stage.yaml's ``sim:``)."""
+    plant = load_document((ROOT / "examples" / "sim-stage.yaml").read_text(), "plant")
+    sim = plant.sim
+    truth = {**{k: plant.params[k] for k in TABLE2}, **sim.true_params}
+    truth.update(
+        coulomb_n=sim.friction.coulomb_n,
+        stiction_n=sim.friction.stiction_n,
+        stribeck_velocity_m_s=sim.friction.stribeck_velocity_m_s,
+        viscous_quadratic_n_s2_m2=sim.friction.viscous_quadratic_n_s2_m2,
+        no_load_speed_m_s=sim.amplifier.no_load_speed_m_s,
+    )
+    return truth
+
+
+@pytest.mark.parametrize("metric", ["seed", "both"])
+def test_gray_box_stage_with_friction_and_back_emf(metric):
+    truth = _sim_stage_truth()
+    choice = choose_shaper(truth, SEED_PD, SEED_LOADS, measured_modes=SEED_MODES, metric=metric)
+    assert any("with coulomb_n" in n for n in choice.notes)
+    assert choice.meets_target
+    assert choice.chosen.worst(metric) >= TARGET
+    # the friction changes the prediction: not the frictionless loop's numbers
+    plain = choose_shaper({k: truth[k] for k in TABLE2}, SEED_PD, SEED_LOADS)
+    change = np.array(plain.unshaped_residual_m) / np.array(choice.unshaped_residual_m) - 1
+    assert np.max(np.abs(change)) > 0.1
+
+
+def test_unknown_metric_is_refused():
+    with pytest.raises(ValidationError) as err:
+        choose_shaper(TABLE2, SEED_PD, SEED_LOADS, metric="rms")
+    assert err.value.field == "metric"
