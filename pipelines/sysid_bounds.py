@@ -100,9 +100,9 @@ def bounds_hit(
         v = float(values[k])
         span = hi - lo if math.isfinite(hi - lo) else max(abs(v), 1.0)
         tol = rel_tol * span
-        if math.isfinite(lo) and v <= lo + tol:
+        if v == lo or (math.isfinite(lo) and v <= lo + tol):
             hit[k] = "lower"
-        elif math.isfinite(hi) and v >= hi - tol:
+        elif v == hi or (math.isfinite(hi) and v >= hi - tol):
             hit[k] = "upper"
     return hit
 

@@ -158,7 +158,7 @@ def default_bounds_nl(runs: Sequence[NlRun]) -> dict[str, tuple[float, float]]:
         "k_m": (0.01 * mt, 1000.0 * mt),
         "coulomb_n": (0.0, 100.0 * mt * 9.81),
         "viscous_quadratic_n_s2_m2": (0.0, 1000.0 * mt),
-        "no_load_speed_m_s": (max(1.02 * v_peak, 1e-3), 1000.0),
+        "no_load_speed_m_s": (max(1.02 * v_peak, 1e-3), math.inf),
         "stiction_n": (0.0, 100.0 * mt * 9.81),
         "stribeck_velocity_m_s": (1e-4, 0.2),
     }
@@ -274,10 +274,25 @@ def _start(runs: Sequence[NlRun], bounds, fix, x0) -> dict[str, float]:
     }
     start.update({k: float(v) for k, v in (x0 or {}).items()})
     for k, (a, b) in bounds.items():
-        span = b - a
+        span = b - a if math.isfinite(b - a) else max(abs(a), abs(start[k]), 1.0)
         start[k] = float(np.clip(start[k], a + 1e-3 * span, b - 1e-3 * span))
     start.update(fix)
     return start
+
+
+_INVERSE = "no_load_speed_m_s"  # fitted as 1/v_nl [s/m]: 0 is an ideal amplifier, smoothly
+
+
+def _to_internal(k: str, v: float) -> float:
+    if k != _INVERSE:
+        return float(v)
+    return 0.0 if math.isinf(v) else (1.0 / v if v > 0 else 1e12)
+
+
+def _from_internal(k: str, u: float) -> float:
+    if k != _INVERSE:
+        return u
+    return 1.0 / u if u > 0 else math.inf
 
 
 class _Problem:
@@ -288,35 +303,29 @@ class _Problem:
         self.fix = dict(fix)
         self.free = [k for k in keys if k not in self.fix]
         self.bounds = bounds
+        lo = [_to_internal(k, bounds[k][0]) for k in self.free]
+        hi = [_to_internal(k, bounds[k][1]) for k in self.free]
+        lo, hi = zip(*(sorted(pair) for pair in zip(lo, hi, strict=True)), strict=True)
+        s0 = [_to_internal(k, start[k]) for k in self.free]
         self.scale = np.array(
-            [max(abs(start[k]), 1e-3 * (bounds[k][1] - bounds[k][0]), 1e-9) for k in self.free]
+            [max(abs(v), 1e-3 * (b - a), 1e-9) for v, a, b in zip(s0, lo, hi, strict=True)]
             + [1e-3, 1e-2] * len(runs)
         )
-        self.lo = (
-            np.array(
-                [bounds[k][0] for k in self.free] + [-_TIP_D_BOUND_M, -_TIP_W_BOUND_M_S] * len(runs)
-            )
-            / self.scale
-        )
-        self.hi = (
-            np.array(
-                [bounds[k][1] for k in self.free] + [_TIP_D_BOUND_M, _TIP_W_BOUND_M_S] * len(runs)
-            )
-            / self.scale
-        )
+        self.lo = np.array([*lo, *[-_TIP_D_BOUND_M, -_TIP_W_BOUND_M_S] * len(runs)]) / self.scale
+        self.hi = np.array([*hi, *[_TIP_D_BOUND_M, _TIP_W_BOUND_M_S] * len(runs)]) / self.scale
         self.y = np.concatenate([p.y for p in self.prep])
         self.ss_tot = float(sum(p.ss_tot for p in self.prep))
         self.nfev = 0
 
     def vector(self, params: Mapping[str, float], tips) -> np.ndarray:
-        vals = [params[k] for k in self.free] + [v for t in tips for v in t]
+        vals = [_to_internal(k, params[k]) for k in self.free] + [v for t in tips for v in t]
         return np.array(vals, dtype=float) / self.scale
 
     def unpack(self, x: np.ndarray) -> tuple[dict[str, float], list[tuple[float, float]]]:
         v = x * self.scale
         p = dict(self.fix)
         nf = len(self.free)
-        p.update({k: float(v[i]) for i, k in enumerate(self.free)})
+        p.update({k: _from_internal(k, float(v[i])) for i, k in enumerate(self.free)})
         tips = [(float(v[nf + 2 * i]), float(v[nf + 2 * i + 1])) for i in range(len(self.prep))]
         return p, tips
 
@@ -380,6 +389,38 @@ def _kt_scan(prob: _Problem, x: np.ndarray, m_t: float, n: int = 48) -> list[flo
         if len(picked) == 3:
             break
     return picked
+
+
+def _spring_search(prob: _Problem, x, mask, max_nfev: int, m_t: float, res=None):
+    """Solve from ``x`` with k_t at the best scan point, then from the scan's other
+    valleys (the spring and the tip states alone first); the best solution."""
+    if "k_t" not in prob.free:
+        return prob.solve(x, max_nfev, mask)
+    i = prob.free.index("k_t")
+    nl = len(prob.free)
+    ks = _kt_scan(prob, x, m_t)
+    if res is None:
+        if ks:
+            x = x.copy()
+            x[i] = ks[0] / prob.scale[i]
+        x, res = prob.solve(x, max_nfev, mask)
+        ks = _kt_scan(prob, x, m_t)
+    best_x, best_res = x, res
+    for k in ks:
+        if abs(math.log(k / (x[i] * prob.scale[i]))) < 0.05:
+            continue
+        xx = x.copy()
+        xx[i] = k / prob.scale[i]
+        sub = np.zeros(x.size, dtype=bool)
+        sub[i] = True
+        sub[nl:] = True
+        if "b_t" in prob.free:
+            sub[prob.free.index("b_t")] = True
+        xx, _ = prob.solve(xx, 60, sub)
+        xx, r2 = prob.solve(xx, max_nfev, mask)
+        if float(r2.cost) < float(best_res.cost) * (1 - 1e-9):
+            best_x, best_res = xx, r2
+    return best_x, best_res
 
 
 _FRICTION_LEVELS = (0.0, 0.005, 0.015, 0.04)  # Coulomb as a fraction of K_m u_max
@@ -473,45 +514,35 @@ def identify_flexible_nl(
     start = _start(runs, merged, fix, x0)
     prob = _Problem(runs, fix, merged, start, keys)
     x = prob.vector(start, [(0.0, 0.0)] * len(runs))
-    nl = len(prob.free)
     with threadpool_limits(1, user_api="blas"):
         # 1. smooth: no Coulomb/stiction (the stick-slip switching makes the cost
-        #    piecewise; far from the optimum it traps the optimiser)
+        #    piecewise; far from the optimum it traps the optimiser), the spring from
+        #    the best of a k_t scan, and again from the scan's other valleys
         friction = [prob.free.index(k) for k in ("coulomb_n", "stiction_n") if k in prob.free]
         fr_start = x[friction].copy()
         x[friction] = prob.lo[friction]
         smooth = np.ones(x.size, dtype=bool)
         smooth[friction] = False
-        ks = _kt_scan(prob, x, _mean_tip(runs))
-        if ks:  # the spring from the start's best scan point, before anything else moves
-            i = prob.free.index("k_t")
-            x[i] = ks[0] / prob.scale[i]
-        x, res = prob.solve(x, max_nfev, smooth)
+        x, res = _spring_search(prob, x, smooth, max_nfev, _mean_tip(runs))
         # 2. friction: a few levels (fractions of the clamp's force K_m u_max), each
         #    with the speed-dependent terms re-solved around it; then everything from
         #    the best (the stick-slip cost has local minima in the friction level)
         if friction:
             x = _friction_start(prob, x, friction, fr_start, runs)
             x, res = prob.solve(x, max_nfev)
-        best_x, best_cost = x, float(res.cost)
-        for k in _kt_scan(prob, x, _mean_tip(runs)):
-            i = prob.free.index("k_t")
-            if abs(math.log(k / (x[i] * prob.scale[i]))) < 0.05:
-                continue
-            xx = x.copy()
-            xx[i] = k / prob.scale[i]
-            # the spring alone first (with the tip states), then everything
-            mask = np.zeros(x.size, dtype=bool)
-            mask[i] = True
-            mask[nl:] = True
-            if "b_t" in prob.free:
-                mask[prob.free.index("b_t")] = True
-            xx, _ = prob.solve(xx, 60, mask)
-            xx, r2 = prob.solve(xx, max_nfev)
-            if float(r2.cost) < best_cost * (1 - 1e-9):
-                best_x, best_cost, res = xx, float(r2.cost), r2
-        # polish
-        x, res = prob.solve(best_x, max_nfev)
+            # the spring's valleys once more, with friction (cheap: usually no change)
+            x, res = _spring_search(prob, x, None, max_nfev, _mean_tip(runs), res)
+            # the break-away force has no gradient where it does not act: try it at
+            # Coulomb's level (none beyond it) and keep what fits better
+            if "stiction_n" in prob.free and "coulomb_n" in prob.free:
+                i_s, i_c = prob.free.index("stiction_n"), prob.free.index("coulomb_n")
+                xx = x.copy()
+                xx[i_s] = np.clip(
+                    x[i_c] * prob.scale[i_c] / prob.scale[i_s], prob.lo[i_s], prob.hi[i_s]
+                )
+                xx, r2 = prob.solve(xx, max_nfev)
+                if float(r2.cost) < float(res.cost):
+                    x, res = xx, r2
     out = _result(prob, runs, x, res, merged, fix, dict(sources or {}), t0, keys)
     out.fit["fit_cpu_s"] = time.process_time() - c0
     return out
