@@ -11,7 +11,11 @@ import { log } from "./js/ui.js";
 window.addEventListener("unhandledrejection", (ev) => {
   log(`unexpected error: ${ev.reason && ev.reason.message ? ev.reason.message : ev.reason}`, "error");
 });
-window.addEventListener("error", (ev) => log(`script error: ${ev.message}`, "error"));
+window.addEventListener("error", (ev) => {
+  // A benign browser notice (a chart resized within a resize callback), not a failure.
+  if (/ResizeObserver loop/.test(ev.message)) return;
+  log(`script error: ${ev.message}`, "error");
+});
 
 startTargets();
 startControls();

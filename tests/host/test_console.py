@@ -377,10 +377,15 @@ def test_tune_from_the_page_follows_progress_and_shows_the_table(browser, api, s
     _wait(browser, lambda d: "deploying controller" in _text(d, "#tune-log"), what="a line")
     _wait(
         browser,
-        lambda d: _css(d, "#tune-state").get_attribute("data-state") == "done",
+        lambda d: (
+            _css(d, "#tune-state").get_attribute("data-state") in ("done", "failed", "cancelled")
+        ),
         timeout_s=180,
-        what="the tune done",
+        what="the tune's end",
     )
+    # A failure is shown to the person (and here): the job's error under the log.
+    outcome = _text(browser, "#tune-state")
+    assert outcome.endswith("done"), (outcome, _text(browser, "#tune-result"))
     table = _text(browser, "#tune-table")
     assert "1.481" in table and "reduction" in table
     links = [a.text for a in browser.find_elements("css selector", "#tune-result a")]
