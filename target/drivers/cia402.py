@@ -485,7 +485,7 @@ class Cia402Driver(Driver):
 
     def _read(self, s: Sensors) -> None:
         fresh = self._rx_sync >= self._syncs
-        if not fresh:
+        if not fresh and not self._fault:  # once faulted, the loop is not held up
             with self._cond:
                 fresh = self._cond.wait_for(
                     lambda: self._rx_sync >= self._syncs, self.options.tpdo_wait_s
@@ -592,7 +592,7 @@ class Cia402Driver(Driver):
             return  # nothing to talk to; the drive's own watchdogs stop it
         sdo = self._node.sdo
         timeout, retries = sdo.RESPONSE_TIMEOUT, sdo.MAX_RETRIES
-        sdo.RESPONSE_TIMEOUT, sdo.MAX_RETRIES = _DISABLE_SDO_TIMEOUT_S, 0
+        sdo.RESPONSE_TIMEOUT, sdo.MAX_RETRIES = _DISABLE_SDO_TIMEOUT_S, 1  # 1: no retry
         try:
             self._sdo_write(0x6040, _CW_QUICK_STOP)
             if _state_of(self._sdo_read(0x6041)) in ("SWITCH ON DISABLED", "FAULT"):
@@ -626,7 +626,7 @@ class Cia402Driver(Driver):
     def _close(self) -> None:
         node = self._node
         if node is not None and not self._dead():
-            node.sdo.RESPONSE_TIMEOUT, node.sdo.MAX_RETRIES = _DISABLE_SDO_TIMEOUT_S * 5, 0
+            node.sdo.RESPONSE_TIMEOUT, node.sdo.MAX_RETRIES = _DISABLE_SDO_TIMEOUT_S * 5, 1
             with contextlib.suppress(Exception):
                 self._sdo_write(0x6040, _CW_DISABLE_VOLTAGE)
             with contextlib.suppress(Exception):
