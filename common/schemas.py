@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from pydantic import ValidationError as PydanticValidationError
 
 from common.errors import SchemaVersionError, ValidationError
+from common.pydantic_errors import validation_error
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -448,18 +449,6 @@ _KINDS: dict[str, type[FileModel]] = {
 }
 
 
-def _format_pydantic(err: PydanticValidationError, kind: str) -> ValidationError:
-    """One ValidationError naming every offending field of a pydantic error."""
-    parts = []
-    for e in err.errors():
-        where = ".".join(str(p) for p in e.get("loc", ()))
-        text = "unknown key" if e.get("type") == "extra_forbidden" else e.get("msg", "invalid")
-        text = text.removeprefix("Value error, ")
-        parts.append(f"{where}: {text}" if where else text)
-    first_loc = ".".join(str(p) for p in err.errors()[0].get("loc", ())) if err.errors() else ""
-    return ValidationError(f"{kind}: " + "; ".join(parts), field=first_loc or None)
-
-
 def parse_document(data: Any, expected_kind: str | None = None) -> FileModel:
     """Validate one already-parsed document (a dict with ``kind``).
 
@@ -487,7 +476,7 @@ def parse_document(data: Any, expected_kind: str | None = None) -> FileModel:
     try:
         return _KINDS[kind].model_validate(data)
     except PydanticValidationError as err:
-        raise _format_pydantic(err, kind) from err
+        raise validation_error(err, kind) from err
 
 
 def load_documents(text: str | bytes) -> list[FileModel]:

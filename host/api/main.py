@@ -28,6 +28,7 @@ from common.errors import (
     StateError,
     ValidationError,
 )
+from common.pydantic_errors import describe_errors
 from host.api.deps import Services
 from host.api.routes import ROUTERS, design, run_views, sysid, tune_jobs
 from host.core.config import Settings, token_file
@@ -59,23 +60,10 @@ def error_status(err: LsctlError) -> int:
 
 
 def _request_error(err: RequestValidationError) -> dict:
-    parts, first = [], None
-    for e in err.errors():
-        loc = [str(p) for p in e.get("loc", ()) if p not in ("body", "query", "path")]
-        where = ".".join(loc) or "body"
-        first = first or where
-        if e.get("type") == "extra_forbidden":
-            text = "unknown key"
-        elif e.get("type") == "missing":
-            text = "field required"
-        else:
-            text = str(e.get("msg", "invalid")).removeprefix("Value error, ")
-        if e.get("type") not in ("missing", "extra_forbidden") and not isinstance(
-            e.get("input"), dict | list | type(None)
-        ):
-            text += f", got {e['input']!r}"[:120]
-        parts.append(f"{where}: {text}")
-    return {"type": "ValidationError", "message": "; ".join(parts), "field": first}
+    message, first = describe_errors(
+        err.errors(), drop_loc=("body", "query", "path"), no_loc="body", with_input=True
+    )
+    return {"type": "ValidationError", "message": message, "field": first}
 
 
 def _document_body_errors(app: FastAPI) -> None:

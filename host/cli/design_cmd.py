@@ -46,7 +46,7 @@ def design_from_files(plant_text: str, request_fields: dict):
     from pydantic import ValidationError as PydanticError
 
     from common.design import DesignRequest, design_controller
-    from common.errors import ValidationError
+    from common.pydantic_errors import validation_error
     from common.schemas import load_document
 
     plant = load_document(plant_text, "plant")
@@ -54,14 +54,7 @@ def design_from_files(plant_text: str, request_fields: dict):
     try:
         req = DesignRequest(**fields)
     except PydanticError as err:
-        first = err.errors()[0]
-        where = ".".join(str(p) for p in first.get("loc", ())) or None
-        msg = "; ".join(
-            f"{'.'.join(str(p) for p in e.get('loc', ())) or 'request'}: "
-            f"{str(e.get('msg', 'invalid')).removeprefix('Value error, ')}"
-            for e in err.errors()
-        )
-        raise ValidationError(msg, field=where) from None
+        raise validation_error(err, no_loc="request") from None
     report = design_controller(req, plant)  # type: ignore[arg-type]
     return report, report.summary()
 

@@ -25,6 +25,7 @@ from pydantic_settings import (
 )
 
 from common.errors import ValidationError
+from common.pydantic_errors import validation_error
 from common.wire import validate_stage_id
 
 __all__ = ["Settings", "default_data_dir", "is_loopback", "load_settings", "token_file"]
@@ -155,10 +156,4 @@ def load_settings(config_file: str | Path | None = None, **overrides: Any) -> Se
     try:
         return cls(**given)
     except PydanticValidationError as err:
-        parts = []
-        for e in err.errors():
-            where = ".".join(str(p) for p in e.get("loc", ()))
-            text = "unknown key" if e.get("type") == "extra_forbidden" else e.get("msg", "")
-            parts.append(f"{where}: {text.removeprefix('Value error, ')}" if where else text)
-        first = ".".join(str(p) for p in err.errors()[0].get("loc", ())) if err.errors() else None
-        raise ValidationError("settings: " + "; ".join(parts), field=first or None) from err
+        raise validation_error(err, "settings") from err
