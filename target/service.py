@@ -346,10 +346,14 @@ class TargetService:
             if len(chunks) > depth:
                 candidates.append(f"{prefix}/{concrete_key('/'.join(chunks[depth:]))}")
             candidates.append(prefix)
-        asked = zenoh.KeyExpr(key)
-        reply_key = next(
-            (k for k in candidates if asked.intersects(zenoh.KeyExpr(k))), concrete_key(key)
-        )
+        try:
+            asked = zenoh.KeyExpr(key)
+            reply_key = next(
+                (k for k in candidates if asked.intersects(zenoh.KeyExpr(k))), concrete_key(key)
+            )
+        except Exception:  # never silence: an error reply without a key, then
+            self._reply_err(query, err)
+            return
         self._reply(query, reply_key, encode_reply_error(err))
 
     def status(self) -> dict:
