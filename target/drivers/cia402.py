@@ -603,6 +603,17 @@ class Cia402Driver(Driver):
         finally:
             sdo.RESPONSE_TIMEOUT, sdo.MAX_RETRIES = timeout, retries
 
+    def wait_tpdo(self, timeout_s: float) -> bool:
+        """Wait until the TPDO answering the last SYNC is in (benchmarks, tests).
+
+        Returns
+        -------
+        bool
+            True when it arrived within ``timeout_s`` [s].
+        """
+        with self._cond:
+            return self._cond.wait_for(lambda: self._rx_sync >= self._syncs, timeout_s)
+
     def stats(self) -> dict:
         """Counters of the CAN path (SYNCs sent, TPDOs, missed, EMCYs, send errors)."""
         return {
