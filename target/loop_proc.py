@@ -189,8 +189,10 @@ class _Reply:
             ok, value = False, LsctlError(self._error, field="loop")
         if not ok:
             value = value.to_dict() if isinstance(value, LsctlError) else {"message": str(value)}
-        self._loop.post(("reply", self._id, ok, value))
-        self._loop.snap_due = True
+        loop = self._loop
+        loop.snap_due = True
+        loop.flush()  # the command's events and the state after it, then the reply
+        loop.post(("reply", self._id, ok, value))
 
 
 class _Events:
@@ -200,8 +202,9 @@ class _Events:
         self._loop = loop
 
     def put(self, item: tuple) -> None:
-        self._loop.post(("event", *item))
-        self._loop.snap_due = True
+        loop = self._loop
+        loop.pending_events.append(item)
+        loop.snap_due = True
 
     def empty(self) -> bool:
         return True
@@ -239,11 +242,14 @@ class ProcLoop(Loop):
         self.mailbox = _Mailbox(self)
         self.events = _Events(self)
         self.snap_due = False
+        self.pending_events: list[tuple] = []  # (seq, kind, payload) since the last flush
         self.host_lost_ns = int(host_lost_s * 1e9)
         self.orphan_ns = int(orphan_s * 1e9)
         self._born_ns = time.monotonic_ns()
         self._service_lost = False
         self.stop_requested = False
+        #: The compiled batch of ordinary ticks (target.loop_fast.batch), or None.
+        self.fast_batch: Any = None
         self.rt_report: dict = {}
         self._post_raw = segment.events.try_put
         self.commands = {
@@ -291,9 +297,14 @@ class ProcLoop(Loop):
             st["sim_faults"] = hasattr(self.driver, "inject_fault")
         return st
 
-    def _post_snapshot(self) -> None:
+    def flush(self) -> None:
+        """Post the events since the last flush with the state after them, as one message
+        (the service never sees an event without the status it leads to)."""
         self.snap_due = False
-        self.post(("snap", self.snapshot()))
+        events, self.pending_events = self.pending_events, []
+        self.post(("events", events, self.snapshot()))
+
+    _post_snapshot = flush
 
     # ------------------------------------------------------------------ commands
 
@@ -394,6 +405,8 @@ class ProcLoop(Loop):
         hdr = self._hdr
         mb = self.mailbox
         idle_k = 0
+        fast = self.fast_batch
+        records = self.segment.ring._records
         while not self.stop_requested:
             if not self.busy():
                 if not mb.empty():
@@ -416,9 +429,20 @@ class ProcLoop(Loop):
                 continue
             wait_next = clock.wait_next
             tick = self.tick
-            for _ in range(min(ahead, _VIRTUAL_BATCH)):
-                wait_next()
+            limit = min(ahead, _VIRTUAL_BATCH)
+            k = 0
+            while k < limit:
+                if fast is not None:
+                    k += fast(self, limit - k, records)  # ordinary ticks, compiled
+                    if not mb.empty():
+                        self._drain_mailbox()
+                    if k >= limit:
+                        break
+                wait_next()  # an extraordinary tick (or no compiled path): Python
                 tick(0.0)
+                k += 1
+                if self.snap_due:
+                    self.flush()
                 if self.move is None and not self.recording:
                     break
             self.publish()
@@ -475,6 +499,11 @@ def main(argv: list[str] | None = None) -> int:
         post_fault_record_s=cfg.post_fault_record_s,
     )
     signal.signal(signal.SIGTERM, lambda *_: setattr(loop, "stop_requested", True))
+    if cfg.virtual_clock and os.environ.get("LSCTL_LOOP_FAST", "1") != "0":
+        from target import loop_fast
+
+        loop_fast.warm_up()
+        loop.fast_batch = loop_fast.batch
     try:
         loop.configure()
         loop.activate()
@@ -493,7 +522,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         loop.shutdown()
         loop.publish()
-        loop.post(("snap", loop.snapshot()))
+        loop.flush()
         seg.header[H_LOOP_READY] = 2
         seg.unlink()
         seg.close()

@@ -447,6 +447,14 @@ class LoopClient:
                     run_id, _meta = payload
                     payload = (run_id, self._meta.pop(run_id, {}))
                 self.events.put((seq, ev, payload))
+            elif kind == "events":  # events with the state after them
+                _, events, snap = msg
+                self.snap = snap
+                for seq, ev, payload in events:
+                    if ev == "run_start":
+                        run_id, _meta = payload
+                        payload = (run_id, self._meta.pop(run_id, {}))
+                    self.events.put((seq, ev, payload))
             elif kind == "snap":
                 self.snap = msg[1]
         return got

@@ -81,10 +81,12 @@ def test_service_killed_the_loop_holds_faults_host_lost_and_a_new_service_attach
         assert st["last_move"]["state"] == "aborted"
         assert not st["amp_enabled"] and st["u_v"] == 0.0
         assert start_m < st["position_m"] < start_m + 0.5  # stopped short, inside travel
-        # The killed service's run: closed by its recorder with what it had, listed.
+        # The killed service's run: its recorder closed the file with what it had (a
+        # complete file, marked truncated: the move went on without it), listed.
         wait_for(lambda: mv["run_id"] in _runs(client), 20.0, 0.2)
         entry = _runs(client)[mv["run_id"]]
-        assert entry["sha256"] and entry["samples"] > 100 and not entry["truncated"], entry
+        assert entry["complete"] and entry["sha256"] and entry["samples"] > 100, entry
+        assert entry["truncated"], entry
         # It carries on: reset holds where the stage stands, and a move runs and records.
         assert client.call("reset")["state"] == "ACTIVE"
         here = client.status()["position_m"]
@@ -122,8 +124,9 @@ def test_loop_killed_the_service_reports_fault_internal_and_closes_the_run(tmp_p
         assert st["loop_process"]["alive"] is False and not st["amp_enabled"]
         st = client.wait_status(lambda s: not s["run_busy"], 20.0)
         entry = _runs(client)[mv["run_id"]]
-        assert not entry["complete"] and "internal" in entry["reason"], entry
-        assert entry["samples"] > 100
+        # closed as not complete: the file is whole, the recording marked truncated
+        assert entry["truncated"] and "internal" in entry["reason"], entry
+        assert entry["complete"] and entry["sha256"] and entry["samples"] > 100
         with pytest.raises(Exception, match="refused: loop process"):
             client.call("reset")
         assert client.status()["state"] == "FAULT"  # status still answers

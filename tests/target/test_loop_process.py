@@ -37,6 +37,9 @@ _SHAPED = FLAG_BITS["shaped"]
 
 
 def _cfg(tmp_path: Path, **kw) -> TargetConfig:
+    # a loaded machine can starve this process's heartbeat for a second: only the
+    # host_lost test asks for a short host_lost_s
+    kw.setdefault("host_lost_s", 10.0)
     return TargetConfig(
         stage_id="lp" + secrets.token_hex(3), data_dir=tmp_path, loop_process=True, **kw
     )
