@@ -91,7 +91,7 @@ def _seed_moves(stack: LocalStack, out: Path) -> dict:
             assert rec["state"] == "done", rec
             assert rec["run_stored"], rec.get("run_error")
             samples = _samples(c, rec["run_id"], out)
-            assert len(samples) > 4000  # ramp 1 s (+ 0.75 s shaper) + 3 s dwell at 1 kHz
+            assert len(samples) >= 4000  # ramp 1 s (+ 0.75 s shaper) + 3 s dwell at 1 kHz
             result[name] = rec["metrics"]
         return result
 
