@@ -30,6 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from pydantic import ValidationError as PydanticValidationError
 
 from common.errors import ValidationError
+from common.pydantic_errors import validation_error
 from common.wire import validate_stage_id
 
 __all__ = ["Cia402Options", "TargetConfig", "load_config", "validate_cia402_options"]
@@ -172,20 +173,10 @@ def validate_cia402_options(options: dict[str, Any]) -> Cia402Options:
     try:
         return Cia402Options.model_validate(options)
     except PydanticValidationError as err:
-        parts = []
-        first = None
-        for e in err.errors():
-            loc = ".".join(str(p) for p in e.get("loc", ()))
-            text = "unknown key" if e.get("type") == "extra_forbidden" else e.get("msg", "")
-            if not loc:  # a cross-field check: its message names the fields
-                text = text.removeprefix("Value error, ")
-                loc = text.split(" ", 1)[0]
-                parts.append(f"driver_options.{text}")
-            else:
-                got = "" if e.get("type") == "extra_forbidden" else f" (got {e.get('input')!r})"
-                parts.append(f"driver_options.{loc}: {text}{got}")
-            first = first or f"driver_options.{loc}"
-        raise ValidationError("cia402 driver: " + "; ".join(parts), field=first) from err
+        # a cross-field check has no location: its message starts with the field's name
+        raise validation_error(
+            err, "cia402 driver", prefix="driver_options.", with_input=True
+        ) from err
 
 
 def load_config(path: Path | None, overrides: dict[str, Any]) -> TargetConfig:
@@ -209,12 +200,7 @@ def load_config(path: Path | None, overrides: dict[str, Any]) -> TargetConfig:
     try:
         cfg = TargetConfig.model_validate(data)
     except PydanticValidationError as err:
-        parts = []
-        for e in err.errors():
-            where = ".".join(str(p) for p in e.get("loc", ()))
-            text = "unknown key" if e.get("type") == "extra_forbidden" else e.get("msg", "")
-            parts.append(f"{where}: {text}")
-        raise ValidationError("target config: " + "; ".join(parts)) from err
+        raise validation_error(err, "target config") from err
     validate_stage_id(cfg.stage_id)
     if cfg.driver == "cia402":  # refused here, before the driver touches the bus
         from target.drivers.cia402 import check_options

@@ -41,6 +41,7 @@ from pydantic import ValidationError as PydanticValidationError
 from common import __version__
 from common import runformat as rf
 from common.errors import LsctlError, NotFoundError, StateError, ValidationError
+from common.pydantic_errors import validation_error
 from common.schemas import DeployCommand, MoveCommand, dump_yaml
 from common.wire import (
     CMD_VERBS,
@@ -121,16 +122,6 @@ def make_run_id(stage_id: str, move_id: str, now: datetime | None = None) -> str
     """``<stage>-<UTC yyyymmddThhmmss>-<move_id>``."""
     now = now or datetime.now(UTC)
     return validate_run_id(f"{stage_id}-{now:%Y%m%dT%H%M%S}-{move_id}")
-
-
-def _pydantic_error(err: PydanticValidationError, what: str) -> ValidationError:
-    parts, first = [], None
-    for e in err.errors():
-        where = ".".join(str(p) for p in e.get("loc", ()))
-        first = first or where
-        text = "unknown key" if e.get("type") == "extra_forbidden" else e.get("msg", "invalid")
-        parts.append(f"{where}: {text.removeprefix('Value error, ')}")
-    return ValidationError(f"{what}: " + "; ".join(parts), field=first or None)
 
 
 class TargetService:
@@ -392,7 +383,7 @@ class TargetService:
         try:
             cmd = DeployCommand.model_validate(data)
         except PydanticValidationError as err:
-            raise _pydantic_error(err, "deploy") from err
+            raise validation_error(err, "deploy") from err
         loop = self.loop
         if loop.move is not None:
             raise StateError("deploy refused: a move is in progress", field="state")
@@ -423,7 +414,7 @@ class TargetService:
         try:
             cmd = MoveCommand.model_validate(data)
         except PydanticValidationError as err:
-            raise _pydantic_error(err, "move") from err
+            raise validation_error(err, "move") from err
         loop = self.loop
         state = loop.lifecycle.state
         if state is not State.ACTIVE:
@@ -544,7 +535,7 @@ class TargetService:
         try:
             cmd = SimFaultCommand.model_validate(data)
         except PydanticValidationError as err:
-            raise _pydantic_error(err, "sim fault") from err
+            raise validation_error(err, "sim fault") from err
         driver = self.loop.driver
         # Between two ticks, on the loop's thread, as any command.
         if self._remote:
@@ -557,7 +548,7 @@ class TargetService:
         try:
             cmd = AckCommand.model_validate(data)
         except PydanticValidationError as err:
-            raise _pydantic_error(err, "ack") from err
+            raise validation_error(err, "ack") from err
         run_id = validate_run_id(cmd.run_id)
         if self.run_index is None:
             raise NotFoundError(f"run {run_id!r} not found: this target records nothing")
@@ -607,7 +598,7 @@ class TargetService:
         try:
             chunk = RunChunkRequest.model_validate(req)
         except PydanticValidationError as err:
-            raise _pydantic_error(err, "run chunk") from err
+            raise validation_error(err, "run chunk") from err
         if self.run_index is None:
             raise NotFoundError(f"run {run_id!r} not found", field="run_id")
         return self.run_index.read_chunk(run_id, chunk.offset, chunk.length)
