@@ -112,7 +112,11 @@ def run() -> dict:
         can_drv.close()
         sim_drv.close()
         proc.terminate()
-        proc.wait(10)
+        try:
+            proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
     can_us = summarize([t * 1e6 for t in per_tick["cia402"][1:]])  # [0]: the warm-up
     sim_us = summarize([t * 1e6 for t in per_tick["sim"][1:]])
     rt = summarize(can.round_trip_us[TICKS:])
