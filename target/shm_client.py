@@ -461,6 +461,8 @@ class LoopClient:
 
     def _watch_loop(self) -> None:
         """Take the loop as gone if its process exited or its heartbeat stopped."""
+        if self._hdr[H_LOOP_READY] == 2:
+            return  # shut down cleanly (it may have exited already)
         why = ""
         if self.proc is not None:
             code = self.proc.poll()
@@ -468,8 +470,6 @@ class LoopClient:
                 why = f"loop process exited ({code})"
         elif not _alive(self.pid):
             why = f"loop process {self.pid} is gone"
-        if not why and self._hdr[H_LOOP_READY] == 2:
-            return  # shut down cleanly
         if not why:
             b = self.segment.status.read()
             if b is not None and time.monotonic_ns() - b["heartbeat_ns"] > self._loop_lost_ns:
