@@ -23,8 +23,17 @@ Data: Table 2 with the appendix's weighed tip mass m_t = 1.481 kg (inside the
 appendix's bounds), the seed's PD in the loop, 0 → 1 m in 1 s, Tf = 3.5 s,
 5 µm rms encoder noise then 1 µm quantisation.
 
+A second part times the gray-box ``flexible-nl`` fit (pipelines.sysid_nl) against
+the linear ``flexible`` fit in the same run, on the default simulated stage
+(target.sim_plant.SimPlant in process, the seed's PD, the 10 V clamp): the demo's
+three unshaped 1 m ramps at 1.481/2.019/2.599 kg, 4 s each. Linear: the first
+ramp, m_t fixed, the clamp in the loop, default (wide) bounds. Gray-box: the same
+ramp alone, and the three jointly. Wall and CPU time (the machine is shared; CPU
+time is the fit's own), medians of ``--repeats``, and their ratios; the
+parameters' errors against the simulator's truth.
+
 Usage: ``python -m bench sysid`` or
-``python bench/bench_sysid.py [--cap-s 60] [--repeats 5] [--out FILE.json]``
+``python bench/bench_sysid.py [--cap-s 60] [--repeats 5] [--nl-only] [--out FILE.json]``
 """
 
 from __future__ import annotations
@@ -40,11 +49,13 @@ import control as ct
 import numpy as np
 from scipy.optimize import minimize
 
+from common.controllers import DiscreteTF
 from pipelines.sysid import APPENDIX_BOUNDS, FLEXIBLE_KEYS, appendix_x0_clipped, identify_flexible
 
 TS = 1e-3
 TRUE = {"m_b": 12.8, "m_t": 1.481, "b_b": 45.0, "b_t": 3.2, "k_t": 333.0, "k_m": 13.0}
 CZ = ct.tf([2750.0, -2612.5], [1.0, 0.0], TS)
+CZ_SEED = DiscreteTF((2750.0, -2612.5), (1.0, 0.0), 1000.0)
 
 
 def linear_track(X, Ts):
@@ -190,14 +201,104 @@ def run(cap_s: float = 60.0, repeats: int = 5) -> dict:
     return results
 
 
+DEMO_LOADS_KG = (1.481, 2.019, 2.599)
+
+
+def stage_ramp(tip_mass_kg: float, dwell_s: float = 3.0):
+    """(ref_m, base_m) of one unshaped 1 m ramp at 1 m/s on the default simulated stage."""
+    from common.controllers import ControllerStepper
+    from common.profiles import Ramp
+    from target.sim_plant import SimPlant
+
+    plant = SimPlant()
+    plant.set_tip_mass(tip_mass_kg)
+    plant.reset()
+    ctrl = ControllerStepper(CZ_SEED, output_limit_v=10.0)
+    prof = Ramp(0.0, 1.0, 1.0)
+    n = round((prof.duration_s + dwell_s) * 1000.0) + 1
+    ref = np.array([prof.position_at(k * TS) for k in range(n)])
+    base = np.empty(n)
+    for k in range(n):
+        base[k] = plant.base_m
+        plant.step(max(-10.0, min(10.0, ctrl.step(ref[k] - plant.base_m))))
+    return ref, base
+
+
+def _timed(fn, repeats: int):
+    walls, cpus, out = [], [], None
+    for _ in range(repeats):
+        w0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        walls.append(time.perf_counter() - w0)
+        cpus.append(time.process_time() - c0)
+    return out, statistics.median(walls), statistics.median(cpus)
+
+
+def run_nl(repeats: int = 3) -> dict:
+    """The gray-box fit against the linear one on the same data, same process."""
+    from pipelines.sysid_nl import NlRun, identify_flexible_nl
+    from target.sim_plant import default_plant
+
+    plant = default_plant()
+    truth = {**plant.params, **plant.sim.true_params}
+    runs = []
+    for m in DEMO_LOADS_KG:
+        ref, base = stage_ramp(m)
+        runs.append(NlRun(f"ramp-{m}", ref, base, 1000.0, m, CZ_SEED, prior=dict(plant.params)))
+    t = np.arange(runs[0].n) * TS
+    identify_flexible_nl(runs[:1])  # numba's compile/cache load out of the timing
+    lin, lw, lc = _timed(
+        lambda: identify_flexible(
+            t, runs[0].ref_m, runs[0].base_m, fix={"m_t": 1.481}, bounds_preset="default",
+            clamp_v=10.0, x0=dict(plant.params),
+        ),
+        repeats,
+    )  # fmt: skip
+    nl1, w1, c1 = _timed(lambda: identify_flexible_nl(runs[:1]), repeats)
+    nl3, w3, c3 = _timed(lambda: identify_flexible_nl(runs), repeats)
+
+    def errors(params):
+        return {k: 100.0 * (params[k] / truth[k] - 1.0) for k in ("m_b", "b_b", "k_t", "k_m")}
+
+    out = {
+        "linear_one_ramp": {"wall_s": lw, "cpu_s": lc, "nrmse": lin.fit["nrmse"],
+                            "errors_pct": errors(lin.params), "at_bounds": lin.fit["at_bounds"]},
+        "nl_one_ramp": {"wall_s": w1, "cpu_s": c1, "nrmse": nl1.fit["nrmse"],
+                        "errors_pct": errors(nl1.params), "at_bounds": nl1.fit["at_bounds"]},
+        "nl_three_ramps": {"wall_s": w3, "cpu_s": c3, "nrmse": nl3.fit["nrmse"],
+                           "errors_pct": errors(nl3.params), "at_bounds": nl3.fit["at_bounds"]},
+        "ratio_cpu_nl_one_over_linear": c1 / lc,
+        "ratio_cpu_nl_three_over_linear": c3 / lc,
+    }  # fmt: skip
+    lines = []
+    for name in ("linear_one_ramp", "nl_one_ramp", "nl_three_ramps"):
+        r = out[name]
+        errs = ", ".join(f"{k} {v:+.2f} %" for k, v in r["errors_pct"].items())
+        lines.append(
+            f"{name:16s} wall {r['wall_s']:6.2f} s cpu {r['cpu_s']:6.2f} s nrmse "
+            f"{r['nrmse']:.2e} | {errs}"
+            + (f" | at bounds: {r['at_bounds']}" if r["at_bounds"] else "")
+        )
+    lines.append(
+        f"CPU ratio flexible-nl/flexible: one ramp {out['ratio_cpu_nl_one_over_linear']:.1f}x, "
+        f"three ramps {out['ratio_cpu_nl_three_over_linear']:.1f}x"
+    )
+    out["summary"] = "\n".join(lines)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cap-s", type=float, default=60.0, help="baseline wall-time cap [s]")
     ap.add_argument("--repeats", type=int, default=5, help="repeats of our fit (median)")
+    ap.add_argument("--nl-only", action="store_true", help="only the flexible-nl comparison")
     ap.add_argument("--out", type=Path, default=Path("bench/results/bench_sysid.json"))
     args = ap.parse_args()
-    results = run(args.cap_s, args.repeats)
-    print(results["summary"])
+    results = {} if args.nl_only else run(args.cap_s, args.repeats)
+    results["flexible_nl"] = run_nl(max(1, min(args.repeats, 3)))
+    if "summary" in results:
+        print(results["summary"])
+    print(results["flexible_nl"]["summary"])
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
     print(f"wrote {args.out}")

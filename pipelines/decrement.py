@@ -233,39 +233,49 @@ def _base_stop_cycle(base: np.ndarray, peaks: np.ndarray) -> int | None:
     return k
 
 
+def _crossings(tw: np.ndarray, d: np.ndarray, min_gap_s: float) -> np.ndarray:
+    """Times [s] where ``d`` changes sign (linear interpolation), a burst of crossings
+    closer than ``min_gap_s`` (noise near a zero) merged into its mean."""
+    s = np.signbit(d)
+    idx = np.nonzero(s[1:] != s[:-1])[0]
+    if idx.size == 0:
+        return np.empty(0)
+    frac = d[idx] / (d[idx] - d[idx + 1])
+    tc = tw[idx] + frac * (tw[idx + 1] - tw[idx])
+    groups = np.concatenate([[0], np.cumsum(np.diff(tc) > min_gap_s)])
+    return np.array([tc[groups == g].mean() for g in range(int(groups[-1]) + 1)])
+
+
 def zero_crossing_freq_hz(
-    t_s: np.ndarray, y: np.ndarray, t_start_s: float, t_end_s: float
+    t_s: np.ndarray, y: np.ndarray, t_start_s: float, t_end_s: float, freq_guess_hz: float
 ) -> float:
     """Damped frequency [Hz] from the zero crossings of ``y`` in [t_start_s, t_end_s].
 
-    The midline is the mean of the window's samples over whole half-cycles (the
-    offset, e.g. the accelerometer's bias, for a slow decay); crossings are
-    interpolated linearly between samples and fitted by t_k = t_0 + k T_d/2.
-    NaN when fewer than three crossings are found.
+    The midline is the median of the means over whole cycles (the offset, e.g. the
+    accelerometer's bias); crossings are interpolated linearly between samples,
+    bursts within a quarter period merged, numbered by their spacing in half
+    periods of ``freq_guess_hz`` (a missed or extra crossing does not shift the
+    rest) and fitted by t_k = t_0 + k T_d/2. NaN when fewer than three are found.
     """
     t = np.asarray(t_s, dtype=float)
     i0, i1 = int(np.searchsorted(t, t_start_s)), int(np.searchsorted(t, t_end_s, side="right"))
     tw, yw = t[i0:i1], np.asarray(y, dtype=float)[i0:i1]
-    if tw.size < 8:
+    if tw.size < 8 or not freq_guess_hz > 0:
         return float("nan")
-    # the midline: the median of the means over whole cycles (crossing k to k + 2),
-    # refined once with the crossings of the first guess
+    gap = 0.25 / freq_guess_hz
     mid = float(np.median(yw))
-    for _ in range(2):
-        s = np.signbit(yw - mid)
-        idx = np.nonzero(s[1:] != s[:-1])[0]
-        if idx.size < 3:
+    for _ in range(2):  # the midline, refined once with the first guess's crossings
+        tc = _crossings(tw, yw - mid, gap)
+        if tc.size < 3:
             return float("nan")
-        means = [float(np.mean(yw[a:b])) for a, b in zip(idx[:-2], idx[2:], strict=True)]
-        mid = float(np.median(means))
-    d = yw - mid
-    s = np.signbit(d)
-    idx = np.nonzero(s[1:] != s[:-1])[0]
-    if idx.size < 3:
+        ic = np.searchsorted(tw, tc)
+        mid = float(np.median([np.mean(yw[a:b]) for a, b in zip(ic[:-2], ic[2:], strict=True)]))
+    tc = _crossings(tw, yw - mid, gap)
+    if tc.size < 3:
         return float("nan")
-    frac = d[idx] / (d[idx] - d[idx + 1])
-    tc = tw[idx] + frac * (tw[idx + 1] - tw[idx])
-    k = np.arange(tc.size, dtype=float)
+    k = np.concatenate([[0.0], np.cumsum(np.round(np.diff(tc) * 2.0 * freq_guess_hz))])
+    if k[-1] < 2:
+        return float("nan")
     half_period = float(np.polyfit(k, tc, 1)[0])
     return 0.5 / half_period if half_period > 0 else float("nan")
 
@@ -284,7 +294,7 @@ def _regime(name: str, cycles: list[Cycle], first: int, last: int, t=None, y=Non
         # from the regime's first peak to its last (a quarter period either side: the
         # crossings around them)
         quarter = 0.25 / freq
-        fz = zero_crossing_freq_hz(t, y, periods[0] - quarter, periods[-1] + quarter)
+        fz = zero_crossing_freq_hz(t, y, periods[0] - quarter, periods[-1] + quarter, freq)
         if math.isfinite(fz) and abs(fz / freq - 1.0) < 0.1:
             freq = fz
     return Regime(

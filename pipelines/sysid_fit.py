@@ -93,7 +93,11 @@ class SysIdResult:
     per_run: list[dict] | None = None
 
     def as_dict(self) -> dict:
-        """The ``--json`` shape: ``{"model", "params", "fit", "identifiable", ...}``."""
+        """The ``--json`` shape: ``{"model", "params", "fit", "identifiable", ...}``.
+
+        JSON-safe: a non-finite number (an unbounded interval's end, the no-load
+        speed of an amplifier with no back-EMF line) is None.
+        """
         out = {
             "model": self.model,
             "params": self.params,
@@ -109,7 +113,7 @@ class SysIdResult:
             out["scale_interval_k_m"] = list(self.scale_interval_k_m)
         if self.per_run is not None:
             out["per_run"] = self.per_run
-        return out
+        return _json_safe(out)
 
     def plant_file(self, name: str = "identified", description: str = "") -> PlantFile:
         """The identified model as a ``kind: plant`` document.
@@ -130,6 +134,17 @@ class SysIdResult:
             text = description or f"identified by lsctl sysid --model flexible-nl ({extra})"
             return PlantFile(name=name, model="flexible-two-mass", params=lin, description=text)
         return PlantFile(name=name, model=self.model, params=self.params, description=text)
+
+
+def _json_safe(obj):
+    """Non-finite floats (an unbounded end, an ideal amplifier's no-load speed) → None."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
 
 
 def make_params(model: str, values: Mapping[str, float]) -> PlantParams:

@@ -173,7 +173,8 @@ def _print_table(data: dict) -> None:
                 extra += f"   ({sources[k]})"
             if k in hits:
                 extra += f"   AT {hits[k].upper()} BOUND"
-            typer.echo(f"  {k:<26} {v:12.6g}{extra}")
+            shown = f"{v:12.6g}" if v is not None else f"{'inf':>12}"
+            typer.echo(f"  {k:<26} {shown}{extra}")
     for r in data.get("per_run") or []:
         typer.echo(
             f"run {r['run_id']}: m_t {r['m_t']:g} kg  NRMSE {r['nrmse']:.3g}  initial tip "

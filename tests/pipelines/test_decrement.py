@@ -105,3 +105,77 @@ def test_simulated_stage_free_response_shows_both_regimes():
     assert moving.zeta > 2 * stopped.zeta
     assert_allclose(stopped.damped_freq_hz, 2.5, rtol=0.01)
     assert_allclose(stopped.zeta, 0.0178, rtol=0.10)
+
+
+# --------------------------------------------------------------------------- headline f_d
+
+
+def _decay(rng, fd_hz, zeta, noise, offset, duration_s=8.0, fs=1000.0):
+    t = np.arange(0.0, duration_s, 1.0 / fs)
+    sigma = zeta * 2 * np.pi * fd_hz / math.sqrt(1 - zeta**2)
+    phase = rng.uniform(0, 2 * np.pi)
+    x = np.exp(-sigma * t) * np.cos(2 * np.pi * fd_hz * t + phase) + offset
+    return t, x + noise * rng.standard_normal(t.size), sigma
+
+
+def _crossing_std_rel(fd_hz, sigma, noise, t_end_s, fs=1000.0, cutoff_hz=20.0):
+    """Predicted relative 1-σ error of f_d from a line through the zero crossings.
+
+    After the 20 Hz low-pass the noise is σ_f = σ·√(2 f_c/f_s); a crossing at t_k is
+    timed to σ_f/(A_k ω_d) (A_k = e^(−σ t_k), the slope there A_k ω_d); the crossings
+    are ≥ 1/(2 f_d) apart, far beyond the filtered noise's correlation time, so
+    independent; the least-squares slope h of t_k = t_0 + k h has var Σ c_k² var(t_k)
+    with c_k = (k − k̄)/Σ(k − k̄)², and δf/f = δh/h.
+    """
+    sf = noise * math.sqrt(2 * cutoff_hz / fs)
+    tk = np.arange(0.0, t_end_s, 0.5 / fd_hz)
+    var_t = (sf / (np.exp(-sigma * tk) * 2 * np.pi * fd_hz)) ** 2
+    k = np.arange(tk.size, dtype=float)
+    c = (k - k.mean()) / np.sum((k - k.mean()) ** 2)
+    return math.sqrt(float(np.sum(c**2 * var_t))) / (0.5 / fd_hz)
+
+
+def test_headline_damped_frequency_with_hidden_parameters():
+    """Random f_d, ζ, noise and offset (seeded) from the issue's ranges (1.6–4.2 Hz,
+    ζ 0.004–0.04, 0.5–5 % noise): the headline f_d of ``lsctl analyze decrement``
+    (pipelines.free_response.analyze_free_response) against the truth, within 6 σ of
+    the zero-crossing estimator's predicted accuracy (plus 2e-4 for what the model
+    of the estimator leaves out: the crossings' window, the midline's estimate)."""
+    import pandas as pd
+
+    from pipelines.free_response import analyze_free_response
+
+    rng = np.random.default_rng(15)
+    worst = 0.0
+    for _ in range(12):
+        fd, zeta = rng.uniform(1.6, 4.2), rng.uniform(0.004, 0.04)
+        noise, offset = rng.uniform(0.005, 0.05), rng.uniform(-0.5, 0.5)
+        t, x, sigma = _decay(rng, fd, zeta, noise, offset)
+        out = analyze_free_response(pd.DataFrame({"t_s": t, "accel_v": x}))
+        regime = out["regimes"][out["primary_regime"]]
+        t_end = regime["t_end_s"] - regime["t_start_s"]
+        tol = 6 * _crossing_std_rel(fd, sigma, noise, t_end) + 2e-4
+        err = out["damped_freq_hz"] / fd - 1
+        worst = max(worst, abs(err) / tol)
+        assert abs(err) < tol, (fd, zeta, noise, err, tol)
+        assert out["cycles"] and all("period_s" in c for c in out["cycles"])  # the table stays
+    assert worst < 1.0
+
+
+def test_headline_beats_the_peak_periods_on_the_issues_case():
+    """Issue 15's case, a clean 1.83 Hz decay with 3 % noise: the peak-to-peak periods
+    (the per-cycle table, the seed's method) scatter by ~1 %; the headline f_d is within
+    0.1 % on every seed."""
+    import pandas as pd
+
+    from pipelines.free_response import analyze_free_response
+
+    period_errs = []
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        t, x, _ = _decay(rng, 1.83, 0.02, 0.03, 0.0)
+        out = analyze_free_response(pd.DataFrame({"t_s": t, "accel_v": x}))
+        assert out["damped_freq_hz"] == pytest.approx(1.83, rel=1e-3)
+        periods = [c["period_s"] for c in out["cycles"] if c["period_s"] is not None]
+        period_errs += [abs(1 / (p * 1.83) - 1) for p in periods]
+    assert max(period_errs) > 3e-3  # the per-cycle estimate is the coarse one
