@@ -188,6 +188,7 @@ class LoopClient:
         self._stop = threading.Event()
         self._last_written = 0
         self._block: dict = {}
+        self._shutting_down = False
         hdr[H_ATTACH] += 1
         hdr[H_SERVICE_PID] = os.getpid()
         hdr[H_SERVICE_HB_NS] = time.monotonic_ns()
@@ -291,6 +292,7 @@ class LoopClient:
     def shutdown(self, timeout_s: float = 10.0) -> None:
         """Stop the loop process cleanly (move aborted, amplifier off, driver closed) and
         take its last events. Idempotent."""
+        self._shutting_down = True
         if not self.dead:
             with contextlib.suppress(LsctlError):
                 self.invoke("shutdown", timeout_s=2.0)
@@ -462,7 +464,9 @@ class LoopClient:
     def _watch_loop(self) -> None:
         """Take the loop as gone if its process exited or its heartbeat stopped."""
         if self._hdr[H_LOOP_READY] == 2:
-            return  # shut down cleanly (it may have exited already)
+            if not self._shutting_down:  # ended by someone else (SIGTERM): gone all the same
+                self._lose(f"loop process {self.pid} shut down")
+            return  # asked to shut down: a clean end, whether it exited yet or not
         why = ""
         if self.proc is not None:
             code = self.proc.poll()
