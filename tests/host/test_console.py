@@ -368,7 +368,7 @@ def test_tune_from_the_page_follows_progress_and_shows_the_table(browser, api, s
     _fill(browser, form, "verify_loads_kg", "1.481")
     _fill(browser, form, "distance_m", "0.2")
     _fill(browser, form, "dwell_s", "1.5")
-    for name, want in (("table3", True), ("step_test", False), ("sysid", False)):
+    for name, want in (("table3", True), ("step_test", True), ("sysid", False)):
         box = _css(browser, f"{form} [name={name}]")
         if box.is_selected() != want:
             box.click()
@@ -389,7 +389,7 @@ def test_tune_from_the_page_follows_progress_and_shows_the_table(browser, api, s
     table = _text(browser, "#tune-table")
     assert "1.481" in table and "reduction" in table
     links = [a.text for a in browser.find_elements("css selector", "#tune-result a")]
-    assert "tune.json" in links and len(links) >= 3  # tune.json, the shaper, two runs
+    assert "tune.json" in links and len(links) >= 4  # tune.json, the step's, two moves' runs
     assert api.status()["active"]["shaper"] == "tuned"
     _shot(browser, shots, "08-tune", full=True)
 

@@ -113,12 +113,12 @@ def _wait_job(http: httpx.Client, job_id: str, timeout_s: float) -> dict:
 
 
 def test_tune_job_runs_the_procedure_through_the_rest_api(fresh_stack):
-    """A short tune (Table 3 modes, one verification load) as a job; its lines, table,
-    files and runs; a second job is refused while it runs; a cancelled job ends so."""
+    """A short tune (Table 3 modes, the step test, one verification load) as a job: its
+    lines, table, files and runs; a second job is refused while it runs; a cancelled job
+    ends so."""
     small = {
         "target": "sim1",
-        "measure_modes": False,
-        "step_test": False,
+        "measure_modes": False,  # the seed's Table 3 modes; the open-loop step stays
         "sysid": False,
         "verify_loads_kg": [1.481],
         "distance_m": 0.2,
@@ -152,7 +152,7 @@ def test_tune_job_runs_the_procedure_through_the_rest_api(fresh_stack):
         assert http.get(f"/tune/{job_id}/files/nope.json").status_code == 404
         assert http.get(f"/tune/{job_id}/files/..%2Ftoken").status_code in (404, 422)
         stored = {run["run_id"] for run in http.get("/runs").json()["runs"]}
-        assert len(job["runs"]) == 2 and set(job["runs"]) <= stored
+        assert len(job["runs"]) >= 3 and set(job["runs"]) <= stored  # step, unshaped, shaped
         with HostClient(fresh_stack.base_url, TOKEN) as c:
             assert c.status()["active"]["shaper"] == "tuned"
 

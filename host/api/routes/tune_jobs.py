@@ -133,8 +133,8 @@ async def start_tune(
     jobs.check_idle()
     base_url = self_url(request, services.settings.bind_host, services.settings.port)
     token = services.token
-    probe = TuneConfig(**_config_kwargs(body, jobs.root / "check"))  # ValidationError: 422
-    del probe
+    # TuneConfig checks the options (ValidationError naming the field: 422) before 202.
+    TuneConfig(**_config_kwargs(body, jobs.root / "check"))
 
     def run(job: TuneJob) -> dict[str, Any]:
         cfg = TuneConfig(**_config_kwargs(body, job.out_dir))
