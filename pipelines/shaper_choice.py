@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -183,6 +183,9 @@ class Candidate:
         metric [%].
     two_sided_residual_m, two_sided_reduction_pct : tuple of float
         The same with the largest |tip − final| after arrival [m], [%].
+    robust_worst_pct : float or None
+        Its worst reduction over the loads and the models ``model_tol`` away [%]
+        (None: not evaluated; only candidates meeting the target on the model are).
     """
 
     name: str
@@ -193,6 +196,7 @@ class Candidate:
     reduction_pct: tuple[float, ...] = ()
     two_sided_residual_m: tuple[float, ...] = ()
     two_sided_reduction_pct: tuple[float, ...] = ()
+    robust_worst_pct: float | None = None
 
     @property
     def worst_reduction_pct(self) -> float:
@@ -232,6 +236,7 @@ class Candidate:
                 )
             ],
             "worst_reduction_pct": self.worst_reduction_pct,
+            "robust_worst_pct": self.robust_worst_pct,
         }
 
 
@@ -364,6 +369,8 @@ class ShaperChoice:
     target_reduction_pct : float
     metric : str
         What the target was checked on (:data:`CHOICE_METRICS`).
+    model_tol : float
+        The model error the choice tolerates (see :func:`choose_shaper`) [-].
     move : dict
         ``move_m``, ``velocity_m_s``, ``profile``, ``sample_rate_hz``.
     notes : list of str
@@ -381,6 +388,7 @@ class ShaperChoice:
     reason: str
     target_reduction_pct: float
     metric: str
+    model_tol: float
     move: dict
     notes: list[str] = field(default_factory=list)
 
@@ -394,6 +402,7 @@ class ShaperChoice:
             "reason": self.reason,
             "target_reduction_pct": self.target_reduction_pct,
             "metric": self.metric,
+            "model_tol": self.model_tol,
             "move": dict(self.move),
             "loads": [
                 {
@@ -413,6 +422,29 @@ class ShaperChoice:
             "candidates": [c.as_dict(self.loads_kg) for c in self.candidates],
             "notes": list(self.notes),
         }
+
+
+def _perturbed(params: Mapping[str, float], tol: float) -> list[dict[str, float]]:
+    """The model with its tip frequency (k_t) and its rigid-body one (k_m) ``tol`` off."""
+    out = []
+    for key in ("k_t", "k_m"):
+        for sign in (-1.0, 1.0):
+            out.append({**params, key: float(params[key]) * (1.0 + sign * tol) ** 2})
+    return out
+
+
+def _robust_worst(models, tf, loads, prof, shaper, unshaped, kw, metric) -> float:
+    """Worst reduction [%] of ``shaper`` over ``loads`` and ``models`` (their unshaped
+    residuals given), by ``metric``."""
+    worst = math.inf
+    for model, base in zip(models, unshaped, strict=True):
+        for (r1, r2), (u1, u2) in zip(
+            predict_residuals(model, tf, loads, prof, shaper, **kw), base, strict=True
+        ):
+            seed, two = _reduction(r1, u1), _reduction(r2, u2)
+            value = seed if metric == "seed" else two if metric == "two-sided" else min(seed, two)
+            worst = min(worst, value)
+    return worst
 
 
 def _reduction(shaped: float, unshaped: float) -> float:
@@ -438,6 +470,7 @@ def choose_shaper(
     shaper_name: str = "tuned",
     clamp_v: float | None = None,
     metric: str = "seed",
+    model_tol: float = 0.02,
     simulate: Simulator | None = None,
 ) -> ShaperChoice:
     """The shortest shaper predicted to remove ``target_reduction_pct`` at every load.
@@ -473,6 +506,11 @@ def choose_shaper(
     metric : {"seed", "two-sided", "both"}
         The reduction the target applies to: the seed's one-sided metric, the
         largest |tip − final| after arrival, or the smaller of the two.
+    model_tol : float
+        Relative error of the model's mode frequencies the choice must tolerate [-]:
+        a candidate meeting the target on the model is also predicted with k_t and
+        k_m scaled by (1 ± model_tol)² (tip and rigid-body frequencies ± model_tol),
+        and the shortest that meets it on all of them is chosen (0: the model only).
     simulate : callable, optional
         ``simulate(params, controller, tip_mass_kg, ref_m) -> (2, n) [base, tip]``;
         default the gray-box closed loop
@@ -501,6 +539,8 @@ def choose_shaper(
             f"target_reduction_pct = {target_reduction_pct!r} must be in (0, 100)",
             field="target_reduction_pct",
         )
+    if not (math.isfinite(model_tol) and 0 <= model_tol < 0.5):
+        raise ValidationError(f"model_tol = {model_tol!r} must be in [0, 0.5)", field="model_tol")
     if metric not in CHOICE_METRICS:
         raise ValidationError(
             f"metric {metric!r} is not one of {', '.join(CHOICE_METRICS)}", field="metric"
@@ -559,16 +599,43 @@ def choose_shaper(
     done.sort(key=lambda c: (c.duration_s, -c.worst(metric)))
     good = [c for c in done if c.worst(metric) >= target_reduction_pct]
     on = "" if metric == "seed" else f" ({metric} metric)"
-    if good:
+    robust = None
+    if good and model_tol > 0:
+        models = _perturbed(params, model_tol)
+        base = [predict_residuals(m, tf, loads, prof, None, **kw) for m in models]
+        for i, c in enumerate(done):
+            if c.worst(metric) < target_reduction_pct:
+                continue
+            worst = _robust_worst(models, tf, loads, prof, c.shaper, base, kw, metric)
+            done[i] = c = replace(c, robust_worst_pct=worst)
+            if worst >= target_reduction_pct:
+                robust = c
+                break
+    if robust is not None:
+        chosen = robust
+        reason = (
+            f"{chosen.name} ({1000 * chosen.duration_s:.0f} ms) is the shortest of "
+            f"{len(done)} candidates predicted to remove >= {target_reduction_pct:g} %{on} "
+            f"at every load, and with the mode frequencies {100 * model_tol:g} % off "
+            f"(worst {chosen.robust_worst_pct:.1f} %): {_pct_list(chosen.reduction_pct)} at "
+            f"{' / '.join(f'{m:.3f}' for m in loads)} kg"
+        )
+    elif good:
         shortest = good[0].duration_s
         tied = [c for c in good if c.duration_s <= shortest + _DURATION_TIE_S]
         chosen = max(tied, key=lambda c: c.worst(metric))
+        chosen = next(c for c in done if c.name == chosen.name)
         reason = (
             f"{chosen.name} ({1000 * chosen.duration_s:.0f} ms) is the shortest of "
             f"{len(done)} candidates predicted to remove >= {target_reduction_pct:g} %{on} "
             f"at every load: {_pct_list(chosen.reduction_pct)} at "
             f"{' / '.join(f'{m:.3f}' for m in loads)} kg"
         )
+        if model_tol > 0:
+            reason += (
+                f"; none does with the mode frequencies {100 * model_tol:g} % off "
+                f"(this one: {chosen.robust_worst_pct:.1f} % at its worst)"
+            )
     else:
         chosen = max(done, key=lambda c: (c.worst(metric), -c.duration_s))
         reason = (
@@ -590,6 +657,7 @@ def choose_shaper(
         reason=reason,
         target_reduction_pct=float(target_reduction_pct),
         metric=metric,
+        model_tol=float(model_tol),
         move={
             "move_m": float(move_m),
             "velocity_m_s": float(velocity_m_s),

@@ -110,12 +110,15 @@ def direct_residual_m(params, loads, shaper: ShaperFile | None):
     return [r for r, _, _ in direct_simulation(params, loads, shaper)]
 
 
-def check_choice(choice, loads):
+def check_choice(choice, loads, metric="seed"):
+    """Meets the target on the model and with its frequencies 2 % off; no shorter one does."""
     assert choice.meets_target
-    assert choice.chosen.worst_reduction_pct >= TARGET
+    assert choice.chosen.worst(metric) >= TARGET
+    assert choice.chosen.robust_worst_pct >= TARGET
     assert len(choice.chosen.reduction_pct) == len(loads)
     shorter = [c for c in choice.candidates if c.duration_s < choice.chosen.duration_s - 1e-3]
-    assert all(c.worst_reduction_pct < TARGET for c in shorter)
+    for c in shorter:
+        assert c.worst(metric) < TARGET or c.robust_worst_pct < TARGET, c.name
     assert choice.shaper_file.modes == choice.chosen.shaper.modes
 
 
@@ -224,6 +227,9 @@ def test_refusals():
     with pytest.raises(ValidationError) as err:
         choose_shaper(TABLE2, SEED_PD, SEED_LOADS, target_reduction_pct=100.0)
     assert err.value.field == "target_reduction_pct"
+    with pytest.raises(ValidationError) as err:
+        choose_shaper(TABLE2, SEED_PD, SEED_LOADS, model_tol=-0.1)
+    assert err.value.field == "model_tol"
 
 
 def _sim_stage_truth() -> dict[str, float]:
@@ -246,8 +252,7 @@ def test_gray_box_stage_with_friction_and_back_emf(metric):
     truth = _sim_stage_truth()
     choice = choose_shaper(truth, SEED_PD, SEED_LOADS, measured_modes=SEED_MODES, metric=metric)
     assert any("with coulomb_n" in n for n in choice.notes)
-    assert choice.meets_target
-    assert choice.chosen.worst(metric) >= TARGET
+    check_choice(choice, SEED_LOADS, metric)
     # the friction changes the prediction: not the frictionless loop's numbers
     plain = choose_shaper({k: truth[k] for k in TABLE2}, SEED_PD, SEED_LOADS)
     change = np.array(plain.unshaped_residual_m) / np.array(choice.unshaped_residual_m) - 1
