@@ -225,6 +225,10 @@ def run(
         for seed in range(first_seed, first_seed + n):
             res = run_stage(seed, root, controller=controller, method=method)
             results.append(res)
+            if keep_dir:  # each stage's figures as soon as it is done
+                (root / f"family-{seed}" / "stage.json").write_text(
+                    json.dumps(res, indent=2, default=float), encoding="utf-8"
+                )
             print(
                 f"   seed {seed}: {res.get('outcome')} worst "
                 f"{res.get('worst_reduction_pct', float('nan')):.1f} % trip {res.get('trip')} "
@@ -235,6 +239,34 @@ def run(
             "stages": results}  # fmt: skip
 
 
+def _suffix(args) -> str:
+    suffix = "" if (args.controller, args.method) == ("keep", "seed") else (
+        f"_{args.controller}" + ("" if args.method == "seed" else f"_{args.method}")
+    )  # fmt: skip
+    return suffix + (f"_{args.tag}" if args.tag else "")
+
+
+def _merge(args) -> int:
+    """Stages run by several processes (``--keep-dir``), as one result."""
+    from bench._util import environment
+
+    found = sorted(
+        (json.loads(p.read_text()) for d in args.merge for p in d.glob("family-*/stage.json")),
+        key=lambda r: r["seed"],
+    )
+    result = {"controller": args.controller, "method": args.method,
+              **_summary(found, args.controller), "stages": found}  # fmt: skip
+    suffix = _suffix(args)
+    path = RESULTS_DIR / f"bench_family{suffix}.json"
+    record = {"name": f"bench_family{suffix}", "merged_from": [str(d) for d in args.merge],
+              "environment": environment(), **result}  # fmt: skip
+    RESULTS_DIR.mkdir(exist_ok=True)
+    path.write_text(json.dumps(record, indent=2, default=float) + "\n")
+    print(result["summary"])
+    print(f"({path})")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.bench_family", description=__doc__)
     ap.add_argument("--stages", type=int, default=DEFAULT_STAGES)
@@ -242,7 +274,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--controller", choices=("keep", "design"), default="keep")
     ap.add_argument("--method", choices=("seed", "auto"), default="seed")
     ap.add_argument("--keep-dir", type=Path, default=None, help="keep the stages' files here")
+    ap.add_argument("--tag", default="", help="added to the results file's name")
+    ap.add_argument(
+        "--merge",
+        type=Path,
+        nargs="+",
+        help="instead of running: merge these keep dirs' stage.json files into one result",
+    )
     args = ap.parse_args(argv)
+    if args.merge:
+        return _merge(args)
     from bench._util import environment
 
     t0 = time.perf_counter()
@@ -250,9 +291,7 @@ def main(argv: list[str] | None = None) -> int:
         args.stages, first_seed=args.first_seed, controller=args.controller,
         method=args.method, keep_dir=args.keep_dir,
     )  # fmt: skip
-    suffix = "" if (args.controller, args.method) == ("keep", "seed") else (
-        f"_{args.controller}" + ("" if args.method == "seed" else f"_{args.method}")
-    )  # fmt: skip
+    suffix = _suffix(args)
     RESULTS_DIR.mkdir(exist_ok=True)
     path = RESULTS_DIR / f"bench_family{suffix}.json"
     record = {"name": f"bench_family{suffix}", "elapsed_s": time.perf_counter() - t0,

@@ -248,22 +248,31 @@ def _flexible_modes(
     return [m for m in closed_loop_modes(params, controller).modes if 0.0 < m.zeta < 1.0]
 
 
+def _tip_mode(found: Sequence[Any], k_t: float, m_t: float) -> Any:
+    """The tip's closed-loop mode: the one nearest the base-held √(k_t/m_t)."""
+    f_held = math.sqrt(k_t / m_t) / (2.0 * math.pi)
+    return min(found, key=lambda m: abs(m.freq_hz - f_held))
+
+
 def spring_from_modes(
     mass_damper: dict[str, float],
     step_tip_mass_kg: float,
     modes: Sequence[dict[str, Any]],
     controller: dict[str, Any],
-    iterations: int = 8,
+    iterations: int = 30,
 ) -> dict[str, float]:
-    """The spring that gives the step test's base, closed with ``controller``, the measured
-    closed-loop tip modes.
+    """The spring that gives the step test's base, closed with ``controller``, the first
+    measured closed-loop tip mode.
 
     The free responses measure the tip's mode with the controller holding the
     base: close to the base-held spring–mass √(k_t/m_t), shifted by the loop.
     Starting there, k_t is corrected by the squared ratio of measured to modelled
-    damped frequency (the closed-loop mode nearest the measured one) and b_t by the
-    ratio of the damping ratios, a few times; the loads' estimates are averaged
-    (one spring, several tip masses).
+    damped frequency of the tip's closed-loop mode (the one nearest the base-held
+    √(k_t/m_t); the rigid-body mode may lie nearer the measured one) and b_t by the
+    ratio of the damping ratios, until they agree. The first (unloaded) mode is
+    used: with the heavier loads the tip's mode approaches the rigid-body one and
+    the two mix (on Table 2 with the seed's PD at 2.599 kg both have ζ ≈ 0.17),
+    so which one is the tip's is ambiguous.
 
     Parameters
     ----------
@@ -272,7 +281,7 @@ def spring_from_modes(
     step_tip_mass_kg : float
         The tip mass during the step test [kg] (``m`` includes it).
     modes : sequence of dict
-        Measured ``tip_mass_kg``, ``damped_freq_hz``, ``zeta``.
+        Measured ``tip_mass_kg``, ``damped_freq_hz``, ``zeta``; unloaded first.
     controller : dict
         The controller document the modes were measured with.
 
@@ -286,28 +295,21 @@ def spring_from_modes(
     ctrl = parse_document(controller, expected_kind="controller")
     base = float(mass_damper["m"]) - float(step_tip_mass_kg)
     b, k_m = float(mass_damper["b"]), float(mass_damper["k_m"])
-    k_list, c_list = [], []
-    for mode in modes:
-        m_t, f_d, zeta = float(mode["tip_mass_kg"]), float(mode["damped_freq_hz"]), mode["zeta"]
-        zeta = float(zeta) if zeta is not None and math.isfinite(zeta) else 0.01
-        w_n = 2.0 * math.pi * f_d / math.sqrt(max(1.0 - zeta * zeta, 1e-6))
-        k_t = m_t * w_n * w_n
-        b_t = 2.0 * zeta * math.sqrt(k_t * m_t)
-        for _ in range(iterations):
-            found = _flexible_modes(base, b, k_m, m_t, k_t, b_t, ctrl)
-            if not found:
-                break
-            near = min(found, key=lambda m: abs(m.damped_freq_hz - f_d))
-            k_t *= (f_d / near.damped_freq_hz) ** 2
-            if near.zeta > 0:
-                b_t = max(0.0, b_t * zeta / near.zeta)
-        k_list.append(k_t)
-        c_list.append(b_t)
-    return {
-        "k_t_n_m": float(sum(k_list) / len(k_list)),
-        "b_t_n_s_m": float(sum(c_list) / len(c_list)),
-        "base_kg": base,
-    }
+    mode = modes[0]
+    m_t, f_d, zeta = float(mode["tip_mass_kg"]), float(mode["damped_freq_hz"]), mode["zeta"]
+    zeta = float(zeta) if zeta is not None and math.isfinite(zeta) else 0.01
+    w_n = 2.0 * math.pi * f_d / math.sqrt(max(1.0 - zeta * zeta, 1e-6))
+    k_t = m_t * w_n * w_n
+    b_t = 2.0 * zeta * math.sqrt(k_t * m_t)
+    for _ in range(iterations):
+        found = _flexible_modes(base, b, k_m, m_t, k_t, b_t, ctrl)
+        if not found:
+            break
+        near = _tip_mode(found, k_t, m_t)
+        k_t *= (f_d / near.damped_freq_hz) ** 2
+        if near.zeta > 0:
+            b_t = max(0.0, b_t * zeta / near.zeta)
+    return {"k_t_n_m": float(k_t), "b_t_n_s_m": float(b_t), "base_kg": base}
 
 
 #: Identified parameter -> where the simulator keeps its true value (``sim`` section).
@@ -394,7 +396,8 @@ def check_model_modes(
     """Whether an identified flexible model has the measured closed-loop tip modes.
 
     The model closed with ``controller`` at each free response's tip mass must
-    have an oscillatory mode within ``rel_tol`` of the measured damped frequency;
+    have its tip mode (the one nearest its base-held √(k_t/m_t)) within
+    ``rel_tol`` of the measured damped frequency;
     a fit that does not (a spring rate far off, traded against the masses) is
     not used to predict moves or to choose a shaper.
 
@@ -423,7 +426,7 @@ def check_model_modes(
                          "model_hz": None, "error_pct": None})  # fmt: skip
             ok = False
             continue
-        near = min(found, key=lambda m: abs(m.damped_freq_hz - f_meas))
+        near = _tip_mode(found, float(params["k_t"]), float(mode["tip_mass_kg"]))
         err = 100.0 * (near.damped_freq_hz - f_meas) / f_meas
         ok = ok and abs(err) <= 100.0 * rel_tol
         rows.append({"tip_mass_kg": mode["tip_mass_kg"], "measured_hz": f_meas,
