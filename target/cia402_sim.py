@@ -17,8 +17,10 @@ drive stay in step): the RPDO received since the previous SYNC is applied
 sent, then the stage advances one period with the applied torque. In CST (mode 10)
 the target torque 0x6071 [‰ of the rated torque 0x6076] drives the stage's
 amplifier: 1000 ‰ is 10/3 V, the maximum torque 0x6072 (3000 ‰) is the stage's
-10 V. The tip accelerometer is analog input 1, 0x2205:01 [mV]; the encoder is the
-position actual value 0x6064 [counts of 1 µm]. Quick stop (0x605A = 2) brakes the
+10 V; in CSV (mode 9) the target velocity 0x60FF [counts/s] feeds the drive's own
+proportional velocity loop (200 V per m/s, within the 10 V). The tip accelerometer
+is analog input 1, 0x2205:01 [mV]; the encoder is the position actual value 0x6064
+[counts of 1 µm]. Quick stop (0x605A = 2) brakes the
 stage with the current limit until it is at rest, then switches on disabled.
 
 Faults for tests come in on a control port, one JSON object a line:
@@ -30,6 +32,7 @@ is answered with one JSON line (the status).
 Usage::
 
     python -m target.cia402_sim [--node-id 1] [--port 29536] [--control-port 0] [--plant F]
+                                [--modes cst,csv]
 """
 
 from __future__ import annotations
@@ -66,7 +69,10 @@ V_PER_AI_COUNT = 1e-3
 _STOP_SPEED_M_S = 0.002
 #: Quick stop braking gain [V per m/s] (saturates at the 10 V current limit).
 _BRAKE_V_PER_M_S = 200.0
-_SUPPORTED_MODES = {10: "CYCLIC SYNCHRONOUS TORQUE"}
+#: Mode name -> (0x6060 code, 0x6502 bit).
+MODES = {"csv": (9, 0x0100), "cst": (10, 0x0200)}
+#: CSV: the drive's velocity loop gain [V per m/s] (saturates at the 10 V current limit).
+_VELOCITY_V_PER_M_S = 200.0
 _SYNC = 0x080
 #: The PDO communication and mapping objects (RPDO 1-4, TPDO 1-4).
 _PDO_CONFIG = frozenset(
@@ -129,12 +135,20 @@ class DriveEmulator:
         host: str = "127.0.0.1",
         port: int = 0,
         channel: str = "can0",
+        modes: Sequence[str] = ("cst", "csv"),
     ) -> None:
         import canopen
 
         if not (isinstance(node_id, int) and 1 <= node_id <= 127):
             raise ValidationError(f"node_id = {node_id!r} must be 1-127", field="node_id")
         self.node_id = node_id
+        unknown = [m for m in modes if m not in MODES]
+        if unknown or not modes:
+            raise ValidationError(
+                f"modes {list(modes)}: each one of {', '.join(MODES)}", field="modes"
+            )
+        self.modes = {MODES[m][0] for m in modes}
+        self._mode_bits = sum(MODES[m][1] for m in set(modes))
         self.plant_file = plant or default_plant()
         self.sim = SimPlant(self.plant_file, 1000.0)
         self.drive = st.Drive402()
@@ -156,6 +170,7 @@ class DriveEmulator:
         self._sync_count = 0
         self._tpdo_stopped = False
         self._target = 0  # target torque [‰] applied
+        self._target_velocity = 0  # target velocity [counts/s] applied (CSV)
         self._brake = False
         self.stats = {"syncs": 0, "tpdos": 0, "rpdos": 0, "syncs_without_rpdo": 0, "emcy": 0}
         self.drive.power_up()
@@ -207,6 +222,8 @@ class DriveEmulator:
             return self.drive.error_code
         if index == 0x1001:
             return 0x01 if self.drive.state in (st.FAULT, st.FAULT_REACTION_ACTIVE) else 0
+        if index == 0x6502:
+            return self._mode_bits
         if index == 0x606C:
             return round(self.sim.base_velocity_m_s / M_PER_COUNT)
         if index == 0x6077:
@@ -224,7 +241,7 @@ class DriveEmulator:
             self._command(cw)
         elif index == 0x6060:
             (mode,) = struct.unpack("<b", data)
-            if mode not in _SUPPORTED_MODES:
+            if mode not in self.modes:
                 raise SdoAbortedError(0x06090030)  # value range of parameter exceeded
             self.mode = mode
         elif index == 0x605A:
@@ -298,6 +315,8 @@ class DriveEmulator:
                 self._command(value)
             elif index == 0x6071:
                 self._target = value
+            elif index == 0x60FF:
+                self._target_velocity = value
 
     def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if self.node.nmt.state == "OPERATIONAL" and self._maps_dirty:
@@ -340,6 +359,9 @@ class DriveEmulator:
             max_pm = self._stored(0x6072, None)
             t = max(-max_pm, min(max_pm, self._target))
             return t / 1000.0 * RATED_V
+        if d.follows_target and self.mode == 9:  # the drive's own velocity loop
+            v_err = self._target_velocity * M_PER_COUNT - self.sim.base_velocity_m_s
+            return max(-10.0, min(10.0, _VELOCITY_V_PER_M_S * v_err))
         if d.state == st.QUICK_STOP_ACTIVE:
             u = -_BRAKE_V_PER_M_S * self.sim.base_velocity_m_s
             return max(-10.0, min(10.0, u))
@@ -424,6 +446,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--channel", default="can0", help="bus name clients open, default can0")
     p.add_argument("--control-port", type=int, default=0, help="fault-injection port (0: free)")
     p.add_argument("--plant", type=Path, help="plant YAML (default: the embedded sim stage)")
+    p.add_argument("--modes", default="cst,csv", help="supported modes (0x6502), default cst,csv")
     return p.parse_args(argv)
 
 
@@ -435,7 +458,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.plant is not None:
             plant = load_document(args.plant.read_text(), expected_kind="plant")
         emulator = DriveEmulator(
-            args.node_id, plant, host=args.host, port=args.port, channel=args.channel
+            args.node_id,
+            plant,
+            host=args.host,
+            port=args.port,
+            channel=args.channel,
+            modes=[m.strip() for m in args.modes.split(",") if m.strip()],
         )
     except (OSError, LsctlError) as err:
         print(f"cia402_sim: {err}", file=sys.stderr)

@@ -96,7 +96,9 @@ def _socketcand_bus(**kwargs: Any):
                 self.closed_by_server = True
                 return None, False
             if msg is None:
-                sock = self._SocketCanDaemonBus__socket
+                sock = getattr(self, "_SocketCanDaemonBus__socket", None)  # python-can 4.6
+                if sock is None:
+                    return msg, filtered
                 try:
                     readable, _, _ = select.select([sock], [], [], 0)
                     eof = bool(readable) and sock.recv(1, socket.MSG_PEEK) == b""

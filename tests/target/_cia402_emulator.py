@@ -21,9 +21,10 @@ ROOT = Path(__file__).parents[2]
 class Emulator:
     """A running emulator: its ports, fault injection and status, stop/kill."""
 
-    def __init__(self, node_id: int = 1) -> None:
+    def __init__(self, node_id: int = 1, modes: str = "cst,csv") -> None:
+        args = ["--port", "0", "--node-id", str(node_id), "--modes", modes]
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "target.cia402_sim", "--port", "0", "--node-id", str(node_id)],
+            [sys.executable, "-m", "target.cia402_sim", *args],
             cwd=ROOT,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,

@@ -251,12 +251,36 @@ def test_no_drive_at_the_node_id_times_out_naming_it(emulator):
     assert not drv.is_open
 
 
-def test_unsupported_mode_is_refused_by_the_drive(emulator):
-    drv = get_driver("cia402", **emulator.options(mode="csv"))
-    with pytest.raises(ValidationError, match=r"driver_options\.mode = csv") as info:
-        drv.open(1000.0)
-    assert info.value.field == "driver_options.mode"
-    drv.close()
+def test_csv_mode_follows_a_velocity_target(emulator):
+    # 0.1 m/s per volt: 1e5 counts/s per V of 1 µm counts
+    with _open(emulator, mode="csv", target_per_v=1e5, target_limit=10**6) as drv:
+        assert emulator.status()["mode"] == 9
+        drv.enable()
+        x0 = drv.read().base_m
+        for _ in range(1000):
+            assert drv.read().ok, drv.sensors.reason
+            drv.write(2.0)  # 0.2 m/s
+        x1 = drv.read().base_m
+        for _ in range(500):
+            drv.read()
+            drv.write(2.0)
+        # after the velocity loop's transient (a few 10 ms) the stage runs at 0.2 m/s:
+        # 0.5 s more is 0.1 m (± the friction's steady-state velocity error)
+        assert drv.read().base_m - x1 == pytest.approx(0.1, rel=0.1)
+        assert x1 > x0
+
+
+def test_unsupported_mode_is_refused_by_the_drive():
+    emu = Emulator(modes="cst")  # a drive whose 0x6502 lists CST only
+    try:
+        drv = get_driver("cia402", **emu.options(mode="csv"))
+        with pytest.raises(ValidationError, match=r"driver_options\.mode = csv") as info:
+            drv.open(1000.0)
+        assert info.value.field == "driver_options.mode"
+        assert "0x6502 = 0x00000200" in str(info.value)
+        drv.close()
+    finally:
+        emu.stop()
 
 
 def test_bad_target_config_fails_before_any_bus_traffic(fresh_emulator, tmp_path):
