@@ -407,3 +407,21 @@ def test_the_console_fits_a_tablet(browser, shots):
     errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
     # The only failed requests are the ones the tests provoked on purpose (the host's 4xx).
     assert all(" 4" in e["message"] for e in errors), errors
+
+
+def test_offline_target_and_unreachable_host_are_shown(browser, cstack, shots):
+    """Last of the module: it kills the target, then the host."""
+    _set_token(browser)
+    cstack.kill("target")
+    _wait(browser, lambda d: _card(d, "state") == "OFFLINE", timeout_s=20, what="OFFLINE")
+    last_seen = _card(browser, "last-seen")
+    assert last_seen.count(":") == 2, last_seen  # a wall-clock time, HH:MM:SS
+    move = _css(browser, "#move-btn")
+    _wait(browser, lambda d: not move.is_enabled(), what="move disabled")
+    assert "offline" in move.get_attribute("title")
+    assert _css(browser, "#estop-btn").is_enabled()
+    _shot(browser, shots, "10-offline")
+    cstack.kill("host")
+    _wait(browser, lambda d: _css(d, "#conn").is_displayed(), timeout_s=20, what="the banner")
+    assert "host not reachable" in _text(browser, "#conn")
+    assert "host not reachable" in _text(browser, "#messages")
