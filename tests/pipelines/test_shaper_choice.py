@@ -192,12 +192,21 @@ def test_tip_mode_near_the_rigid_body_mode():
     check_choice(choice, loads)
     freqs = [m.freq_hz for lm in choice.modes for m in (lm.tip, *lm.rigid)]
     assert max(freqs) / min(freqs) < 1.8  # the case the issue describes: modes close
-    shorter = [c for c in choice.candidates if c.duration_s < choice.chosen.duration_s - 1e-3]
+    # the two next-shorter candidates the model rules out, checked independently (the
+    # clamped direct simulation; its residuals agree to micrometres, see above, so the
+    # reductions to well under 0.1 point)
+    limit = SEED_PD.output_limit_v
+    shorter = [
+        c
+        for c in choice.candidates
+        if c.duration_s < choice.chosen.duration_s - 1e-3 and c.worst_reduction_pct < TARGET
+    ]
     assert shorter
-    for cand in shorter[-2:]:  # the two next-shorter ones, checked independently
-        unshaped = direct_residual_m(params, loads, None)
-        shaped = direct_residual_m(params, loads, cand.shaper)
+    unshaped = [r for r, _, _ in direct_simulation(params, loads, None, limit)]
+    for cand in shorter[-2:]:
+        shaped = [r for r, _, _ in direct_simulation(params, loads, cand.shaper, limit)]
         worst = min(100 * (1 - s / u) for s, u in zip(shaped, unshaped, strict=True))
+        assert worst == pytest.approx(cand.worst_reduction_pct, abs=0.1)
         assert worst < TARGET
 
 
