@@ -285,3 +285,48 @@ def test_stages_drawn_from_the_issues_ranges(seed, tmp_path):
         assert abs(errors[k]) < tol, (k, res.params[k], true[k])
     assert res.fit["nrmse"] < 0.002
     assert not res.fit["bounds_hit"].keys() & {"m_b", "b_b", "k_t", "k_m"}
+
+
+# --------------------------------------------------------------------------- REST
+
+
+def test_rest_sysid_on_a_run_the_host_stored(tmp_path):
+    """``POST /sysid`` on a real stack (``python -m target`` with the simulated stage
+    on the virtual clock, ``python -m host`` under uvicorn, Zenoh on loopback): one
+    unshaped 1 m ramp at a 2.019 kg tip, identified by run id; an empty interval in
+    ``bounds`` is a 422 naming the parameter."""
+    import httpx
+
+    from host.client import HostClient
+    from host.stack import LocalStack, StackConfig
+
+    token = "test-token-0123456789"
+    stack = LocalStack(StackConfig(data_dir=tmp_path, token=token, virtual_clock=True))
+    try:
+        stack.start(timeout_s=90.0)
+        with HostClient(stack.base_url, token, timeout_s=60.0) as client:
+            pos = client.status()["position_m"]
+            started = client.start_move(
+                pos + 1.0, velocity_m_s=1.0, dwell_s=2.0, tip_mass_kg=2.019, shaper=None,
+                tag="sysid",
+            )  # fmt: skip
+            rec = client.wait_move(started["id"], timeout_s=300.0)
+            assert rec["state"] == "done", rec
+        auth = {"Authorization": f"Bearer {token}"}
+        body = {"runs": [rec["run_id"]], "model": "flexible-nl", "bounds": {"m_b": [1, 100]}}
+        reply = httpx.post(f"{stack.base_url}/sysid", json=body, headers=auth, timeout=300.0)
+        assert reply.status_code == 200, reply.text
+        data = reply.json()
+        assert data["model"] == "flexible-nl"
+        assert data["per_run"][0]["run_id"] == rec["run_id"]
+        assert data["per_run"][0]["m_t"] == 2.019  # from the run's metadata
+        assert data["controller_source"] == "run metadata"
+        assert data["fit"]["bounds"]["m_b"] == [1.0, 100.0]
+        assert data["fit"]["nrmse"] < 0.002
+        bad = dict(body, bounds={"b_b": [50, 50]})
+        reply = httpx.post(f"{stack.base_url}/sysid", json=bad, headers=auth, timeout=60.0)
+        assert reply.status_code == 422
+        assert reply.json()["detail"]["field"] == "bounds.b_b"
+        assert httpx.post(f"{stack.base_url}/sysid", json=body, timeout=60.0).status_code == 401
+    finally:
+        stack.stop()
