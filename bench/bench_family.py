@@ -158,7 +158,11 @@ def _tune(client, stage, work: Path, controller: str, method: str, lines: list, 
         out["outcome"] = "error"
         out["reason"] = f"{type(err).__name__}: {err}"
         out["traceback"] = traceback.format_exc()
-    return result, client.status()
+    try:
+        status = client.status()
+    except LsctlError as err:  # a starved machine: the target's status lapsed
+        status = {"state": "unknown", "fault": None, "status_error": err.message}
+    return result, status
 
 
 def _summary(stages: list[dict[str, Any]], controller: str) -> dict[str, Any]:

@@ -361,6 +361,8 @@ def tune(client: HostClient, cfg: TuneConfig, progress: Progress = print) -> Tun
     )
 
     preliminary = steps.step_test(s, guard) if cfg.step_test else None
+    if not guard.models:  # no step test (or its fit failed): the plant file's model
+        guard.models = [steps.plant_file_model()]
     controller_info: dict[str, Any] = {"mode": cfg.controller_mode, "name": controller["name"]}
     if cfg.controller_mode == "design":
         controller, controller_info = steps.design_and_deploy(s, guard, preliminary)

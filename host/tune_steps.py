@@ -34,6 +34,7 @@ __all__ = [
     "identify",
     "load_results",
     "measure_modes",
+    "plant_file_model",
     "step_test",
     "verify",
 ]
@@ -66,6 +67,15 @@ def _prior_model(s: TuneSession) -> tuple[StageModel, dict[str, float]]:
         source=f"the plant file's model (Table 2, force per volt x{PRIOR_FORCE_FACTOR:g})",
     )
     return model, params
+
+
+def plant_file_model() -> StageModel:
+    """The plant file's rigid model as it stands (Table 2 on a new stage): what moves are
+    predicted on when there is no step test."""
+    from host.deploy import SEED_PLANT
+
+    p = SEED_PLANT.params
+    return StageModel(p["m_b"], p["b_b"], p["k_m"], source="the plant file's model (Table 2)")
 
 
 # --------------------------------------------------------------------------- step test
