@@ -107,6 +107,31 @@ def test_flexible_with_tip_mass_fixed_recovers_table2(ramp_run):
 
 
 @pytest.mark.slow
+def test_default_bounds_are_wide_and_the_box_is_a_preset(ramp_run):
+    """The appendix's box is a preset; the default bounds (physical, on the tip mass's
+    scale) leave Table 2 inside, so nothing ends at a bound."""
+    t, ref, y = ramp_run
+    res = identify_flexible(t, ref, y, fix={"m_t": 1.5}, bounds_preset="default")
+    assert res.fit["at_bounds"] == []
+    assert res.fit["sources"]["m_t"] == "fixed" and res.fit["sources"]["k_t"] == "ramp"
+    for k, v in TABLE2.items():
+        assert res.params[k] == pytest.approx(v, rel=0.05), k
+    lo, hi = res.fit["bounds"]["k_t"]  # 0.3-30 Hz with the base held, at m_t 1.5 kg
+    assert lo == pytest.approx(1.5 * (2 * np.pi * 0.3) ** 2)
+    assert hi == pytest.approx(1.5 * (2 * np.pi * 30.0) ** 2)
+
+
+def test_bounds_errors_name_the_parameter(ramp_run):
+    t, ref, y = ramp_run
+    with pytest.raises(ValidationError, match=r"bounds\.k_t = \[400, 300\] is empty") as err:
+        identify_flexible(t, ref, y, bounds={"k_t": (400.0, 300.0)})
+    assert err.value.field == "bounds.k_t"
+    with pytest.raises(ValidationError, match="unknown bounds parameter 'kt'"):
+        identify_flexible(t, ref, y, bounds={"kt": (1.0, 2.0)})
+    with pytest.raises(ValidationError, match="bounds preset 'wide'"):
+        identify_flexible(t, ref, y, bounds_preset="wide")
+
+
 def test_confidence_intervals_cover_the_truth_about_95_percent(ramp_run):
     # Monte Carlo over 20 noise draws: the Jacobian intervals should cover the true
     # Table 2 values ~95 % of the time (b_b's bound widened so no bound is active)
