@@ -304,7 +304,7 @@ def identify_flexible(
     SysIdResult
         ``fit.at_bounds`` names each parameter that ended at a bound and the
         bound (``"b_b at its upper bound 45"``), ``fit.bounds_hit`` maps it to
-        ``"lower"``/``"upper"``, ``fit.sources`` says ``"ramp"`` or ``"fixed"``.
+        ``"lower"``/``"upper"``, ``fit.sources`` says ``"ramps"`` (fitted) or ``"fixed"``.
     """
     rate, s, filled = _check_rate_and_series(t_s, {"ref_m": ref_m, "base_m": base_m})
     ctrl = _controller_at(controller, rate)
@@ -393,7 +393,7 @@ def identify_flexible(
     def modes_fn(p: PlantParams) -> list[dict]:
         return [m.as_dict() for m in _closed_loop_modes(p, ctrl, rate)]
 
-    fit["sources"] = {k: ("fixed" if k in fix else "ramp") for k in FLEXIBLE_KEYS}
+    fit["sources"] = {k: ("fixed" if k in fix else "ramps") for k in FLEXIBLE_KEYS}
     if clamp_v is not None:
         fit["clamp_v"] = float(clamp_v)
     result = finish_result(prob, full, fit, free, J, s2, modes_fn)

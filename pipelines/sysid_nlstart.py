@@ -66,7 +66,7 @@ def rigid_start(runs: Sequence) -> dict[str, float]:
     rows, rhs, sat_rows = [], [], []
     for run in runs:
         fs = float(run.rate_hz)
-        win = max(7, int(round(_WINDOW_S * fs)) | 1)
+        win = max(7, round(_WINDOW_S * fs) | 1)
         y = np.asarray(run.base_m, dtype=float)
         if y.size < 3 * win:
             continue

@@ -113,7 +113,7 @@ def test_default_bounds_are_wide_and_the_box_is_a_preset(ramp_run):
     t, ref, y = ramp_run
     res = identify_flexible(t, ref, y, fix={"m_t": 1.5}, bounds_preset="default")
     assert res.fit["at_bounds"] == []
-    assert res.fit["sources"]["m_t"] == "fixed" and res.fit["sources"]["k_t"] == "ramp"
+    assert res.fit["sources"]["m_t"] == "fixed" and res.fit["sources"]["k_t"] == "ramps"
     for k, v in TABLE2.items():
         assert res.params[k] == pytest.approx(v, rel=0.05), k
     lo, hi = res.fit["bounds"]["k_t"]  # 0.3-30 Hz with the base held, at m_t 1.5 kg
