@@ -29,6 +29,7 @@ import numpy as np
 import orjson
 
 from common.errors import LsctlError, ValidationError, error_from_dict
+from common.strict_json import strict_json
 
 __all__ = [
     "BATCH_MAGIC",
@@ -295,17 +296,7 @@ def encode_json_lenient(obj: Any) -> bytes:
     try:
         return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS)
     except TypeError:  # a type orjson does not know (e.g. a tuple key): the slow path
-        return json.dumps(_finite_or_none(obj), separators=(",", ":"), default=str).encode()
-
-
-def _finite_or_none(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if obj - obj == 0.0 else None
-    if isinstance(obj, dict):
-        return {k: _finite_or_none(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite_or_none(v) for v in obj]
-    return obj
+        return json.dumps(strict_json(obj), separators=(",", ":")).encode()
 
 
 def decode_json(payload: bytes | bytearray | memoryview | str) -> Any:

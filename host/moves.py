@@ -32,7 +32,6 @@ import asyncio
 import collections
 import json
 import logging
-import math
 import os
 import secrets
 import time
@@ -42,6 +41,7 @@ from typing import Any
 
 from common.errors import LsctlError, LsctlTimeoutError, NotFoundError, StateError
 from common.schemas import MoveCommand, MoveRequest
+from common.strict_json import strict_json
 from host.deploy import deploy, known_limits
 from host.registry import Registry
 from host.runstore import RunStore
@@ -99,23 +99,7 @@ def compute_metrics(path: str) -> dict[str, Any]:
 
     loaded = load_run(path)  # (samples, metadata[, events])
     df, meta = loaded[0], loaded[1]
-    return _jsonable(move_metrics(df, meta))
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, bool) or obj is None or isinstance(obj, str):
-        return obj
-    try:
-        value = float(obj)
-    except (TypeError, ValueError):
-        return str(obj)
-    if isinstance(obj, int) or (hasattr(obj, "dtype") and obj.dtype.kind in "iu"):
-        return int(obj)
-    return value if math.isfinite(value) else None
+    return strict_json(move_metrics(df, meta))
 
 
 class MoveTracker:

@@ -30,6 +30,7 @@ from common.controllers import DiscreteTF
 from common.errors import ValidationError
 from common.models import FlexibleParams, params_from_plant
 from common.schemas import ControllerFile, PlantFile, ShaperFile, load_document
+from common.strict_json import strict_json
 from pipelines import plots
 from pipelines.calibration import tip_position_from_accel
 from pipelines.filters import lowpass, sample_rate_from_time
@@ -447,18 +448,5 @@ def write_report(
         "png": [str(p) for p, _ in images],
     }
     summary["elapsed_s"] = time.perf_counter() - start
-    json_path.write_text(json.dumps(_jsonable(summary), indent=1, allow_nan=False), "utf-8")
+    json_path.write_text(json.dumps(strict_json(summary), indent=1, allow_nan=False), "utf-8")
     return summary
-
-
-def _jsonable(obj):
-    """NaN/inf to None, tuples to lists, numpy scalars to Python (strict JSON)."""
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj

@@ -43,6 +43,7 @@ from mcap.writer import CompressionType, Writer
 from common import runformat as rf
 from common import sample_pb
 from common.errors import ValidationError
+from common.strict_json import strict_json
 from common.wire import SAMPLE_DTYPE, SAMPLE_FIELDS, encode_batch, validate_run_id
 from target import mcap_chunks
 
@@ -251,7 +252,7 @@ class Recorder:
             raise ValidationError(f"event t_s = {t_s!r} must be a finite number", field="t_s")
         # Values are never refused: NaN/Inf become null, unknown objects their str().
         data = json.dumps(
-            _finite_json(event), separators=(",", ":"), allow_nan=False, default=str
+            strict_json(event), separators=(",", ":"), allow_nan=False, default=str
         ).encode()
         self._put(("event", float(t_s), data))
 
@@ -626,19 +627,6 @@ def _as_metadata(metadata: dict[str, Any]) -> dict[str, str]:
                 field=f"metadata.{key}",
             )
     return out
-
-
-def _finite_json(obj: Any) -> Any:
-    """``obj`` with non-finite floats replaced by None (JSON has no NaN)."""
-    if isinstance(obj, float):
-        return obj if np.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {str(k): _finite_json(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite_json(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return _finite_json(obj.item())
-    return obj
 
 
 def _log_times_ns(run: _Run, t_s: np.ndarray) -> np.ndarray:

@@ -7,12 +7,12 @@ Heavy imports (pandas, scipy, matplotlib) happen inside the commands.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from common.strict_json import strict_json
 from host.cli.common_opts import echo_json, run_cli
 
 __all__ = ["analyze_app", "register"]
@@ -22,19 +22,6 @@ analyze_app = typer.Typer(help="Analyse recorded runs (MCAP, CSV, Parquet).", no
 
 RunArg = Annotated[Path, typer.Argument(help="Run file: .mcap, .csv or .parquet.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object.")]
-
-
-def _clean(obj):
-    """Strict JSON: NaN/inf become null, tuples lists."""
-    if isinstance(obj, dict):
-        return {str(k): _clean(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_clean(v) for v in obj]
-    if hasattr(obj, "item") and not isinstance(obj, str | bytes):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def _num(value, fmt: str = ".4g") -> str:
@@ -66,7 +53,7 @@ def decrement_cmd(
 
     result = run_cli(go)
     if as_json:
-        echo_json(_clean(result))
+        echo_json(strict_json(result))
         return
     typer.echo(
         f"{run.name} ({result['column']}, low-pass {cutoff_hz:g} Hz): f_d "
@@ -125,7 +112,7 @@ def freqresp_cmd(
 
     fr, modes = run_cli(go)
     if as_json:
-        echo_json(_clean({**fr.to_dict(f_max_hz=f_max_hz), "modes": modes}))
+        echo_json(strict_json({**fr.to_dict(f_max_hz=f_max_hz), "modes": modes}))
         return
     typer.echo(
         f"{run.name}: H1 from {fr.input} to {', '.join(fr.h)}; "
@@ -192,7 +179,7 @@ def design_shaper_cmd(
     measured, design, seq = run_cli(go)
     if as_json:
         echo_json(
-            _clean(
+            strict_json(
                 {
                     **seq.to_dict(),
                     "shaper": design.shaper.model_dump(mode="json", exclude_defaults=True),
@@ -244,7 +231,7 @@ def report_cmd(
 
     summary = run_cli(go)
     if as_json:
-        echo_json(_clean(summary))
+        echo_json(strict_json(summary))
         return
     m = summary["run"]["metrics"]
     b = (summary["baseline"] or {}).get("metrics")
