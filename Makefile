@@ -17,8 +17,10 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/lsctl demo
 
+# Two workers (CI has 2 cores); tests/conftest.py groups the tests (real-time ones on one
+# worker, one after another; the rest by module) and queues the slowest groups first.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --no-loadscope-reorder
 
 bench: $(STAMP)
 	$(BIN)/python -m bench

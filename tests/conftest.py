@@ -1,0 +1,61 @@
+"""How the suite is split across pytest-xdist workers (``make test``: ``-n 2 --dist loadgroup``).
+
+Every test gets an ``xdist_group``: a worker runs a group whole, in order.
+
+- ``realtime``: the tests whose assertions read the wall clock of a real-time (1 kHz)
+  target: fault-trip latencies, lateness percentiles, "answered within 1 s". They run
+  one after another on one worker, never beside each other, so two of them never
+  compete for the same core.
+- Any other test is grouped with its module, so a module-scoped fixture (a target +
+  host stack, a recorded run, a dask cluster) is built once, on one worker.
+
+Groups are queued slowest first (``SLOW_FIRST``, from ``--durations``) so that a long
+module does not start last and leave the other worker idle; ``make test`` passes
+``--no-loadscope-reorder`` so this order, not the count of tests, is the queue. Without
+xdist (``pytest -q``, ``-p no:xdist``) nothing here changes the order.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+#: Files whose tests assert on wall-clock timing of a real-time target.
+REALTIME = (
+    "tests/reliability/",
+    "tests/target/test_loop_clock.py",
+    "tests/target/test_cmd_fuzz.py",
+    "tests/target/test_zenoh_io.py",
+    "tests/target/test_shm.py",
+    "tests/target/test_cia402.py",
+    "tests/host/test_zenoh_client.py",
+    "tests/host/test_fleet.py",
+    "tests/host/test_telemetry_stream.py",
+    "tests/host/test_faults.py",
+)
+
+#: Groups that take longest, longest first (a full run's ``--durations``, on 2 cores).
+SLOW_FIRST = (
+    "realtime",
+    "tests/host/test_schemathesis.py",
+    "tests/pipelines/test_scheduler.py",
+    "tests/pipelines/test_dask.py",
+    "tests/host/test_demo.py",
+    "tests/security/test_auth.py",
+)
+
+
+def _group(nodeid: str) -> str:
+    path = nodeid.split("::", 1)[0]
+    if any(path.startswith(p) for p in REALTIME):
+        return "realtime"
+    return path
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if not config.pluginmanager.hasplugin("xdist") or config.getoption("dist", "no") == "no":
+        return
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(_group(item.nodeid)))
+    # stable: the tests of one group keep their order (module fixtures stay contiguous)
+    items.sort(key=lambda item: rank.get(_group(item.nodeid), len(rank)))
