@@ -142,7 +142,9 @@ def test_wildcard_probe_runs_nothing_and_gets_one_error_per_queryable(sim_target
             for consolidation in (None, zenoh.ConsolidationMode.NONE):
                 kw = {} if consolidation is None else {"consolidation": consolidation}
                 replies, total_s, _tail = timed_get(client.session, key, payload, **kw)
-                assert total_s < COMPLETE_S, (key, total_s)
+                # ended, not timed out (the 0.5 s bound is the refusal test's; 78 queries
+                # here on a machine shared with other test runs took up to 0.9 s once)
+                assert total_s < 5.0, (key, total_s)
                 assert len(replies) == len(reached), (key, reached, replies)
                 keys = [r[1] for r in replies]
                 for _t, reply_key, encoding, body in replies:
