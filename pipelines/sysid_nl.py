@@ -9,7 +9,9 @@ known clamp and the run's controller in the loop.
 
 It is fitted jointly over several closed-loop runs (ramps at different tip
 masses): the eight parameters ``m_b, b_b, b_t, k_t, k_m, coulomb_n,
-viscous_quadratic_n_s2_m2, no_load_speed_m_s`` are shared, each run's tip mass
+viscous_quadratic_n_s2_m2, no_load_speed_m_s`` and, by default, the break-away
+force ``stiction_n`` (the base stays stopped below it; with it the errors on the
+default stage halve) are shared, each run's tip mass
 is known (weighed), and each run's initial tip state (deflection [m] and
 velocity [m/s] relative to the base) is estimated. The objective is the sum over
 runs of the squared base-position errors, minimised by bounded trust-region
@@ -601,7 +603,7 @@ def _result(prob: _Problem, runs, x, res, merged, fix, sources, t0, keys) -> Sys
         "fit_time_s": time.perf_counter() - t0,
     }
     notes = [
-        "gray-box eq. (3) + Coulomb + c_q v|v| + back-EMF line, the run's clamp and "
+        "gray-box eq. (3) + Coulomb and break-away + c_q v|v| + back-EMF line, the run's clamp and "
         f"controller in the loop; {len(runs)} run(s), tip masses "
         + ", ".join(f"{r.m_t:g}" for r in runs)
         + " kg known"
