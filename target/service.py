@@ -538,10 +538,10 @@ class TargetService:
             raise validation_error(err, "sim fault") from err
         driver = self.loop.driver
         # Between two ticks, on the loop's thread, as any command.
-        if self._remote:
-            driver.inject_fault(cmd.kind, counts=cmd.counts)
-        else:
-            self.loop.call(lambda: driver.inject_fault(cmd.kind, counts=cmd.counts))
+        if self._remote:  # the loop process answers with its time at the injection
+            t_s = driver.inject_fault(cmd.kind, counts=cmd.counts)["t_s"]
+            return {"injected": cmd.kind, "counts": cmd.counts, "t_s": t_s}
+        self.loop.call(lambda: driver.inject_fault(cmd.kind, counts=cmd.counts))
         return {"injected": cmd.kind, "counts": cmd.counts, "t_s": self.loop.status().get("t_s")}
 
     def _cmd_ack(self, data: dict) -> dict:

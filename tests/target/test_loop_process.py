@@ -195,7 +195,7 @@ _SERVICE = textwrap.dedent(
 
 
 def test_service_killed_the_loop_faults_host_lost_and_a_new_service_reattaches(start, tmp_path):
-    cfg = _cfg(tmp_path, host_lost_s=0.3)
+    cfg = _cfg(tmp_path, host_lost_s=1.0)
     svc = subprocess.Popen(
         [sys.executable, "-c", _SERVICE, cfg.model_dump_json()], cwd=REPO,
         stdout=subprocess.PIPE, text=True,
