@@ -575,6 +575,9 @@ class Cia402Driver(Driver):
         dead = self._dead()
         if dead:
             raise StateError(f"cia402 driver: cannot enable: {dead}", field="driver_options")
+        # TPDOs still on their way (sampled before now, maybe with the fault bit) must
+        # not be taken for answers to the SYNCs after the resync below
+        self.wait_tpdo(self.options.tpdo_wait_s)
         self._walk_to_operation_enabled()
         self._cw = _CW_ENABLE_OPERATION
         self._stopping = 0

@@ -28,8 +28,9 @@ from tests.target._cia402_emulator import ROOT, Emulator
 from tests.target.test_drivers import DriverContract
 
 #: A wall-clock wait for each TPDO generous enough for a loaded 2-core machine
-#: (the round trip is ~0.2 ms on an idle one); lockstep, so it costs nothing when met.
-_WAIT_S = 0.05
+#: (the round trip is ~0.1 ms median, tens of ms at worst at a load of 30 on 2 cores);
+#: lockstep, so it costs nothing when met.
+_WAIT_S = 0.3
 
 
 @pytest.fixture(scope="module")
@@ -157,7 +158,7 @@ def test_statusword_fault_reads_the_error_code(emulator):
 
 
 def test_tpdos_stopped_is_an_io_timeout_and_the_drive_ends_disabled(emulator):
-    with _open(emulator, io_timeout_ticks=3, tpdo_wait_s=0.002) as drv:
+    with _open(emulator, io_timeout_ticks=3, tpdo_wait_s=0.1) as drv:
         drv.enable()
         for _ in range(5):
             assert drv.read().ok
@@ -166,7 +167,7 @@ def test_tpdos_stopped_is_an_io_timeout_and_the_drive_ends_disabled(emulator):
         try:
             reason = _run_until_fault(drv, u_v=2.0)
             assert reason.startswith("io timeout: no TPDO from node 1") and "3 ticks" in reason
-            assert drv.stats()["missed_tpdos"] == 3
+            assert drv.stats()["missed_tpdos"] >= 3  # (one more if one was late before)
             drv.disable()
             # moving: quick stop brakes over the next periods, then switches on disabled
             for _ in range(600):

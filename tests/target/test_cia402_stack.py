@@ -191,7 +191,8 @@ def test_each_drive_fault_leaves_the_drive_disabled_and_the_run_readable(tmp_pat
                         assert drive["state"] == "SWITCH ON DISABLED"  # quick stop, then 12
                         emulator.command(cmd="resume")
                     c.reset()  # the loop enables the driver: fault reset (15), 2, 3, 4
-                    assert c.status()["state"] == "ACTIVE"
+                    st = c.status()
+                    assert st["state"] == "ACTIVE", (name, st.get("fault"))
                     assert emulator.status()["state"] == "OPERATION ENABLED"
         finally:
             stack.kill("target", signal.SIGKILL)
