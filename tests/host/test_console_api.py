@@ -129,6 +129,8 @@ def test_tune_job_runs_the_procedure_through_the_rest_api(fresh_stack):
         assert r.status_code == 422 and r.json()["detail"]["field"] == "target"
         r = http.post("/tune", json={**small, "pluck_m": 5.0})  # TuneConfig's own check
         assert r.status_code == 422 and r.json()["detail"]["field"] == "pluck_m", r.text
+        r = http.post("/tune", json={**small, "verify_loads_kg": [1.5, -1.0]})
+        assert r.status_code == 422 and r.json()["detail"]["field"] == "verify_loads_kg.1"
         r = http.post("/tune", json={**small, "target": "ghost"})
         assert r.status_code == 404 and r.json()["detail"]["field"] == "target"
         assert httpx.post(f"{fresh_stack.base_url}/tune", json=small).status_code == 401

@@ -17,7 +17,7 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from common.errors import LsctlError, NotFoundError, ValidationError
-from common.schemas import Name
+from common.schemas import FiniteFloat, Name, PositiveFloat
 from host.api.deps import AuthDep, ServicesDep
 from host.api.schemas import ErrorOut
 from host.tune_jobs import SERVED_SUFFIXES, TuneJob, TuneJobs
@@ -42,22 +42,22 @@ class TuneIn(BaseModel):
 
     target: Name = Field(description="the stage to tune (it runs minutes of moves on it)")
     method: Literal["seed", "auto"] | None = None
-    mode_loads_kg: list[float] | None = Field(
+    mode_loads_kg: list[PositiveFloat] | None = Field(
         None, description="tip masses [kg] of the free responses, unloaded first"
     )
-    verify_loads_kg: list[float] | None = Field(
+    verify_loads_kg: list[PositiveFloat] | None = Field(
         None, description="tip masses [kg] of the shaped vs unshaped verification moves"
     )
     measure_modes: bool | None = Field(None, description="false: the seed's Table 3 modes")
     step_test: bool | None = Field(None, description="begin with the open-loop voltage step")
     sysid: bool | None = Field(None, description="identify the flexible model at the end")
-    pluck_m: float | None = Field(None, description="initial tip displacement [m]")
+    pluck_m: PositiveFloat | None = Field(None, description="initial tip displacement [m]")
     mode_regime: str | None = None
-    rigid_v_tol: float | None = None
-    distance_m: float | None = Field(None, description="verification ramp length [m]")
-    velocity_m_s: float | None = Field(None, description="verification ramp velocity [m/s]")
-    dwell_s: float | None = Field(None, description="recording after the arrival [s]")
-    free_response_s: float | None = Field(None, description="free response length [s]")
+    rigid_v_tol: PositiveFloat | None = None
+    distance_m: FiniteFloat | None = Field(None, description="verification ramp length [m]")
+    velocity_m_s: PositiveFloat | None = Field(None, description="verification ramp velocity [m/s]")
+    dwell_s: PositiveFloat | None = Field(None, description="recording after the arrival [s]")
+    free_response_s: PositiveFloat | None = Field(None, description="free response length [s]")
     shaper_name: Name | None = None
 
 
