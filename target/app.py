@@ -198,7 +198,7 @@ def _run_split(cfg: TargetConfig, stop: threading.Event) -> int:
     service), else starts one. SIGINT/SIGTERM end both; if this process is killed,
     the loop process holds the stage (and stops a move after ``host_lost_s``).
     """
-    from target.clock import freeze_gc
+    from target.clock import apply_rt_policy, freeze_gc
     from target.sdnotify import Watchdog, notify
     from target.service import TargetService
     from target.shm_client import LoopClient
@@ -220,6 +220,14 @@ def _run_split(cfg: TargetConfig, stop: threading.Event) -> int:
         watchdog = Watchdog(lambda: None if cfg.virtual_clock else loop.written)
         service.open()
         watchdog.start()
+        if not cfg.virtual_clock and cfg.rt_helper_priority is not None:
+            # Every thread here (Zenoh's, the publisher, the loop link) at the lowest RT
+            # priority, as a single-process target's helpers: on a loaded machine an
+            # ordinary process must not delay a command on its way to the loop process
+            # (which runs far above them).
+            service.info["service_rt"] = apply_rt_policy(
+                cfg.rt_helper_priority, None, cfg.rt_helper_priority
+            )
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: stop.set())
