@@ -16,7 +16,12 @@ target's telemetry with its own Zenoh session.
    HTTP round trip of the 202 reply. Baseline in the same run, interleaved: the
    same move sent as ``cmd/move`` straight over Zenoh from this process (what the
    host adds is HTTP, validation and the tracker). Target (issue 4): p99 ≤ 10 ms.
-2. Throughput: 50 concurrent asyncio clients (50 keep-alive HTTP/1.1
+Both target layouts are measured in turn, each with a target and a host of its own
+(``LSCTL_BENCH_HOST_LAYOUTS``, default ``single,split``: the loop on the target's
+main thread, or in a process of its own with ``--loop-process``), and the
+direct-Zenoh baseline interleaved within each; the goals are p99 <= 10 ms and
+<= 2x the direct command's p99. ``LSCTL_BENCH_HOST_MOVES`` sets the moves (200).
+2. Throughput (the first layout only): 50 concurrent asyncio clients (50 keep-alive HTTP/1.1
    connections, a minimal client) call ``GET /status`` (a Zenoh query to the target per request)
    for a fixed time, then ``GET /health`` (no Zenoh) the same way, alternating
    three rounds each. Reported: requests per second and p50/p99 latency for
