@@ -52,7 +52,7 @@ def _group(nodeid: str) -> str:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    if not config.pluginmanager.hasplugin("xdist") or config.getoption("dist", "no") == "no":
+    if not hasattr(config, "workerinput"):  # not an xdist worker: the plain order
         return
     rank = {name: i for i, name in enumerate(SLOW_FIRST)}
     for item in items:
