@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import cmath
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,8 +45,75 @@ __all__ = [
     "z_to_s",
 ]
 
+
+@dataclass(frozen=True)
+class _Form:
+    """How one controller form is placed.
+
+    Attributes
+    ----------
+    conditions : int
+        Real equations (pole conditions) with every coefficient free.
+    what : str
+        The poles it places, for the error message.
+    fixed_pole : bool
+        Whether a fixed compensator pole b (``lead_pole_z``) may replace one
+        unknown, leaving ``conditions - 1`` equations (one pair).
+    columns : callable
+        ``(z, G(z), b) -> (cols, fixed)``: the coefficient of each unknown in
+        D_c(z) + N_c(z) G(z), and its fixed part, at the requested poles ``z``;
+        ``b`` is the fixed pole or ``None``.
+    controller : callable
+        ``(theta, b, sample_rate_hz) -> DiscreteTF`` from the solved unknowns.
+    """
+
+    conditions: int
+    what: str
+    fixed_pole: bool
+    columns: Callable[[np.ndarray, np.ndarray, float | None], tuple[list, np.ndarray]]
+    controller: Callable[[np.ndarray, float | None, float], DiscreteTF]
+
+
+def _lead_columns(pts: np.ndarray, g: np.ndarray, b: float | None) -> tuple[list, np.ndarray]:
+    if b is not None:
+        return [pts * g, -g], pts - b
+    return [pts * g, -g, np.ones_like(pts)], pts
+
+
+def _lead_controller(theta: np.ndarray, b: float | None, rate: float) -> DiscreteTF:
+    pole = b if b is not None else -theta[2]
+    return DiscreteTF((theta[0], -theta[1]), (1.0, -pole), rate)
+
+
+_FORMS: dict[str, _Form] = {
+    # C = K (z − a)/z; unknowns K, K a
+    "pd": _Form(
+        conditions=2,
+        what="one complex pair",
+        fixed_pole=False,
+        columns=lambda pts, g, _b: ([pts * g, -g], pts),
+        controller=lambda theta, _b, rate: DiscreteTF((theta[0], -theta[1]), (1.0, 0.0), rate),
+    ),
+    # C = K (z − a)/(z − b); unknowns K, K a, b (or K, K a with b fixed)
+    "lead": _Form(
+        conditions=3,
+        what="one complex pair (with lead_pole_z) or a pair and a real pole",
+        fixed_pole=True,
+        columns=_lead_columns,
+        controller=_lead_controller,
+    ),
+    # N_c = n2 z² + n1 z + n0, D_c = z (z − 1)
+    "pid": _Form(
+        conditions=3,
+        what="one complex pair and one real pole",
+        fixed_pole=False,
+        columns=lambda pts, g, _b: ([pts**2 * g, pts * g, g], pts * (pts - 1.0)),
+        controller=lambda theta, _b, rate: DiscreteTF(tuple(theta), (1.0, -1.0, 0.0), rate),
+    ),
+}
+
 #: Controller forms and how many real equations (pole conditions) each needs.
-FORMS = {"pd": 2, "lead": 3, "pid": 3}
+FORMS = {name: spec.conditions for name, spec in _FORMS.items()}
 
 _POLE_TOL = 1e-6
 
@@ -171,9 +238,10 @@ def place_poles(
     rate = 1.0 / plant_d.dt_s  # type: ignore[operator]
     eqs = _equations(poles_z)
     n_eq = _count(eqs)
-    need = FORMS[form]
+    spec = _FORMS[form]
+    need = spec.conditions
     fixed_b = None
-    if form == "lead" and n_eq == 2:
+    if spec.fixed_pole and n_eq == need - 1:
         if lead_pole_z is None:
             raise ValidationError(
                 "form 'lead' with one pole pair needs lead_pole_z (the compensator's pole)",
@@ -184,15 +252,10 @@ def place_poles(
             raise ValidationError(
                 f"lead_pole_z {lead_pole_z} must be inside the unit circle", field="lead_pole_z"
             )
-        need = 2
+        need -= 1
     if n_eq != need:
-        what = {
-            "pd": "one complex pair",
-            "lead": "one complex pair (with lead_pole_z) or a pair and a real pole",
-            "pid": "one complex pair and one real pole",
-        }[form]
         raise ValidationError(
-            f"form {form!r} places {what}; got {n_eq} real condition(s) from poles "
+            f"form {form!r} places {spec.what}; got {n_eq} real condition(s) from poles "
             f"{[complex(p) for p in poles_z]}",
             field="poles",
         )
@@ -203,19 +266,7 @@ def place_poles(
     pts = np.array(eqs, dtype=complex)
     g = plant_response(plant_d, pts)
     # rows: coefficient of each unknown in D_c(z) + N_c(z) G(z); rhs: −(fixed part)
-    if form == "pd":
-        cols = [pts * g, -g]
-        fixed = pts
-    elif form == "lead":
-        if fixed_b is not None:
-            cols = [pts * g, -g]
-            fixed = pts - fixed_b
-        else:
-            cols = [pts * g, -g, np.ones_like(pts)]
-            fixed = pts
-    else:  # pid: N_c = n2 z² + n1 z + n0, D_c = z (z − 1)
-        cols = [pts**2 * g, pts * g, g]
-        fixed = pts * (pts - 1.0)
+    cols, fixed = spec.columns(pts, g, fixed_b)
     rows, rhs = [], []
     for i, p in enumerate(pts):
         coef = [c[i] for c in cols]
@@ -231,13 +282,7 @@ def place_poles(
             field="poles",
         )
     theta = np.linalg.solve(mat, np.array(rhs))
-    if form == "pd":
-        ctrl = DiscreteTF((theta[0], -theta[1]), (1.0, 0.0), rate)
-    elif form == "lead":
-        b = fixed_b if fixed_b is not None else -theta[2]
-        ctrl = DiscreteTF((theta[0], -theta[1]), (1.0, -b), rate)
-    else:
-        ctrl = DiscreteTF(tuple(theta), (1.0, -1.0, 0.0), rate)
+    ctrl = spec.controller(theta, fixed_b, rate)
     from common.models import closed_loop
 
     cl_poles = closed_loop(plant_d, ctrl).poles()
