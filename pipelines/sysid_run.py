@@ -110,16 +110,6 @@ def parse_fix(items: list[str] | None) -> dict[str, float]:
     return out
 
 
-def _output_limit_v(meta: Mapping[str, str]) -> float:
-    text = meta.get("controller") if meta else None
-    if text:
-        try:
-            return float(load_document(text, expected_kind="controller").output_limit_v)  # type: ignore[attr-defined]
-        except ValidationError:
-            pass
-    return 10.0  # the seed's amplifier range
-
-
 def _column(df, name: str, model: str) -> np.ndarray:
     values = df[name].to_numpy(dtype=float) if name in df.columns else None
     if values is None or not np.any(np.isfinite(values)):

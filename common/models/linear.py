@@ -66,15 +66,6 @@ class StateSpaceModel:
         """Eigenvalues of A (s-plane [1/s] if continuous, z-plane if discrete)."""
         return np.linalg.eigvals(self.A).astype(complex)
 
-    def output_index(self, name: str) -> int:
-        """Index of the output called ``name`` (e.g. ``"tip_m"``)."""
-        try:
-            return self.outputs.index(name)
-        except ValueError:
-            raise ValidationError(
-                f"model has no output {name!r}; outputs are {list(self.outputs)}", field="output"
-            ) from None
-
 
 def continuous_ss(params: PlantParams) -> StateSpaceModel:
     """Continuous-time state space of the seed's plant model, input u [V].
