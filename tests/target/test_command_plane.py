@@ -127,6 +127,8 @@ def test_wildcard_probe_runs_nothing_and_gets_one_error_per_queryable(sim_target
 
     _tp, client = sim_target
     client.call("deploy", example_docs("pickplace.yaml"))
+    # the deploy's event reaches status through the publisher thread, a moment later
+    client.wait_status(lambda st: [e.get("type") for e in st["events"]] == ["deploy"], 10.0)
     before = _snapshot(client)
     assert before["state"] == "ACTIVE" and before["active"]["shaper"] == "pickplace"
     error_schema = _schema("ErrorReply")
