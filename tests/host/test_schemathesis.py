@@ -96,6 +96,8 @@ def _tidy(base_url: str, method: str, path: str, response) -> None:
 def _fuzz_operation(op, base_url: str, mode, failures: list) -> int:
     """Up to MAX_EXAMPLES generated requests of one operation; returns how many ran."""
     ran = 0
+    if time.monotonic() - _state["t0"] > TIME_LIMIT_S:
+        return ran  # past the budget: not even generate (hypothesis alone took minutes at load 25)
 
     @settings(
         max_examples=MAX_EXAMPLES,
