@@ -41,6 +41,7 @@ __all__ = [
     "dump_yaml",
     "load_document",
     "load_documents",
+    "load_yaml_documents",
     "parse_document",
 ]
 
@@ -479,15 +480,26 @@ def parse_document(data: Any, expected_kind: str | None = None) -> FileModel:
         raise validation_error(err, kind) from err
 
 
-def load_documents(text: str | bytes) -> list[FileModel]:
-    """Parse a YAML (or JSON) text holding one or more ``---``-separated documents."""
+def load_yaml_documents(text: str | bytes) -> list[Any]:
+    """The non-empty ``---``-separated documents of a YAML (or JSON) text, as parsed data.
+
+    Raises
+    ------
+    ValidationError
+        The text is not YAML, or holds no document.
+    """
     try:
         docs = [d for d in yaml.safe_load_all(text) if d is not None]
     except yaml.YAMLError as err:
         raise ValidationError(f"not valid YAML: {err}") from err
     if not docs:
         raise ValidationError("no document found")
-    return [parse_document(d) for d in docs]
+    return docs
+
+
+def load_documents(text: str | bytes) -> list[FileModel]:
+    """Parse a YAML (or JSON) text holding one or more ``---``-separated documents."""
+    return [parse_document(d) for d in load_yaml_documents(text)]
 
 
 def load_document(text: str | bytes, expected_kind: str | None = None) -> FileModel:

@@ -236,13 +236,13 @@ class HostClient:
             The file is not YAML, holds a kind the registry does not take, or two
             documents of one kind.
         """
+        from common.schemas import load_yaml_documents
+
         text = Path(path).read_text(encoding="utf-8")
         try:
-            docs = [d for d in yaml.safe_load_all(text) if d is not None]
-        except yaml.YAMLError as err:
-            raise ValidationError(f"{path}: not valid YAML: {err}", field="file") from err
-        if not docs:
-            raise ValidationError(f"{path}: no document found", field="file")
+            docs = load_yaml_documents(text)
+        except ValidationError as err:
+            raise ValidationError(f"{path}: {err.message}", field="file") from err.__cause__
         names: dict[str, str] = {}
         for i, doc in enumerate(docs):
             kind = doc.get("kind") if isinstance(doc, dict) else None

@@ -19,7 +19,6 @@ from common.shapers.methods import (
     CUSTOM_SUM_TOL,
     DEFAULT_V_TOL,
     METHODS,
-    check_mode_inputs,
     custom,
 )
 from common.shapers.sensitivity import insensitivity, residual_vibration
@@ -91,12 +90,8 @@ def design_mode(mode: ModeSpec, field: str = "mode") -> ImpulseSequence:
             return _custom(mode)
         if mode.method == "si":
             return si(mode_band_hz(mode), mode.zeta, mode.v_tol)
-        info = METHODS[mode.method]
-        f = mode.natural_freq_hz
-        v_tol = check_mode_inputs(mode.method, f, mode.zeta, mode.v_tol)
-        if info.takes_v_tol:
-            return info.design(f, mode.zeta, v_tol)  # type: ignore[misc]
-        return info.design(f, mode.zeta)  # type: ignore[misc]
+        # the method checks its inputs against its row of METHODS
+        return METHODS[mode.method].design(mode.natural_freq_hz, mode.zeta, mode.v_tol)  # type: ignore[misc]
     except ValidationError as err:
         sub = f"{field}.{err.field}" if err.field else field
         raise ValidationError(f"{sub}: {err.message}", field=sub) from err

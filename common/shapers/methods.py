@@ -9,7 +9,7 @@ shapers are solved numerically from their constraint equations for ζ > 0
 
 :data:`METHODS` is both the registry and the limits: a mode file, the CLI and
 the REST API look methods up there, and every design function checks its inputs
-against its own row.
+against its own row (:func:`check_mode_inputs`, the one check of a mode's inputs).
 """
 
 from __future__ import annotations
@@ -55,8 +55,10 @@ class MethodInfo:
     name : str
         Spelling in files, the CLI and the API.
     design : callable or None
-        ``design(freq_hz, zeta[, v_tol])`` -> ImpulseSequence (None: ``custom``/``si``,
-        designed from other inputs, see :mod:`common.shapers.design`).
+        ``design(freq_hz, zeta, v_tol=None)`` -> ImpulseSequence, its inputs checked
+        by :func:`check_mode_inputs` (a ``v_tol`` refused where it does not apply);
+        None: ``custom``/``si``, designed from other inputs, see
+        :mod:`common.shapers.design`.
     duration_periods : float or None
         Duration in damped periods at ζ = 0 (Vaughan, Yano & Singhose 2008); None
         when it depends on the inputs.
@@ -165,7 +167,7 @@ def check_mode_inputs(
 # --------------------------------------------------------------------------- closed forms
 
 
-def zv(freq_hz: float, zeta: float = 0.0) -> ImpulseSequence:
+def zv(freq_hz: float, zeta: float = 0.0, v_tol: float | None = None) -> ImpulseSequence:
     """Zero-vibration shaper: 2 impulses over half a damped period (Singer & Seering 1990).
 
     Parameters
@@ -174,18 +176,20 @@ def zv(freq_hz: float, zeta: float = 0.0) -> ImpulseSequence:
         Undamped natural frequency [Hz].
     zeta : float
         Damping ratio [-].
+    v_tol : None
+        Refused (the method takes none); here so that every method is called alike.
 
     Returns
     -------
     ImpulseSequence
         ``A = [1, K] / (1 + K)`` at ``t = [0, T_d/2]``, ``K = exp(-ζπ/sqrt(1-ζ²))``.
     """
-    check_mode_inputs("zv", freq_hz, zeta)
+    check_mode_inputs("zv", freq_hz, zeta, v_tol)
     k, td = _k(zeta), _damped_period_s(freq_hz, zeta)
     return ImpulseSequence([0.0, td / 2], [1 / (1 + k), k / (1 + k)])
 
 
-def zvd(freq_hz: float, zeta: float = 0.0) -> ImpulseSequence:
+def zvd(freq_hz: float, zeta: float = 0.0, v_tol: float | None = None) -> ImpulseSequence:
     """Zero-vibration-derivative shaper: 3 impulses over one damped period.
 
     Parameters
@@ -194,19 +198,21 @@ def zvd(freq_hz: float, zeta: float = 0.0) -> ImpulseSequence:
         Undamped natural frequency [Hz].
     zeta : float
         Damping ratio [-].
+    v_tol : None
+        Refused (the method takes none); here so that every method is called alike.
 
     Returns
     -------
     ImpulseSequence
         ``A = [1, 2K, K²] / (1 + K)²`` at ``t = [0, T_d/2, T_d]`` (the seed's appendix).
     """
-    check_mode_inputs("zvd", freq_hz, zeta)
+    check_mode_inputs("zvd", freq_hz, zeta, v_tol)
     k, td = _k(zeta), _damped_period_s(freq_hz, zeta)
     d = (1 + k) ** 2
     return ImpulseSequence([0.0, td / 2, td], [1 / d, 2 * k / d, k * k / d])
 
 
-def zvdd(freq_hz: float, zeta: float = 0.0) -> ImpulseSequence:
+def zvdd(freq_hz: float, zeta: float = 0.0, v_tol: float | None = None) -> ImpulseSequence:
     """ZVDD shaper: 4 impulses over 1.5 damped periods (V and its first two derivatives 0).
 
     Parameters
@@ -215,19 +221,21 @@ def zvdd(freq_hz: float, zeta: float = 0.0) -> ImpulseSequence:
         Undamped natural frequency [Hz].
     zeta : float
         Damping ratio [-].
+    v_tol : None
+        Refused (the method takes none); here so that every method is called alike.
 
     Returns
     -------
     ImpulseSequence
         ``A = [1, 3K, 3K², K³] / (1 + K)³`` at multiples of ``T_d/2``.
     """
-    check_mode_inputs("zvdd", freq_hz, zeta)
+    check_mode_inputs("zvdd", freq_hz, zeta, v_tol)
     k, td = _k(zeta), _damped_period_s(freq_hz, zeta)
     d = (1 + k) ** 3
     return ImpulseSequence([0.0, td / 2, td, 1.5 * td], [1 / d, 3 * k / d, 3 * k * k / d, k**3 / d])
 
 
-def mzv(freq_hz: float, zeta: float = 0.0) -> ImpulseSequence:
+def mzv(freq_hz: float, zeta: float = 0.0, v_tol: float | None = None) -> ImpulseSequence:
     """Modified ZV (MZV): 3 impulses 3/8 of a damped period apart, over 0.75 periods.
 
     Zero vibration at the mode, more insensitive than ZV, shorter than ZVD
@@ -241,13 +249,15 @@ def mzv(freq_hz: float, zeta: float = 0.0) -> ImpulseSequence:
         Undamped natural frequency [Hz].
     zeta : float
         Damping ratio [-].
+    v_tol : None
+        Refused (the method takes none); here so that every method is called alike.
 
     Returns
     -------
     ImpulseSequence
         Three impulses at ``t = [0, 3/8, 3/4] T_d``.
     """
-    check_mode_inputs("mzv", freq_hz, zeta)
+    check_mode_inputs("mzv", freq_hz, zeta, v_tol)
     k, td = _k(zeta, 0.75), _damped_period_s(freq_hz, zeta)
     a = [1.0, math.sqrt(2.0) * k, k * k]
     s = sum(a)
@@ -358,7 +368,7 @@ def three_hump_ei(freq_hz: float, zeta: float = 0.0, v_tol: float | None = None)
     return _from_normalized(ei_normalized(3, v, float(zeta)), freq_hz)
 
 
-def um_zv(freq_hz: float, zeta: float = 0.0) -> ImpulseSequence:
+def um_zv(freq_hz: float, zeta: float = 0.0, v_tol: float | None = None) -> ImpulseSequence:
     """Unity-magnitude ZV: impulses 1, -1, 1 over a third of a period (Singhose 1994).
 
     Parameters
@@ -367,17 +377,19 @@ def um_zv(freq_hz: float, zeta: float = 0.0) -> ImpulseSequence:
         Undamped natural frequency [Hz].
     zeta : float
         Damping ratio [-]; ζ > 0 solved numerically (exact, not a curve fit).
+    v_tol : None
+        Refused (the method takes none); here so that every method is called alike.
 
     Returns
     -------
     ImpulseSequence
         At ζ = 0: ``t = [0, T/6, T/3]``.
     """
-    check_mode_inputs("um-zv", freq_hz, zeta)
+    check_mode_inputs("um-zv", freq_hz, zeta, v_tol)
     return _from_normalized(um_normalized(1, float(zeta)), freq_hz)
 
 
-def um_zvd(freq_hz: float, zeta: float = 0.0) -> ImpulseSequence:
+def um_zvd(freq_hz: float, zeta: float = 0.0, v_tol: float | None = None) -> ImpulseSequence:
     """Unity-magnitude ZVD: impulses 1, -1, 1, -1, 1, a double zero at the mode.
 
     Parameters
@@ -386,13 +398,15 @@ def um_zvd(freq_hz: float, zeta: float = 0.0) -> ImpulseSequence:
         Undamped natural frequency [Hz].
     zeta : float
         Damping ratio [-]; solved numerically.
+    v_tol : None
+        Refused (the method takes none); here so that every method is called alike.
 
     Returns
     -------
     ImpulseSequence
         At ζ = 0 about ``t = [0, 0.0895, 0.3662, 0.6430, 0.7325] T`` (Singhose 1994).
     """
-    check_mode_inputs("um-zvd", freq_hz, zeta)
+    check_mode_inputs("um-zvd", freq_hz, zeta, v_tol)
     return _from_normalized(um_normalized(2, float(zeta)), freq_hz)
 
 

@@ -35,23 +35,21 @@ def _mode_dict(method, freq, damped_freq, zeta, v_tol, band) -> dict:
 
 
 def _print_table(shaper, seq, sample_rate_hz: float) -> None:
-    from common.shapers import discretize_shaper, insensitivity, mode_freq_hz, residual_vibration
+    from common.shapers import discretize_shaper, shaper_summary
 
     typer.echo(f"shaper {shaper.name}: {' * '.join(m.method for m in shaper.modes)}")
     typer.echo(f"{'#':>3}  {'time_s':>12}  {'amplitude':>12}")
     for i, (t, a) in enumerate(zip(seq.times_s, seq.amplitudes, strict=True)):
         typer.echo(f"{i:>3}  {t:12.6f}  {a:12.6f}")
     typer.echo(f"duration_s: {seq.duration_s:.6f}")
-    for i, mode in enumerate(shaper.modes):
-        f = mode_freq_hz(mode)
-        if f is None:
-            typer.echo(f"mode {i} ({mode.method}): no frequency given")
+    for i, mode in enumerate(shaper_summary(shaper)["modes"]):
+        if mode["freq_hz"] is None:
+            typer.echo(f"mode {i} ({mode['method']}): no frequency given")
             continue
-        v = float(residual_vibration(seq, f, mode.zeta))
-        ins = insensitivity(seq, f, mode.zeta, 0.05)
         typer.echo(
-            f"mode {i} ({mode.method}, f_n {f:.4f} Hz, zeta {mode.zeta:g}): "
-            f"V at mode {100 * v:.4g} %, insensitivity at V 5 %: {ins:.4f}"
+            f"mode {i} ({mode['method']}, f_n {mode['freq_hz']:.4f} Hz, zeta {mode['zeta']:g}): "
+            f"V at mode {100 * mode['v_at_mode']:.4g} %, insensitivity at V 5 %: "
+            f"{mode['insensitivity_5pct']:.4f}"
         )
     taps = discretize_shaper(shaper, sample_rate_hz)
     typer.echo(
@@ -61,28 +59,24 @@ def _print_table(shaper, seq, sample_rate_hz: float) -> None:
 
 
 def _plot(shaper, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """The sensitivity curves of :func:`common.shapers.shaper_summary`, drawn by
+    :func:`pipelines.plots.plot_frequency_sensitivity`."""
     from common.shapers import shaper_summary
+    from pipelines.plots import plot_frequency_sensitivity
 
     summary = shaper_summary(shaper, n_points=801)
-    fig, ax = plt.subplots(figsize=(7, 4))
-    freqs = summary["sensitivity"]["freq_hz"]
-    for curve in summary["sensitivity"]["curves"]:
-        ax.plot(freqs, [100 * v for v in curve["v"]], label=f"ζ = {curve['zeta']:g}")
-    for mode in summary["modes"]:
-        ax.axvline(mode["freq_hz"], color="grey", lw=0.8, ls="--")
-    ax.axhline(5.0, color="red", lw=0.8, ls=":", label="5 %")
-    ax.set_xlabel("undamped natural frequency [Hz]")
-    ax.set_ylabel("residual vibration [%]")
-    ax.set_title(f"shaper {shaper.name}")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    sens = summary["sensitivity"]
+    plot_frequency_sensitivity(
+        {
+            "freq_hz": sens["freq_hz"],
+            "curves": [
+                {"zeta": c["zeta"], "v_pct": [100 * v for v in c["v"]]} for c in sens["curves"]
+            ],
+            "modes": [m for m in summary["modes"] if m["freq_hz"] is not None],
+            "duration_s": summary["duration_s"],
+        },
+        path,
+    )
 
 
 @shaper_app.command("design")
