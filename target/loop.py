@@ -475,11 +475,10 @@ class Loop:
         )  # fmt: skip
 
     def _reference(self, mv: _Move, rel_s: float) -> tuple[float, int]:
-        """Raw reference [m] of a move at ``rel_s`` after its start, and its flags."""
-        if not mv.stopping:
-            raw = mv.start.profile.position_at(rel_s)
-            mv.prev_raw_m = raw
-            return raw, (_F_MOVING if rel_s < mv.arrive_s else 0)
+        """Raw reference [m] of a stopping move at ``rel_s`` after its start, and its flags.
+
+        Only a stopping move comes here (``tick`` takes a running move's reference from
+        its profile): it decelerates at ``accel_max_m_s2`` from the stop's velocity."""
         v = mv.stop_v_m_s
         if v != 0.0:
             dv = self.active.limits_file.accel_max_m_s2 * self.period_s

@@ -155,7 +155,8 @@ def test_seed_closed_loop_is_fifth_order_with_two_modes_as_python_control():
         assert mode.freq_hz == pytest.approx(fn, rel=1e-9)
         assert mode.damped_freq_hz == pytest.approx(fd, rel=1e-9)
         assert mode.zeta == pytest.approx(zeta, rel=1e-8)
-    # ascending, and the values themselves (recorded from the python-control computation)
+    # ascending, and the values themselves (recorded from the python-control computation
+    # to 6 digits: half a unit of the last digit is 2.9e-6 and 4.0e-6 relative, so rel=1e-5)
     assert analysis.modes[0].freq_hz < analysis.modes[1].freq_hz
     assert analysis.modes[0].freq_hz == pytest.approx(1.71893, rel=1e-5)
     assert analysis.modes[1].zeta == pytest.approx(0.124404, rel=1e-5)
