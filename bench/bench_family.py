@@ -165,7 +165,37 @@ def _tune(client, stage, work: Path, controller: str, method: str, lines: list, 
     return result, status
 
 
+def baseline_trip(seed: int) -> dict[str, Any]:
+    """The baseline, in process: the seed's procedure without the check, i.e. its 1 m
+    ramp at 1 m/s with the seed's PD at every verification load on the simulated
+    stage (``target.sim_plant.SimPlant``); the encoder speed per tick against the
+    1.25 m/s that trips ``encoder_overspeed``."""
+    from host.stage_family import draw_stage
+    from target.sim_plant import SimPlant
+
+    stage = draw_stage(seed)
+    ref = 0.2 + np.clip(np.arange(2500) * 1e-3, 0.0, 1.0)
+    peaks, tripped = [], False
+    for m_t in stage.verify_loads_kg:
+        plant = SimPlant(stage.plant_file())
+        plant.set_tip_mass(m_t)
+        plant.reset(base_m=0.2)
+        e_prev, prev, peak = 0.0, plant.base_m, 0.0
+        for r in ref:
+            e = r - plant.base_m
+            plant.step(max(-10.0, min(10.0, 2750.0 * e - 2612.5 * e_prev)))
+            e_prev = e
+            peak = max(peak, abs(plant.base_m - prev) * 1e3)
+            prev = plant.base_m
+            tripped = tripped or not plant.ok  # the card's over-speed (it caps the counts)
+        peaks.append(peak)
+    return {"peak_speed_m_s": peaks, "would_trip": tripped or max(peaks) > 1.25}
+
+
 def _summary(stages: list[dict[str, Any]], controller: str) -> dict[str, Any]:
+    for s in stages:
+        s["baseline"] = baseline_trip(s["seed"])
+    base_trips = sum(1 for s in stages if s["baseline"]["would_trip"])
     done = [s for s in stages if s.get("outcome") == "done"]
     ok = [s for s in done if s["worst_reduction_pct"] >= BAR_PCT]
     ok2 = [s for s in done if s["worst_two_sided_pct"] >= BAR_PCT]
@@ -181,7 +211,9 @@ def _summary(stages: list[dict[str, Any]], controller: str) -> dict[str, Any]:
         f"{n} family stages, --controller {controller}: "
         f"{len(ok)}/{n} ({100 * len(ok) / n:.0f} %) at >= {BAR_PCT:g} % on every load "
         f"(two-sided metric: {len(ok2)}/{n}); trips {len(trips)}; refused before a move "
-        f"{len(refused)}; failed {len(errors)}"
+        f"{len(refused)}; failed {len(errors)}",
+        f"  baseline (the seed's 1 m/s ramp with the seed's PD, unchecked, in process): "
+        f"over the encoder's 1.25 m/s on {base_trips}/{n} stages",
     ]
     for s in stages:
         if s.get("outcome") == "done":
@@ -204,6 +236,7 @@ def _summary(stages: list[dict[str, Any]], controller: str) -> dict[str, Any]:
         "at_bar_fraction": len(ok) / n if n else math.nan,
         "at_bar_two_sided_n": len(ok2),
         "trips_n": len(trips),
+        "baseline_would_trip_n": base_trips,
         "refused_n": len(refused),
         "failed_n": len(errors),
         "identification_abs_error_median_pct": {
