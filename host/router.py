@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from common.errors import LsctlError, ValidationError
+from common.zenoh_config import zenoh_config
 
 __all__ = ["DEFAULT_LISTEN", "Router", "main", "router_config"]
 
@@ -51,30 +52,25 @@ def router_config(listen: list[str] | None = None, config_file: str | Path | Non
         The file does not exist or is not a valid Zenoh config, or an endpoint is
         malformed.
     """
-    import zenoh
-
+    path = None
     if config_file is not None:
         path = Path(config_file)
         if not path.is_file():
             raise ValidationError(f"router config {str(path)!r} does not exist", field="config")
-        try:
-            cfg = zenoh.Config.from_file(str(path))
-        except Exception as err:  # zenoh raises its own ZError for a bad file
-            raise ValidationError(f"router config {path}: {err}", field="config") from err
     else:
-        cfg = zenoh.Config()
         listen = listen or [DEFAULT_LISTEN]
-    # never UDP multicast scouting: explicit endpoints only (zenohd if a site wants it)
-    cfg.insert_json5("scouting/multicast/enabled", "false")
     for ep in listen or []:
         if "/" not in ep:
             raise ValidationError(
                 f"listen endpoint {ep!r} must look like tcp/127.0.0.1:7447", field="listen"
             )
-    cfg.insert_json5("mode", '"router"')
-    if listen:
-        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    return cfg
+    # never UDP multicast scouting: explicit endpoints only (zenohd if a site wants it)
+    try:
+        return zenoh_config(listen=listen or None, connect=None, base_file=path, mode="router")
+    except Exception as err:  # zenoh raises its own ZError for a bad file
+        if path is None:
+            raise
+        raise ValidationError(f"router config {path}: {err}", field="config") from err
 
 
 class Router:

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import threading
 import time
@@ -42,6 +41,7 @@ from common.errors import (
     StateError,
     ValidationError,
 )
+from common.zenoh_config import zenoh_config
 
 __all__ = ["TargetInfo", "ZenohClient", "session_config"]
 
@@ -63,23 +63,16 @@ def session_config(endpoints: list[str], base_file: str | Path | None = None) ->
         the settings above are set over it, except ``mode``: the file's (peer
         unless it says ``client``, as on a routed site).
     """
-    import zenoh
-
-    cfg = zenoh.Config.from_file(str(base_file)) if base_file is not None else zenoh.Config()
-    if base_file is None:  # a file may set mode "client" (routed site); else peer
-        cfg.insert_json5("mode", '"peer"')
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("scouting/gossip/enabled", "true")
-    cfg.insert_json5("listen/endpoints", "[]")
-    cfg.insert_json5("connect/endpoints", json.dumps(list(endpoints)))
-    # Keep retrying forever (never timeout_ms 0: that disables the reconnect), so a
-    # host started before its target finds it, and finds it again after a restart.
-    cfg.insert_json5(
-        "connect/retry", "{period_init_ms: 200, period_max_ms: 1000, period_increase_factor: 2}"
+    # Keep retrying forever, so a host started before its target finds it, and finds
+    # it again after a restart.
+    return zenoh_config(
+        listen=[],
+        connect=endpoints,
+        base_file=base_file,
+        gossip=True,
+        lease_ms=LEASE_MS,
+        retry_connect=True,
     )
-    cfg.insert_json5("connect/exit_on_failure", "false")
-    cfg.insert_json5("transport/link/tx/lease", str(LEASE_MS))
-    return cfg
 
 
 @dataclass

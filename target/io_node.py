@@ -98,6 +98,7 @@ def serve(
     plant: PlantFile | None = None,
     stop: threading.Event | None = None,
     on_ready: Callable[[], None] | None = None,
+    zenoh_config: Path | None = None,
 ) -> int:
     """Run the node until ``stop`` is set; returns the number of periods stepped.
 
@@ -113,6 +114,9 @@ def serve(
         Set it to end the node.
     on_ready : callable, optional
         Called once the subscriber is declared.
+    zenoh_config : Path, optional
+        Zenoh JSON5 file the node's session starts from (TLS certificates,
+        ``access_control``).
     """
     import zenoh
 
@@ -121,7 +125,7 @@ def serve(
     validate_stage_id(node_id)
     node = IONode(plant or default_plant())
     stop = stop or threading.Event()
-    with zenoh.open(zenoh_peer_config(listen, connect)) as session:
+    with zenoh.open(zenoh_peer_config(listen, connect, zenoh_config)) as session:
         pub = session.declare_publisher(
             io_sensors_key(node_id), express=True, congestion_control=zenoh.CongestionControl.DROP
         )
@@ -155,6 +159,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--listen", action="append", default=[], help="endpoint to listen on")
     p.add_argument("--connect", action="append", default=[], help="endpoint to connect to")
     p.add_argument("--plant", type=Path, help="plant YAML (default: the embedded sim stage)")
+    p.add_argument(
+        "--zenoh-config", type=Path, help="Zenoh JSON5 file to start from (TLS, access control)"
+    )
     args = p.parse_args(argv)
     if not args.listen and not args.connect:
         args.listen = ["tcp/127.0.0.1:7460"]
@@ -169,6 +176,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.plant is not None:
             plant = load_document(args.plant.read_text(), expected_kind="plant")
         SimPlant(plant)  # refuse a plant the simulator cannot run before going online
+        if args.zenoh_config is not None and not args.zenoh_config.is_file():
+            raise OSError(f"--zenoh-config {str(args.zenoh_config)!r} does not exist")
     except (OSError, LsctlError) as err:
         print(f"io_node: {err}", file=sys.stderr)
         return 2
@@ -186,6 +195,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         plant=plant,  # type: ignore[arg-type]
         stop=stop,
         on_ready=ready,
+        zenoh_config=args.zenoh_config,
     )
     return 0
 

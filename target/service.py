@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import json
 import math
 import os
 import queue
@@ -68,6 +67,7 @@ from common.wire import (
     verb_from_key,
 )
 from common.wire_schemas import MAX_CHUNK_BYTES, AckCommand, RunChunkRequest, SimFaultCommand
+from common.zenoh_config import zenoh_config as common_zenoh_config
 from target.config import TargetConfig
 from target.deployment import build_active
 from target.lifecycle import State
@@ -106,16 +106,9 @@ def zenoh_config(
         settings above are set over it, except ``mode``: the file's (peer unless
         it says ``client``, as on a routed site, ``deploy/zenoh/client.json5``).
     """
-    import zenoh
-
-    conf = zenoh.Config.from_file(str(base_file)) if base_file is not None else zenoh.Config()
-    if base_file is None:  # a file may set mode "client" (routed site); else peer
-        conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps([listen] if listen else []))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
-    return conf
+    return common_zenoh_config(
+        listen=[listen] if listen else [], connect=connect, base_file=base_file, lease_ms=lease_ms
+    )
 
 
 def make_run_id(stage_id: str, move_id: str, now: datetime | None = None) -> str:

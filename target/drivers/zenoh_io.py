@@ -13,10 +13,10 @@ reason ``"io timeout"``. Wire layouts: :mod:`common.wire` (``encode_io_*``).
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import threading
 from collections.abc import Sequence
+from pathlib import Path
 
 from common.errors import LsctlTimeoutError, ValidationError
 from common.wire import (
@@ -29,28 +29,30 @@ from common.wire import (
     io_sensors_key,
     validate_stage_id,
 )
+from common.zenoh_config import zenoh_config
 from target.drivers.base import Driver, Sensors
 
 __all__ = ["ZenohIODriver", "zenoh_peer_config"]
 
 
-def zenoh_peer_config(listen: Sequence[str] = (), connect: Sequence[str] = ()):
-    """A peer-mode Zenoh config: multicast scouting off, explicit endpoints only.
+def zenoh_peer_config(
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    base_file: str | Path | None = None,
+):
+    """The I/O link's Zenoh config: multicast scouting and gossip off, explicit endpoints.
 
     Parameters
     ----------
     listen, connect : sequence of str
-        Endpoints such as ``tcp/127.0.0.1:7460``.
+        Endpoints such as ``tcp/127.0.0.1:7460`` (``tls/...`` with a file that
+        has the certificates).
+    base_file : path, optional
+        Zenoh JSON5 config file to start from (TLS certificates,
+        ``access_control``, as the target's and the host's links); its mode is
+        kept, else peer.
     """
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    return conf
+    return zenoh_config(listen=listen, connect=connect, base_file=base_file, gossip=False)
 
 
 class ZenohIODriver(Driver):
@@ -72,6 +74,9 @@ class ZenohIODriver(Driver):
         Consecutive late samples tolerated (the last values are repeated with
         ``ok`` True, as an EtherCAT master tolerates lost frames up to its
         watchdog); one more gives ``ok = False``, ``"io timeout"``. Default 0.
+    zenoh_config : path, optional
+        Zenoh JSON5 file the link's session starts from (TLS certificates,
+        ``access_control``); ``driver_options: {zenoh_config: ...}``.
     """
 
     name = "zenoh-io"
@@ -85,6 +90,7 @@ class ZenohIODriver(Driver):
         deadline_s: float = 0.0005,
         connect_timeout_s: float = 5.0,
         max_missed: int = 0,
+        zenoh_config: str | Path | None = None,
     ) -> None:
         super().__init__()
         self.node_id = validate_stage_id(node_id)
@@ -102,6 +108,7 @@ class ZenohIODriver(Driver):
                 f"max_missed = {max_missed} must be an integer >= 0", field="max_missed"
             )
         self.max_missed = int(max_missed)
+        self.zenoh_config = None if zenoh_config is None else Path(zenoh_config)
         self.timeouts = 0  # samples that missed their deadline
         self._missed = 0  # consecutive ones
         self._session = None
@@ -131,7 +138,7 @@ class ZenohIODriver(Driver):
     def _open(self, sample_rate_hz: float) -> None:
         import zenoh
 
-        self._session = zenoh.open(zenoh_peer_config(self.listen, self.connect))
+        self._session = zenoh.open(zenoh_peer_config(self.listen, self.connect, self.zenoh_config))
         try:
             self._pub = self._session.declare_publisher(
                 io_command_key(self.node_id),

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import pytest
 
+from common.zenoh_config import zenoh_config
 from host.core.config import load_settings
 from host.router import Router, router_config
 from host.stack import free_port
@@ -72,11 +73,9 @@ def test_every_zenoh_config_keeps_multicast_off_where_it_says_so():
 
 
 def _client(endpoint: str, config_file: Path | None = None):
-    conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return zenoh.open(conf)
+    return zenoh.open(
+        zenoh_config(listen=None, connect=[endpoint], base_file=config_file, mode="client")
+    )
 
 
 def _replies(session, key: str, timeout_s: float = 2.0) -> list[bytes]:

@@ -19,8 +19,9 @@ from pathlib import Path
 
 import pytest
 
-from common.errors import StateError
+from common.errors import LsctlTimeoutError, StateError
 from common.wire import alive_key, cmd_key, encode_json, run_key, status_key
+from common.zenoh_config import zenoh_config
 from tests.target.conftest import (
     EXAMPLES,
     TargetClient,
@@ -28,6 +29,7 @@ from tests.target.conftest import (
     start_target_process,
     wait_alive,
 )
+from tests.target.test_zenoh_io import start_io_node, stop_io_node
 
 trustme = pytest.importorskip("trustme")
 
@@ -79,12 +81,9 @@ def peer_session(config_file: Path | None, endpoint: str):
     """A peer session from ``config_file`` (or none), multicast off, dialing ``endpoint``."""
     import zenoh
 
-    conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return zenoh.open(conf)
+    return zenoh.open(
+        zenoh_config(listen=[], connect=[endpoint], base_file=config_file, mode="peer")
+    )
 
 
 def start_tls_target(tmp_path: Path, target_config: Path):
@@ -244,3 +243,33 @@ def test_host_process_over_tls_with_acl(tmp_path, pki):
         for name in ("host", "target"):
             stack.kill(name, signal.SIGKILL)
         stack.stop()
+
+
+@pytest.mark.slow
+def test_remote_io_link_takes_the_same_tls_files(tmp_path, pki):
+    """The I/O link (``python -m target.io_node`` and the ``zenoh-io`` driver) starts
+    from the shipped TLS files like the host-target link: the node with the target's
+    server certificate, the driver with the host's client certificate is answered; a
+    driver with another CA's certificate never reaches the node (mTLS refuses it)."""
+    from target.drivers.zenoh_io import ZenohIODriver
+
+    node_file = render("tls-target.json5", pki, tmp_path)
+    proc, endpoint = start_io_node("io-tls", "tls", ["--zenoh-config", str(node_file)])
+    try:
+        host_file = render("tls-host.json5", pki, tmp_path)
+        with ZenohIODriver(
+            "io-tls", connect=[endpoint], deadline_s=0.05, zenoh_config=host_file
+        ) as drv:
+            drv.open(1000.0)
+            for _ in range(3):
+                assert drv.read().ok
+                drv.write(0.0)
+        stranger_file = render("tls-host.json5", pki, tmp_path, host="stranger")
+        stranger = ZenohIODriver(
+            "io-tls", connect=[endpoint], connect_timeout_s=1.0, zenoh_config=stranger_file
+        )
+        with pytest.raises(LsctlTimeoutError, match="io-tls"):
+            stranger.open(1000.0)
+        stranger.close()
+    finally:
+        stop_io_node(proc)

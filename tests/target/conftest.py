@@ -29,6 +29,7 @@ from common.wire import (
     status_key,
     telemetry_key,
 )
+from common.zenoh_config import zenoh_config
 
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLES = REPO / "examples"
@@ -42,14 +43,7 @@ def free_port() -> int:
 
 
 def client_config(connect: str):
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("connect/endpoints", json.dumps([connect]))
-    return conf
+    return zenoh_config(listen=[], connect=[connect])
 
 
 @dataclass

@@ -14,6 +14,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import pytest
@@ -45,11 +46,23 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start_node(node_id: str) -> tuple[subprocess.Popen, str]:
+def start_io_node(
+    node_id: str, scheme: str = "tcp", extra: Sequence[str] = ()
+) -> tuple[subprocess.Popen, str]:
+    """A ``python -m target.io_node`` process listening on ``<scheme>/127.0.0.1:<port>``."""
     port = _free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"{scheme}/127.0.0.1:{port}"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "target.io_node", "--node-id", node_id, "--listen", endpoint],
+        [
+            sys.executable,
+            "-m",
+            "target.io_node",
+            "--node-id",
+            node_id,
+            "--listen",
+            endpoint,
+            *extra,
+        ],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -63,7 +76,7 @@ def _start_node(node_id: str) -> tuple[subprocess.Popen, str]:
     return proc, endpoint
 
 
-def _stop(proc: subprocess.Popen) -> None:
+def stop_io_node(proc: subprocess.Popen) -> None:
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -75,9 +88,9 @@ def _stop(proc: subprocess.Popen) -> None:
 
 @pytest.fixture(scope="module")
 def node():
-    proc, endpoint = _start_node("io-contract")
+    proc, endpoint = start_io_node("io-contract")
     yield endpoint
-    _stop(proc)
+    stop_io_node(proc)
 
 
 class TestZenohIODriver(DriverContract):
@@ -131,7 +144,7 @@ def test_node_state_machine_without_transport():
 
 
 def test_closed_loop_at_1_khz_matches_local_sim_and_kill_times_out():
-    proc, endpoint = _start_node("io-loop")
+    proc, endpoint = start_io_node("io-loop")
     try:
         drv = ZenohIODriver("io-loop", connect=[endpoint], deadline_s=0.05)
         drv.open(1000.0)
@@ -173,11 +186,11 @@ def test_closed_loop_at_1_khz_matches_local_sim_and_kill_times_out():
         drv.close()
         drv.close()
     finally:
-        _stop(proc)
+        stop_io_node(proc)
 
 
 def test_max_missed_tolerates_late_samples():
-    proc, endpoint = _start_node("io-miss")
+    proc, endpoint = start_io_node("io-miss")
     try:
         with ZenohIODriver("io-miss", connect=[endpoint], deadline_s=0.02, max_missed=1) as drv:
             drv.open(1000.0)
@@ -194,7 +207,7 @@ def test_max_missed_tolerates_late_samples():
             assert drv.read().reason == "io timeout" and drv.sensors.base_m == before
             assert drv.timeouts == 2
     finally:
-        _stop(proc)
+        stop_io_node(proc)
 
 
 def test_open_without_node_times_out():
