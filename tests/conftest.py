@@ -2,8 +2,9 @@
 
 Every test gets an ``xdist_group``: a worker runs a group whole, in order.
 
-- ``realtime``: the tests whose assertions read the wall clock of a real-time (1 kHz)
-  target: fault-trip latencies, lateness percentiles, "answered within 1 s". They run
+- ``realtime``: the tests whose assertions read the wall clock, of a real-time (1 kHz)
+  target (fault-trip latencies, lateness percentiles, "answered within 1 s") or of a
+  CPU-time budget (the simulation, a shaper step). They run
   one after another on one worker, never beside each other, so two of them never
   compete for the same core.
 - Any other test is grouped with its module, so a module-scoped fixture (a target +
@@ -19,7 +20,7 @@ from __future__ import annotations
 
 import pytest
 
-#: Files whose tests assert on wall-clock timing of a real-time target.
+#: Files (or tests) whose assertions read the wall clock.
 REALTIME = (
     "tests/reliability/",
     "tests/target/test_loop_clock.py",
@@ -31,6 +32,9 @@ REALTIME = (
     "tests/host/test_fleet.py",
     "tests/host/test_telemetry_stream.py",
     "tests/host/test_faults.py",
+    # CPU-time budgets measured with perf_counter
+    "tests/common/test_models.py::test_simulation_is_fast_enough_for_an_optimiser",
+    "tests/common/test_shapers_discrete.py::test_step_cost_is_a_few_taps_not_the_delay_line",
 )
 
 #: Groups that take longest, longest first (a full run's ``--durations``, on 2 cores).
@@ -45,10 +49,9 @@ SLOW_FIRST = (
 
 
 def _group(nodeid: str) -> str:
-    path = nodeid.split("::", 1)[0]
-    if any(path.startswith(p) for p in REALTIME):
+    if nodeid.startswith(REALTIME):
         return "realtime"
-    return path
+    return nodeid.split("::", 1)[0]
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
