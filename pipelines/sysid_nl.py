@@ -31,7 +31,12 @@ it from a free response's base-stopped decay (:func:`b_t_from_free_response`).
 Search. The tip-mode frequency is the only parameter with a multi-modal cost
 (a wrong k_t can lock onto another ripple): after a first fit from the start,
 k_t is scanned over 0.3–30 Hz (base held, the mean tip mass) with the other
-parameters held, and the fit is repeated from the best few scan points.
+parameters held, and the fit is repeated from the best few scan points and from
+any k_t measured otherwise (``k_t_hints``: :func:`pipelines.sysid_run.identify_runs`
+passes the free responses' base-held mode, m_t ω_n²). Ramps that never reach the
+clamp (a velocity lowered so the encoder does not over-speed) leave the common
+scale of m_b, b_b and K_m to the known tip alone; the scan then can lock onto a
+wrong valley that fits nearly as well, and that start is what finds the spring.
 """
 
 from __future__ import annotations
@@ -393,9 +398,10 @@ def _kt_scan(prob: _Problem, x: np.ndarray, m_t: float, n: int = 48) -> list[flo
     return picked
 
 
-def _spring_search(prob: _Problem, x, mask, max_nfev: int, m_t: float, res=None):
+def _spring_search(prob: _Problem, x, mask, max_nfev: int, m_t: float, res=None, hints=()):
     """Solve from ``x`` with k_t at the best scan point, then from the scan's other
-    valleys (the spring and the tip states alone first); the best solution."""
+    valleys and from ``hints`` (k_t [N/m] measured otherwise: a free response's
+    base-held mode), the spring and the tip states alone first; the best solution."""
     if "k_t" not in prob.free:
         return prob.solve(x, max_nfev, mask)
     i = prob.free.index("k_t")
@@ -408,6 +414,8 @@ def _spring_search(prob: _Problem, x, mask, max_nfev: int, m_t: float, res=None)
         x, res = prob.solve(x, max_nfev, mask)
         ks = _kt_scan(prob, x, m_t)
     best_x, best_res = x, res
+    lo, hi = prob.bounds["k_t"]
+    ks = [*ks, *(min(max(float(k), lo), hi) for k in hints if k > 0 and math.isfinite(k))]
     for k in ks:
         if abs(math.log(k / (x[i] * prob.scale[i]))) < 0.05:
             continue
@@ -464,6 +472,7 @@ def identify_flexible_nl(
     sources: Mapping[str, str] | None = None,
     max_nfev: int = 600,
     extra: Sequence[str] = ("stiction_n",),
+    k_t_hints: Sequence[float] = (),
 ) -> SysIdResult:
     """Joint gray-box fit over closed-loop runs (see the module docstring).
 
@@ -484,6 +493,15 @@ def identify_flexible_nl(
         others are ``"ramps"`` (fitted) or ``"fixed"`` (given).
     max_nfev : int
         Cap on the optimiser's simulations of all runs, per stage.
+    extra : sequence of str
+        Optional parameters fitted too (:data:`NL_EXTRA_KEYS`).
+    k_t_hints : sequence of float
+        Spring stiffnesses [N/m] measured otherwise (a free response's base-held
+        mode, m_t ω_n²): each is one more start of the spring search, kept only
+        where it fits the ramps better. Ramps that never reach the clamp leave the
+        common scale of m_b, b_b and K_m weakly determined, and the scan then
+        finds a wrong k_t valley that fits almost as well (the stage family at
+        0.755 m/s: k_t 3.7× the truth).
 
     Returns
     -------
@@ -525,7 +543,7 @@ def identify_flexible_nl(
         x[friction] = prob.lo[friction]
         smooth = np.ones(x.size, dtype=bool)
         smooth[friction] = False
-        x, res = _spring_search(prob, x, smooth, max_nfev, _mean_tip(runs))
+        x, res = _spring_search(prob, x, smooth, max_nfev, _mean_tip(runs), hints=k_t_hints)
         # 2. friction: a few levels (fractions of the clamp's force K_m u_max), each
         #    with the speed-dependent terms re-solved around it; then everything from
         #    the best (the stick-slip cost has local minima in the friction level)
@@ -533,7 +551,7 @@ def identify_flexible_nl(
             x = _friction_start(prob, x, friction, fr_start, runs)
             x, res = prob.solve(x, max_nfev)
             # the spring's valleys once more, with friction (cheap: usually no change)
-            x, res = _spring_search(prob, x, None, max_nfev, _mean_tip(runs), res)
+            x, res = _spring_search(prob, x, None, max_nfev, _mean_tip(runs), res, hints=k_t_hints)
             # the break-away force has no gradient where it does not act: try it at
             # Coulomb's level (none beyond it) and keep what fits better
             if "stiction_n" in prob.free and "coulomb_n" in prob.free:

@@ -403,7 +403,8 @@ def identify_runs(
         ``run id (file stem) -> kg``, over the runs' ``tip_mass_kg`` metadata.
     free : sequence of path
         Free responses; their base-stopped decay gives b_t (``flexible-nl``),
-        reported as ``fit.sources.b_t = "free response"``.
+        reported as ``fit.sources.b_t = "free response"``, and their mode
+        (k_t = m_t ω_n²) one more start of the spring search (still fitted).
     fix : dict, optional
         Parameters held (source ``"fixed"``).
     bounds : dict or str, optional
@@ -456,8 +457,13 @@ def identify_runs(
         run, info = _nl_run(p, tip_mass_kg, controller_path, t_max_s)
         runs.append(run)
         infos.append(info)
+    # the free responses' base-held mode, m_t ω_n², starts the spring search too
+    hints = [
+        r["m_t"] * (2 * math.pi * r["damped_freq_hz"]) ** 2 / (1.0 - r["zeta"] ** 2)
+        for r in free_rows
+    ]
     result = identify_flexible_nl(
-        runs, fix=fix, bounds=bounds, bounds_preset=preset, sources=sources
+        runs, fix=fix, bounds=bounds, bounds_preset=preset, sources=sources, k_t_hints=hints
     )
     result.notes.extend(
         f"{i['run_id']}: {i['filled_ticks']} skipped tick(s) filled by linear interpolation"

@@ -18,6 +18,7 @@ import json
 import math
 import time
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -285,6 +286,67 @@ def test_stages_drawn_from_the_issues_ranges(seed, tmp_path):
         assert abs(errors[k]) < tol, (k, res.params[k], true[k])
     assert res.fit["nrmse"] < 0.002
     assert not res.fit["bounds_hit"].keys() & {"m_b", "b_b", "k_t", "k_m"}
+
+
+def _tune_like_run(plant, tip_kg: float, start_m: float, goal_m: float, velocity_m_s: float):
+    """What tune's verification move records: a positioning ramp from 0 to ``start_m`` at
+    0.25 m/s and 0.5 s of hold (not recorded; the controller keeps its state and the
+    base stops off the reference by friction), then the unshaped ramp to ``goal_m`` at
+    ``velocity_m_s`` and tune's 3 s dwell."""
+    from common.controllers import ControllerStepper
+    from common.profiles import Ramp
+    from target.sim_plant import SimPlant
+    from tests.pipelines._sysid_runs import SEED_PD, _loop
+
+    sim = SimPlant(plant, SEED_PD.sample_rate_hz)
+    sim.set_tip_mass(tip_kg)
+    sim.reset()
+    ctrl = ControllerStepper.from_file(SEED_PD)
+
+    def ref(a: float, b: float, v: float, dwell_s: float) -> np.ndarray:
+        prof = Ramp(a, b, v)
+        n = round((prof.duration_s + dwell_s) * SEED_PD.sample_rate_hz) + 1
+        return np.array([prof.position_at(k / SEED_PD.sample_rate_hz) for k in range(n)])
+
+    _loop(sim, ctrl, ref(0.0, start_m, 0.25, 0.5))
+    return _loop(sim, ctrl, ref(start_m, goal_m, velocity_m_s, 3.0))
+
+
+def test_tune_like_runs_centred_slowed_never_at_the_clamp(tmp_path):
+    """Regression: tune's runs on family stage 1 (host.stage_family.draw_stage(1), the
+    bench's, whose 1 m/s over-speeds the encoder): 0.2 <-> 1.2 m, alternating, after a
+    positioning move, at the 0.755 m/s tune chose, peak command ~9.4 V (never at the
+    10 V clamp), the free responses at the mode loads. Without the clamp the common
+    scale of m_b, b_b and K_m is weakly determined and the k_t scan alone locked onto
+    a wrong valley (k_t +273 %, nrmse 0.24 %, the truth's 0.08 %); the free responses'
+    base-held mode is now one more start. k_t within 3 %: the model's omissions (the
+    frame's mode, the Stribeck curve) bias it by ~1-2 % (-1.1 % measured); the scale
+    of m_b, b_b and K_m is left to the tip and is ~7 % off, so only their ratio is held
+    tight (m_b/K_m within 3 %)."""
+    from host.stage_family import draw_stage
+
+    stage = draw_stage(1)
+    plant = stage.plant_file()
+    true = stage.truth
+    ends = [(0.2, 1.2), (1.2, 0.2), (0.2, 1.2)]
+    paths = []
+    for i, (m, (a, b)) in enumerate(zip(stage.verify_loads_kg, ends, strict=True)):
+        samples = _tune_like_run(plant, m, a, b, 0.755)
+        assert np.max(np.abs(samples["u_v"])) < 9.9  # the ramp never reaches the clamp
+        paths.append(record(tmp_path, f"tune-{i}", samples, tip_mass_kg=m, plant_file=plant))
+    hold = '{"position_m": 0.2, "profile": "hold"}'
+    frees = [
+        record(tmp_path, f"pluck-{i}", free_response(plant, m, duration_s=8.0),
+               tip_mass_kg=m, plant_file=plant, move=hold)
+        for i, m in enumerate(stage.mode_loads_kg)
+    ]  # fmt: skip
+    res, _ = identify_runs(paths, "flexible-nl", free=frees)
+    p = res.params
+    print({k: round(100 * _rel(p[k], true[k]), 2) for k in ("m_b", "b_b", "k_t", "k_m")})
+    assert abs(_rel(p["k_t"], true["k_t"])) < 0.03, (p["k_t"], true["k_t"])
+    assert abs(_rel(p["m_b"] / p["k_m"], true["m_b"] / true["k_m"])) < 0.03
+    assert res.fit["nrmse"] < 0.002
+    assert res.fit["at_bounds"] == []
 
 
 # --------------------------------------------------------------------------- REST
