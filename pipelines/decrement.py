@@ -19,12 +19,19 @@ Each regime's damped frequency comes from its zero crossings, not from its peak
 times: the zeros of e^(−σt)·sin(ω_d t + φ) are exactly π/ω_d apart, and a
 crossing is timed on the signal's steepest slope, where noise moves it least,
 whereas a peak is timed on a parabola through the three flattest samples of a
-cycle. The crossings (about the regime's midline, linearly interpolated between
-samples) are fitted by one straight line t_k = t_0 + k·T_d/2. On a clean
+cycle. The crossings (about one midline for the whole free response, linearly
+interpolated between samples) are fitted by t_k = t_0 + k·T_d/2 ± Δ, one slope
+and one intercept for the rising and one for the falling crossings: an error of
+the midline moves the two directions oppositely and cancels. On a clean
 1.83 Hz decay with 3 % noise the peak periods are off by up to ~1 %; the
-crossings by ~0.05 %. The peak periods stay in the per-cycle table (the seed's
-method); :func:`pipelines.free_response.analyze_free_response` reports the
-damped-sinusoid fit's f_d as the headline where the fit succeeded.
+crossings by ~0.05 %. A regime of two fast-decaying cycles (the base still
+moving) has three or four crossings: there a midline taken from the regime's own
+samples was off by 8 % of the amplitude on the simulated stage's loaded tip, and
+a single line through an odd count of half periods kept its error (f_d +1.4 %);
+with both measures, within 0.4 % of the simulator's tip-to-base oscillation.
+The peak periods stay in the per-cycle table (the seed's method);
+:func:`pipelines.free_response.analyze_free_response` adds a damped-sinusoid
+fit per regime.
 """
 
 from __future__ import annotations
@@ -246,16 +253,37 @@ def _crossings(tw: np.ndarray, d: np.ndarray, min_gap_s: float) -> np.ndarray:
     return np.array([tc[groups == g].mean() for g in range(int(groups[-1]) + 1)])
 
 
+def _midline(tw: np.ndarray, yw: np.ndarray, gap_s: float) -> float:
+    """The offset of an oscillation [signal unit]: the median of its means over whole
+    cycles (crossing k to k + 2), refined once with the first guess's crossings; NaN
+    when fewer than three crossings are found."""
+    mid = float(np.median(yw))
+    for _ in range(2):
+        tc = _crossings(tw, yw - mid, gap_s)
+        if tc.size < 3:
+            return float("nan")
+        ic = np.searchsorted(tw, tc)
+        mid = float(np.median([np.mean(yw[a:b]) for a, b in zip(ic[:-2], ic[2:], strict=True)]))
+    return mid
+
+
 def zero_crossing_freq_hz(
-    t_s: np.ndarray, y: np.ndarray, t_start_s: float, t_end_s: float, freq_guess_hz: float
+    t_s: np.ndarray,
+    y: np.ndarray,
+    t_start_s: float,
+    t_end_s: float,
+    freq_guess_hz: float,
+    midline: float | None = None,
 ) -> float:
     """Damped frequency [Hz] from the zero crossings of ``y`` in [t_start_s, t_end_s].
 
-    The midline is the median of the means over whole cycles (the offset, e.g. the
-    accelerometer's bias); crossings are interpolated linearly between samples,
-    bursts within a quarter period merged, numbered by their spacing in half
-    periods of ``freq_guess_hz`` (a missed or extra crossing does not shift the
-    rest) and fitted by t_k = t_0 + k T_d/2. NaN when fewer than three are found.
+    Crossings of ``midline`` (default: estimated in the window, :func:`_midline`)
+    are interpolated linearly between samples, bursts within a quarter period
+    merged, numbered by their spacing in half periods of ``freq_guess_hz`` (a
+    missed or extra crossing does not shift the rest) and fitted by
+    t_k = t_0 + k T_d/2 ± Δ, one Δ for the rising and the falling crossings each
+    (an error of the midline cancels to first order). NaN when fewer than three
+    are found.
     """
     t = np.asarray(t_s, dtype=float)
     i0, i1 = int(np.searchsorted(t, t_start_s)), int(np.searchsorted(t, t_end_s, side="right"))
@@ -263,24 +291,36 @@ def zero_crossing_freq_hz(
     if tw.size < 8 or not freq_guess_hz > 0:
         return float("nan")
     gap = 0.25 / freq_guess_hz
-    mid = float(np.median(yw))
-    for _ in range(2):  # the midline, refined once with the first guess's crossings
-        tc = _crossings(tw, yw - mid, gap)
-        if tc.size < 3:
-            return float("nan")
-        ic = np.searchsorted(tw, tc)
-        mid = float(np.median([np.mean(yw[a:b]) for a, b in zip(ic[:-2], ic[2:], strict=True)]))
+    mid = _midline(tw, yw, gap) if midline is None else float(midline)
+    if not math.isfinite(mid):
+        return float("nan")
     tc = _crossings(tw, yw - mid, gap)
     if tc.size < 3:
         return float("nan")
     k = np.concatenate([[0.0], np.cumsum(np.round(np.diff(tc) * 2.0 * freq_guess_hz))])
     if k[-1] < 2:
         return float("nan")
-    half_period = float(np.polyfit(k, tc, 1)[0])
+    # A midline off by ε delays the rising crossings and advances the falling ones
+    # (or the reverse) by Δ ≈ ε / (A ω_d), so successive half periods alternate
+    # T_d/2 ± 2Δ, and one line through all crossings keeps what does not cancel (a
+    # whole 2Δ over an odd count of half periods). One slope with an intercept per
+    # direction (the parity of k) takes the period from rising to rising and
+    # falling to falling crossings only, where Δ cancels.
+    parity = np.where(np.mod(k, 2.0) > 0.5, 1.0, -1.0)
+    design = np.column_stack([np.ones_like(k), k, parity])
+    half_period = float(np.linalg.lstsq(design, tc, rcond=None)[0][1])
     return 0.5 / half_period if half_period > 0 else float("nan")
 
 
-def _regime(name: str, cycles: list[Cycle], first: int, last: int, t=None, y=None) -> Regime:
+def _regime(
+    name: str,
+    cycles: list[Cycle],
+    first: int,
+    last: int,
+    t: np.ndarray | None = None,
+    y: np.ndarray | None = None,
+    midline: float | None = None,
+) -> Regime:
     amps = np.array([c.amplitude for c in cycles[first : last + 1]])
     n = np.arange(amps.size, dtype=float)
     if amps.size >= 2:
@@ -292,9 +332,11 @@ def _regime(name: str, cycles: list[Cycle], first: int, last: int, t=None, y=Non
     freq = (periods.size - 1) / (periods[-1] - periods[0]) if periods.size >= 2 else float("nan")
     if t is not None and periods.size >= 2:
         # from the regime's first peak to its last (a quarter period either side: the
-        # crossings around them)
+        # crossings around them), about the midline of the whole free response
         quarter = 0.25 / freq
-        fz = zero_crossing_freq_hz(t, y, periods[0] - quarter, periods[-1] + quarter, freq)
+        fz = zero_crossing_freq_hz(
+            t, y, periods[0] - quarter, periods[-1] + quarter, freq, midline=midline
+        )
         if math.isfinite(fz) and abs(fz / freq - 1.0) < 0.1:
             freq = fz
     return Regime(
@@ -422,12 +464,20 @@ def log_decrement(
             split = _change_point(np.array([c.amplitude for c in cycles]))
             detected_by = "change_point" if split is not None else "none"
     tw = t[i0:]
+    # one midline for every regime, over all the cycles: a regime of one or two fast-
+    # decaying cycles (the base still moving) has too few whole cycles to find its own
+    # (the means over them are off by the decay itself); 8 % of the amplitude on the
+    # simulated stage's loaded first regime, against 0.1 % over all the cycles
+    quarter = 0.25 / f_guess
+    span = (tw >= cycles[0].t_s - quarter) & (tw <= cycles[-1].t_s + quarter)
+    mid = _midline(tw[span], y[span], quarter)
+    midline = mid if math.isfinite(mid) else None
     if split is None:
-        regimes = [_regime("single", cycles, 0, len(cycles) - 1, tw, y)]
+        regimes = [_regime("single", cycles, 0, len(cycles) - 1, tw, y, midline)]
     else:
         regimes = [
-            _regime("base_moving", cycles, 0, split - 1, tw, y),
-            _regime("base_stopped", cycles, split, len(cycles) - 1, tw, y),
+            _regime("base_moving", cycles, 0, split - 1, tw, y, midline),
+            _regime("base_stopped", cycles, split, len(cycles) - 1, tw, y, midline),
         ]
     primary = max(range(len(regimes)), key=lambda i: (regimes[i].n_cycles, i))
     top = regimes[primary]

@@ -179,3 +179,55 @@ def test_headline_beats_the_peak_periods_on_the_issues_case():
         periods = [c["period_s"] for c in out["cycles"] if c["period_s"] is not None]
         period_errs += [abs(1 / (p * 1.83) - 1) for p in periods]
     assert max(period_errs) > 3e-3  # the per-cycle estimate is the coarse one
+
+
+def _parity_crossing_std_rel(fd_hz, sigma_1_s, noise, t_start_s, t_end_s, fs=1000.0, fc=20.0):
+    """Predicted relative 1-σ error of f_d from the crossings a quarter period either side
+    of a regime's first and last peaks, fitted by t_k = t_0 + k h ± Δ (one intercept per
+    direction); each crossing timed to σ_f / (A_k ω_d) as in :func:`_crossing_std_rel`,
+    independent; var(h) the [1, 1] element of (XᵀX)⁻¹ Xᵀ diag(var t_k) X (XᵀX)⁻¹."""
+    sf = noise * math.sqrt(2 * fc / fs)
+    tk = np.arange(t_start_s - 0.25 / fd_hz, t_end_s + 0.25 / fd_hz + 1e-9, 0.5 / fd_hz)
+    var_t = (sf / (np.exp(-sigma_1_s * tk) * 2 * np.pi * fd_hz)) ** 2
+    k = np.arange(tk.size, dtype=float)
+    x = np.column_stack([np.ones_like(k), k, np.where(k % 2 > 0.5, 1.0, -1.0)])
+    inv = np.linalg.inv(x.T @ x)
+    cov = inv @ x.T @ np.diag(var_t) @ x @ inv
+    return math.sqrt(cov[1, 1]) / (0.5 / fd_hz)
+
+
+@pytest.mark.parametrize("zeta_moving", [0.08, 0.12])
+def test_a_two_cycle_first_regime_with_an_offset(zeta_moving):
+    """The loaded stage's first regime: two fast-decaying cycles of 1.88 Hz (ζ 0.08 as
+    the simulated stage's 2.599 kg pluck), then the base stops (ζ 0.0134), with a 0.3
+    offset (30 % of the first amplitude) and 1 % noise. Its three or four crossings hold
+    too few whole cycles for a midline of their own, and an offset's error alternates the
+    half periods; the f_d is within 6 σ of the crossings' predicted noise plus 5e-4 (the
+    estimator's error without noise, measured -2.1e-4 to -2.7e-4: the window meets the
+    envelope's kink at the switch), and does not depend on the offset."""
+    fd = 1.88
+    sigma = zeta_moving * 2 * np.pi * fd / math.sqrt(1 - zeta_moving**2)
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        t, x, base = free_response(
+            rng, damped_freq_hz=fd, zeta_moving=zeta_moving, zeta_stopped=0.0134, t_stop_s=1.3
+        )
+        first = log_decrement(t, x, base_m=base).regimes[0]
+        assert first.name == "base_moving" and first.n_cycles == 2
+        tol = 6 * _parity_crossing_std_rel(fd, sigma, 0.01, first.t_start_s, first.t_end_s)
+        assert abs(first.damped_freq_hz / fd - 1) < tol + 5e-4, (seed, first.damped_freq_hz, tol)
+    rng = np.random.default_rng(0)
+    t, x, base = free_response(
+        rng,
+        damped_freq_hz=fd,
+        zeta_moving=zeta_moving,
+        zeta_stopped=0.0134,
+        t_stop_s=1.3,
+        noise=0.0,
+        offset=0.0,
+    )
+    f_by_offset = [
+        log_decrement(t, x + offset, base_m=base).regimes[0].damped_freq_hz
+        for offset in (0.0, 0.3, -0.5)
+    ]
+    assert_allclose(f_by_offset, f_by_offset[0], rtol=1e-9)
