@@ -33,10 +33,11 @@ Search. The tip-mode frequency is the only parameter with a multi-modal cost
 k_t is scanned over 0.3–30 Hz (base held, the mean tip mass) with the other
 parameters held, and the fit is repeated from the best few scan points and from
 any k_t measured otherwise (``k_t_hints``: :func:`pipelines.sysid_run.identify_runs`
-passes the free responses' base-held mode, m_t ω_n²). Ramps that never reach the
-clamp (a velocity lowered so the encoder does not over-speed) leave the common
-scale of m_b, b_b and K_m to the known tip alone; the scan then can lock onto a
-wrong valley that fits nearly as well, and that start is what finds the spring.
+passes the free responses' base-held mode, m_t ω_n²). With b_t fixed from those
+free responses to a light tip damping (ζ 0.004–0.04), the cost in k_t is sharply
+rippled and the scan alone locked onto a wrong valley (tune's runs on the stage
+family: k_t 0.03–226× the truth; the same runs with b_t fitted recover it); that
+start is what finds the spring.
 """
 
 from __future__ import annotations
@@ -498,10 +499,9 @@ def identify_flexible_nl(
     k_t_hints : sequence of float
         Spring stiffnesses [N/m] measured otherwise (a free response's base-held
         mode, m_t ω_n²): each is one more start of the spring search, kept only
-        where it fits the ramps better. Ramps that never reach the clamp leave the
-        common scale of m_b, b_b and K_m weakly determined, and the scan then
-        finds a wrong k_t valley that fits almost as well (the stage family at
-        0.755 m/s: k_t 3.7× the truth).
+        where it fits the ramps better. With b_t fixed to a light damping the
+        scan alone can lock onto a wrong k_t valley (the stage family's tune
+        runs: k_t 0.03–226× the truth).
 
     Returns
     -------

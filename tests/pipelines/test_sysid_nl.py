@@ -316,13 +316,14 @@ def test_tune_like_runs_centred_slowed_never_at_the_clamp(tmp_path):
     """Regression: tune's runs on family stage 1 (host.stage_family.draw_stage(1), the
     bench's, whose 1 m/s over-speeds the encoder): 0.2 <-> 1.2 m, alternating, after a
     positioning move, at the 0.755 m/s tune chose, peak command ~9.4 V (never at the
-    10 V clamp), the free responses at the mode loads. Without the clamp the common
-    scale of m_b, b_b and K_m is weakly determined and the k_t scan alone locked onto
-    a wrong valley (k_t +273 %, nrmse 0.24 %, the truth's 0.08 %); the free responses'
-    base-held mode is now one more start. k_t within 3 %: the model's omissions (the
-    frame's mode, the Stribeck curve) bias it by ~1-2 % (-1.1 % measured); the scale
-    of m_b, b_b and K_m is left to the tip and is ~7 % off, so only their ratio is held
-    tight (m_b/K_m within 3 %)."""
+    10 V clamp), the free responses at the mode loads, as tune passes them. With b_t
+    fixed from the free responses (ζ 0.009) the k_t scan alone locked onto a wrong
+    valley (k_t +225 %, nrmse 0.24 %, the truth's 0.08 %; the same runs with b_t
+    fitted: -1.3 %); the free responses' base-held mode is now one more start. k_t
+    within 3 %: the model's omissions (the frame's mode, the Stribeck curve) bias it
+    by ~1-2 % (-0.4 % measured); without the clamp the common scale of m_b, b_b and
+    K_m is left to the known tip and is ~6 % off, so only their ratio is held tight
+    (m_b/K_m within 3 %)."""
     from host.stage_family import draw_stage
 
     stage = draw_stage(1)
