@@ -11,7 +11,14 @@ import math
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 from pydantic import ValidationError as PydanticValidationError
 
 from common.errors import SchemaVersionError, ValidationError
@@ -341,7 +348,7 @@ class LimitsFile(FileModel):
 
     kind: Literal["limits"] = "limits"
     travel_min_m: FiniteFloat = -0.05
-    travel_max_m: FiniteFloat = 1.45
+    travel_max_m: FiniteFloat = Field(1.45, validate_default=True)  # checked against min
     velocity_max_m_s: PositiveFloat = 1.25
     accel_max_m_s2: PositiveFloat = 20.0
     output_limit_v: PositiveFloat = 10.0
@@ -352,13 +359,14 @@ class LimitsFile(FileModel):
     accel_stuck_s: Annotated[float, Field(ge=0, le=60, allow_inf_nan=False)] = 0.2
     watchdog: WatchdogParams = WatchdogParams()
 
-    @model_validator(mode="after")
-    def _check_travel(self) -> LimitsFile:
-        if not self.travel_min_m < self.travel_max_m:
-            raise ValueError(
-                f"travel_min_m {self.travel_min_m} must be < travel_max_m {self.travel_max_m}"
-            )
-        return self
+    @field_validator("travel_max_m")
+    @classmethod
+    def _check_travel(cls, travel_max_m: float, info: ValidationInfo) -> float:
+        # a field validator (not a model one), so the error names travel_max_m
+        travel_min_m = info.data.get("travel_min_m")
+        if travel_min_m is not None and not travel_min_m < travel_max_m:
+            raise ValueError(f"travel_min_m {travel_min_m} must be < travel_max_m {travel_max_m}")
+        return travel_max_m
 
 
 # --------------------------------------------------------------------------- wire messages

@@ -39,7 +39,12 @@ from common.wire import validate_run_id
 __all__ = ["DEFAULT_HOST_URL", "HostClient", "default_token"]
 
 DEFAULT_HOST_URL = "http://127.0.0.1:8000"
-_REGISTRY_KINDS = ("controller", "shaper", "plant")
+_REGISTRY_KINDS = ("controller", "shaper", "plant", "limits")
+
+
+def plural(kind: str) -> str:
+    """A registry kind's REST path (``host.registry.plural``: ``limits`` stays)."""
+    return kind if kind.endswith("s") else f"{kind}s"
 
 
 def default_token(data_dir: str | Path | None = None) -> str | None:
@@ -176,7 +181,7 @@ class HostClient:
     # ------------------------------------------------------------------ registry and deploy
 
     def upload(self, kind: str, document: str | bytes | dict) -> dict[str, Any]:
-        """``POST /<kind>s`` with one YAML text or a dict; ``{"kind", "name", "created"}``."""
+        """``POST /<kinds>`` with one YAML text or a dict; ``{"kind", "name", "created"}``."""
         if kind not in _REGISTRY_KINDS:
             raise ValidationError(
                 f"kind {kind!r} cannot be uploaded; one of {', '.join(_REGISTRY_KINDS)}",
@@ -188,15 +193,15 @@ class HostClient:
         else:
             body = document.encode() if isinstance(document, str) else document
             ctype = "application/yaml"
-        return self._json("POST", f"/{kind}s", content=body, headers={"Content-Type": ctype})
+        return self._json("POST", f"/{plural(kind)}", content=body, headers={"Content-Type": ctype})
 
     def get_item(self, kind: str, name: str) -> dict[str, Any]:
-        """``GET /<kind>s/{name}`` (shapers add impulses and the sensitivity curve)."""
-        return self._json("GET", f"/{kind}s/{name}")
+        """``GET /<kinds>/{name}`` (shapers add impulses and the sensitivity curve)."""
+        return self._json("GET", f"/{plural(kind)}/{name}")
 
     def list_items(self, kind: str) -> list[dict[str, Any]]:
-        """``GET /<kind>s``."""
-        return self._json("GET", f"/{kind}s")["items"]
+        """``GET /<kinds>``."""
+        return self._json("GET", f"/{plural(kind)}")["items"]
 
     def deploy(
         self,
@@ -205,6 +210,7 @@ class HostClient:
         controller: str | None = None,
         shaper: str | None = None,
         plant: str | None = None,
+        limits: str | None = None,
         clear_shaper: bool = False,
     ) -> dict[str, Any]:
         """``POST /deploy`` of registry names; ``{"target", "active"}``."""
@@ -215,6 +221,7 @@ class HostClient:
                 "controller": controller,
                 "shaper": shaper,
                 "plant": plant,
+                "limits": limits,
             }.items()
             if v is not None
         }

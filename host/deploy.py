@@ -76,6 +76,7 @@ async def deploy(
     controller: str | None = None,
     shaper: str | None = None,
     plant: str | None = None,
+    limits: str | None = None,
     clear_shaper: bool = False,
     timeout_s: float = 30.0,
 ) -> dict[str, Any]:
@@ -89,7 +90,7 @@ async def deploy(
         Target stage id (online).
     status : dict
         The target's current status (its active plant and loop rate).
-    controller, shaper, plant : str, optional
+    controller, shaper, plant, limits : str, optional
         Registry names; at least one of them or ``clear_shaper``.
     clear_shaper : bool
         Run without a shaper from now on.
@@ -108,11 +109,13 @@ async def deploy(
     UnstableError
         The controller's closed loop with the active plant is unstable (poles listed).
     ValidationError
-        Nothing to deploy, ``shaper`` with ``clear_shaper``, a sample-rate mismatch.
+        Nothing to deploy, ``shaper`` with ``clear_shaper``, a sample-rate mismatch,
+        limits whose travel leaves out where the base is now.
     """
-    if not (controller or shaper or plant or clear_shaper):
+    if not (controller or shaper or plant or limits or clear_shaper):
         raise ValidationError(
-            "deploy needs at least one of 'controller', 'shaper', 'plant' or 'clear_shaper'",
+            "deploy needs at least one of 'controller', 'shaper', 'plant', 'limits' or "
+            "'clear_shaper'",
             field="controller",
         )
     if shaper and clear_shaper:
@@ -120,8 +123,11 @@ async def deploy(
     ctrl: ControllerFile | None = registry.get("controller", controller) if controller else None  # type: ignore[assignment]
     shp: ShaperFile | None = registry.get("shaper", shaper) if shaper else None  # type: ignore[assignment]
     plt: PlantFile | None = registry.get("plant", plant) if plant else None  # type: ignore[assignment]
+    lim: LimitsFile | None = registry.get("limits", limits) if limits else None  # type: ignore[assignment]
     if shp is not None:
         _check_shaper(shp)
+    if lim is not None:
+        _check_limits(lim, status.get("position_m"))
     if ctrl is not None or plt is not None:
         from common.models import check_stability
 
@@ -131,7 +137,9 @@ async def deploy(
         loop_plant = plt or active_plant(registry, status)
         if loop_ctrl is not None and loop_plant is not None:
             check_stability(loop_ctrl, loop_plant, status.get("rate_hz"))
-    cmd = DeployCommand(controller=ctrl, shaper=shp, plant=plt, clear_shaper=clear_shaper)
+    cmd = DeployCommand(
+        controller=ctrl, shaper=shp, plant=plt, limits=lim, clear_shaper=clear_shaper
+    )
     payload = cmd.model_dump(mode="json", exclude_none=True)
     return await zenoh.command(stage, "deploy", payload, timeout_s)
 
@@ -142,6 +150,24 @@ def _active_controller(registry: Registry, status: dict[str, Any]) -> Controller
     if name and name in registry.names("controller"):
         return registry.get("controller", name)  # type: ignore[return-value]
     return None
+
+
+def _check_limits(limits: LimitsFile, position_m: float | None) -> None:
+    """Refuse limits whose travel leaves out the base's position now [m]."""
+    if position_m is None:
+        return
+    if position_m < limits.travel_min_m:
+        raise ValidationError(
+            f"limits {limits.name!r}: travel_min_m {limits.travel_min_m:g} m is above the "
+            f"base's position {position_m:.4f} m",
+            field="limits.travel_min_m",
+        )
+    if position_m > limits.travel_max_m:
+        raise ValidationError(
+            f"limits {limits.name!r}: travel_max_m {limits.travel_max_m:g} m is below the "
+            f"base's position {position_m:.4f} m",
+            field="limits.travel_max_m",
+        )
 
 
 def _check_shaper(shaper: ShaperFile) -> None:

@@ -1,6 +1,7 @@
-"""Registry of the controllers, shapers and plants users upload, persisted as files.
+"""Registry of the controllers, shapers, plants and limits users upload, persisted as files.
 
-Storage: one YAML file per object, ``<root>/<kind>s/<name>.yaml``, written
+Storage: one YAML file per object, ``<root>/<plural>/<name>.yaml`` (``controllers``,
+``shapers``, ``plants``, ``limits``: :func:`plural`), written
 atomically (temporary file, fsync, ``os.replace``). Files rather than SQLite
 because the objects *are* user files: what is stored is the validated document
 in the same YAML a user writes (``lsctl deploy`` can take it back, ``git`` can
@@ -26,6 +27,7 @@ from common.errors import NotFoundError, ValidationError
 from common.schemas import (
     ControllerFile,
     FileModel,
+    LimitsFile,
     PlantFile,
     ShaperFile,
     dump_yaml,
@@ -33,14 +35,21 @@ from common.schemas import (
     parse_document,
 )
 
-__all__ = ["KINDS", "Registry", "parse_upload", "validate_name"]
+__all__ = ["KINDS", "Registry", "parse_upload", "plural", "validate_name"]
 
 #: Kinds the registry holds and their schema classes.
 KINDS: dict[str, type[FileModel]] = {
     "controller": ControllerFile,
     "shaper": ShaperFile,
     "plant": PlantFile,
+    "limits": LimitsFile,
 }
+
+
+def plural(kind: str) -> str:
+    """The collection name of ``kind``: its directory and REST path (``limits`` stays)."""
+    return kind if kind.endswith("s") else f"{kind}s"
+
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,62}$")
 
@@ -101,7 +110,7 @@ def parse_upload(body: bytes, kind: str) -> FileModel:
 
 
 class Registry:
-    """Controllers, shapers and plants by name, persisted under ``root``.
+    """Controllers, shapers, plants and limits by name, persisted under ``root``.
 
     Parameters
     ----------
@@ -112,12 +121,12 @@ class Registry:
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
         for kind in KINDS:
-            (self.root / f"{kind}s").mkdir(parents=True, exist_ok=True)
+            (self.root / plural(kind)).mkdir(parents=True, exist_ok=True)
 
     def _path(self, kind: str, name: str) -> Path:
         if kind not in KINDS:
             raise ValidationError(f"kind {kind!r} is not one of {', '.join(KINDS)}", field="kind")
-        return self.root / f"{kind}s" / f"{validate_name(name)}.yaml"
+        return self.root / plural(kind) / f"{validate_name(name)}.yaml"
 
     def put(self, doc: FileModel) -> bool:
         """Store ``doc`` under its kind and name (replacing one of the same name).
@@ -163,7 +172,7 @@ class Registry:
         """Names of the stored objects of ``kind``, sorted."""
         self._path(kind, "x")  # validates kind
         return sorted(
-            p.stem for p in (self.root / f"{kind}s").glob("*.yaml") if _NAME.match(p.stem)
+            p.stem for p in (self.root / plural(kind)).glob("*.yaml") if _NAME.match(p.stem)
         )
 
     def list(self, kind: str) -> list[dict[str, Any]]:

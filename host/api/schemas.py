@@ -144,6 +144,7 @@ class DeployIn(_In):
     controller: Name | None = None
     shaper: Name | None = None
     plant: Name | None = None
+    limits: Name | None = None
     clear_shaper: bool = False
 
 

@@ -144,7 +144,7 @@ def deploy(
     token: str | None = _TOKEN_OPT,
     as_json: bool = _JSON_OPT,
 ) -> None:
-    """Upload the file's controller/shaper/plant to the registry and deploy them."""
+    """Upload the file's controller/shaper/plant/limits to the registry and deploy them."""
     with _client(host, token) as c:
         result = run_cli(lambda: c.deploy_file(file, target))
     if as_json:

@@ -306,6 +306,26 @@ def test_upload_then_deploy_from_the_page_changes_the_active_shaper(browser, api
     assert "shaper pickplace" in _text(browser, "#deploy-result")
 
 
+def test_deploy_from_the_page_changes_the_active_limits(browser, api):
+    from selenium.webdriver.support.ui import Select
+
+    # The seed's travel (examples/limits.yaml) under another name: the later tests move.
+    api.upload("limits", {"name": "console-limits", "travel_max_m": 1.45})
+    _set_token(browser)
+    _css(browser, "#deploy-reload").click()
+    _wait(
+        browser,
+        lambda d: "console-limits" in [o.text for o in Select(_css(d, "#deploy-limits")).options],
+        what="the limits in the deploy list",
+    )
+    for kind in ("controller", "shaper", "plant"):
+        Select(_css(browser, f"#deploy-{kind}")).select_by_value("")
+    Select(_css(browser, "#deploy-limits")).select_by_value("console-limits")
+    _css(browser, "#deploy-btn").click()
+    _wait(browser, lambda d: "limits console-limits" in _text(d, "#deploy-result"), what="deploy")
+    assert api.status()["active"]["limits"] == "console-limits"
+
+
 def _colour_pixels(png: bytes, rgb: tuple[int, int, int], tol: int = 40) -> int:
     import io
 

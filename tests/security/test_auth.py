@@ -36,7 +36,8 @@ def test_every_mutating_operation_answers_401_or_403_as_it_should(sstack):
     # POST /estop needs no token (docs/reliability.md, "E-stop without the token"; tested in
     # tests/host/test_console_api.py).
     ops = [op for op in _mutating_operations(sstack.base_url) if op != ("POST", "/estop")]
-    assert len(ops) >= 8  # stop, reset, controllers, shapers, plants, deploy, moves, design
+    # stop, reset, controllers, shapers, plants, limits, deploy, moves, design
+    assert len(ops) >= 9 and ("POST", "/limits") in ops
     cases = {
         None: 401,
         "": 401,

@@ -1,4 +1,4 @@
-"""The three registry resources share one router factory (upload, list, get)."""
+"""The registry resources share one router factory (upload, list, get)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from fastapi import APIRouter, Request, status
 from common.schemas import FileModel, dump_yaml
 from host.api.deps import AuthDep, RegistryDep
 from host.api.schemas import ErrorOut, RegistryDocOut, RegistryListOut, UploadOut
-from host.registry import Registry, parse_upload, validate_name
+from host.registry import Registry, parse_upload, plural, validate_name
 
 __all__ = ["registry_router"]
 
@@ -47,19 +47,19 @@ def registry_router(
     detail: Callable[[FileModel], dict[str, Any]] | None = None,
     detail_model: type = RegistryDocOut,
 ) -> APIRouter:
-    """Router for ``POST /<kind>s``, ``GET /<kind>s``, ``GET /<kind>s/{name}``.
+    """Router for ``POST /<kinds>``, ``GET /<kinds>``, ``GET /<kinds>/{name}``.
 
     Parameters
     ----------
     kind : str
-        ``controller``, ``shaper`` or ``plant``.
+        ``controller``, ``shaper``, ``plant`` or ``limits`` (path: ``host.registry.plural``).
     validate : callable, optional
         Extra check of an upload beyond its schema (raises ValidationError).
     detail : callable, optional
         Extra fields of ``GET /<kind>s/{name}``.
     """
-    plural = f"{kind}s"
-    router = APIRouter(prefix=f"/{plural}", tags=[plural])
+    kinds = plural(kind)
+    router = APIRouter(prefix=f"/{kinds}", tags=[kinds])
 
     @router.post(
         "",
@@ -76,7 +76,7 @@ def registry_router(
         created = registry.put(doc)
         return UploadOut(kind=kind, name=doc.name, created=created)
 
-    @router.get("", response_model=RegistryListOut, summary=f"List the {plural}")
+    @router.get("", response_model=RegistryListOut, summary=f"List the {kinds}")
     async def list_items(registry: RegistryDep) -> RegistryListOut:
         return RegistryListOut(items=registry.list(kind))  # type: ignore[arg-type]
 

@@ -29,8 +29,9 @@ async def deploy(
     registry: RegistryDep,
     settings: SettingsDep,
 ) -> DeployOut:
-    """Validate controller/shaper/plant (stability against the plant that will be
-    active) and send one ``cmd/deploy``; a refusal changes nothing."""
+    """Validate controller/shaper/plant/limits (stability against the plant that will be
+    active, the base inside the new travel) and send one ``cmd/deploy``; a refusal
+    changes nothing."""
     stage = zenoh.resolve(body.target)
     status = await zenoh.status(stage)
     result = await deploy_to_target(
@@ -41,6 +42,7 @@ async def deploy(
         controller=body.controller,
         shaper=body.shaper,
         plant=body.plant,
+        limits=body.limits,
         clear_shaper=body.clear_shaper,
         timeout_s=settings.deploy_timeout_s,
     )

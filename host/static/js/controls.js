@@ -8,7 +8,9 @@ import { refresh as refreshTargets } from "./targets.js";
 
 const NO_TOKEN = "needs the host's token: enter it above (the host prints where it keeps it; " +
   "lsctl up: <data-dir>/host/token)";
-const REGISTRY = ["controller", "shaper", "plant"];
+const REGISTRY = ["controller", "shaper", "plant", "limits"];
+// A kind's REST path: /controllers, /shapers, /plants, /limits.
+const plural = (kind) => (kind.endsWith("s") ? kind : `${kind}s`);
 
 function target() {
   return state.selected;
@@ -240,11 +242,11 @@ function setupMove() {
 // ---------------------------------------------------------------- registry: deploy, upload
 
 async function loadRegistry() {
-  const lists = await Promise.allSettled(REGISTRY.map((k) => get(`/${k}s`)));
+  const lists = await Promise.allSettled(REGISTRY.map((k) => get(`/${plural(k)}`)));
   lists.forEach((r, i) => {
     const kind = REGISTRY[i];
     if (r.status === "rejected") {
-      showError(r.reason, `list of ${kind}s`, $("#deploy-form"));
+      showError(r.reason, `list of ${plural(kind)}`, $("#deploy-form"));
       return;
     }
     const names = r.value.items.map((it) => it.name);
@@ -307,7 +309,7 @@ function setupDeploy() {
     try {
       const reply = await post("/deploy", body);
       const a = reply.active || {};
-      const text = `deployed on ${reply.target}: controller ${a.controller ?? "–"}, shaper ${a.shaper ?? "none"}, plant ${a.plant ?? "–"}`;
+      const text = `deployed on ${reply.target}: controller ${a.controller ?? "–"}, shaper ${a.shaper ?? "none"}, plant ${a.plant ?? "–"}, limits ${a.limits ?? "–"}`;
       $("#deploy-result").textContent = text;
       log(text);
       refreshTargets();
@@ -347,7 +349,7 @@ function setupUpload() {
         continue;
       }
       try {
-        const r = await api("POST", `/${kind}s`, { body: doc.text, contentType: "application/yaml" });
+        const r = await api("POST", `/${plural(kind)}`, { body: doc.text, contentType: "application/yaml" });
         results.push(`${r.kind} ${r.name} (${r.created ? "new" : "replaced"})`);
       } catch (err) {
         showError(err, `upload of ${file.name} document ${i} (${kind})`, form);
