@@ -20,7 +20,8 @@ demo: $(STAMP)
 # Two workers (CI has 2 cores); tests/conftest.py groups the tests (real-time ones on one
 # worker, one after another; the rest by module) and queues the slowest groups first.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --no-loadscope-reorder
+	$(BIN)/python -m pytest -q -m 'not realtime' -n 2 --dist loadgroup --no-loadscope-reorder
+	$(BIN)/python -m pytest -q -m realtime
 
 bench: $(STAMP)
 	$(BIN)/python -m bench

@@ -1,14 +1,18 @@
-"""How the suite is split across pytest-xdist workers (``make test``: ``-n 2 --dist loadgroup``).
+"""How ``make test`` splits the suite: a parallel pass, then a quiet serial one.
 
-Every test gets an ``xdist_group``: a worker runs a group whole, in order.
+Every test whose assertions read the wall clock, of a real-time (1 kHz) target
+(fault-trip latencies, lateness percentiles, "answered within 1 s", a stack online within
+30 s, a SIGKILL mid-move losing at most the last second) or of a CPU-time budget (the
+simulation, a shaper step), is marked ``realtime``. ``make test`` runs the others on two
+pytest-xdist workers (``-m "not realtime" -n 2 --dist loadgroup``), then the ``realtime``
+ones alone, one after another (``-m realtime``): on a 2-core machine a real-time target
+beside another worker's test misses its deadlines, which the first split (realtime tests
+on one worker while the other worker ran the rest) showed as failures that never
+reproduced alone.
 
-- ``realtime``: the tests whose assertions read the wall clock, of a real-time (1 kHz)
-  target (fault-trip latencies, lateness percentiles, "answered within 1 s") or of a
-  CPU-time budget (the simulation, a shaper step). They run
-  one after another on one worker, never beside each other, so two of them never
-  compete for the same core.
-- Any other test is grouped with its module, so a module-scoped fixture (a target +
-  host stack, a recorded run, a dask cluster) is built once, on one worker.
+On an xdist worker every test gets an ``xdist_group``: a test is grouped with its
+module, so a module-scoped fixture (a target + host stack, a recorded run, a dask
+cluster) is built once, on one worker.
 
 Groups are queued slowest first (``SLOW_FIRST``, from ``--durations``) so that a long
 module does not start last and leave the other worker idle; ``make test`` passes
@@ -32,6 +36,14 @@ REALTIME = (
     "tests/host/test_fleet.py",
     "tests/host/test_telemetry_stream.py",
     "tests/host/test_faults.py",
+    "tests/host/test_end_to_end.py",
+    "tests/host/test_doc_client.py",
+    "tests/target/test_service.py",
+    "tests/target/test_sdnotify.py",
+    "tests/target/test_cia402_stack.py",
+    "tests/target/test_loop_process.py",
+    "tests/target/test_command_plane.py",
+    "tests/test_packaging.py",
     # CPU-time budgets measured with perf_counter
     "tests/common/test_models.py::test_simulation_is_fast_enough_for_an_optimiser",
     "tests/common/test_shapers_discrete.py::test_step_cost_is_a_few_taps_not_the_delay_line",
@@ -39,7 +51,6 @@ REALTIME = (
 
 #: Groups that take longest, longest first (a full run's ``--durations``, on 2 cores).
 SLOW_FIRST = (
-    "realtime",
     "tests/host/test_schemathesis.py",
     "tests/pipelines/test_scheduler.py",
     "tests/pipelines/test_dask.py",
@@ -54,7 +65,11 @@ def _group(nodeid: str) -> str:
     return nodeid.split("::", 1)[0]
 
 
+@pytest.hookimpl(tryfirst=True)  # before ``-m`` selects on the mark added here
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.nodeid.startswith(REALTIME):
+            item.add_marker(pytest.mark.realtime)
     if not hasattr(config, "workerinput"):  # not an xdist worker: the plain order
         return
     rank = {name: i for i, name in enumerate(SLOW_FIRST)}
