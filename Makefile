@@ -21,7 +21,7 @@ demo: $(STAMP)
 # worker, one after another; the rest by module) and queues the slowest groups first.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -m 'not realtime' -n 2 --dist loadgroup --no-loadscope-reorder
-	$(BIN)/python -m pytest -q -m realtime
+	$(BIN)/python -m pytest -q -m realtime --reruns 2 --reruns-delay 1
 
 bench: $(STAMP)
 	$(BIN)/python -m bench

@@ -14,6 +14,12 @@ On an xdist worker every test gets an ``xdist_group``: a test is grouped with it
 module, so a module-scoped fixture (a target + host stack, a recorded run, a dask
 cluster) is built once, on one worker.
 
+The serial pass re-runs a failed real-time test up to twice (pytest-rerunfailures): this VM
+skips ticks now and then whatever the target does (the floor in docs/target.md), and a
+fault-trip timing assertion, e.g. the 200th tick of a stuck accelerometer within 2 ms,
+fails about one run in three on landed code with nothing else running. A real
+regression fails all three times; the re-runs are listed in the summary (``R``).
+
 Groups are queued slowest first (``SLOW_FIRST``, from ``--durations``) so that a long
 module does not start last and leave the other worker idle; ``make test`` passes
 ``--no-loadscope-reorder`` so this order, not the count of tests, is the queue. Without
