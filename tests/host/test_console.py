@@ -356,7 +356,14 @@ def test_overlay_of_two_runs_renders(browser, api, shots):
     # Reduction against the unshaped run of the same step length and tip mass.
     row = f"#runs-table tr[data-run='{shaped['run_id']}']"
     assert _text(browser, f"{row} td:nth-child(6)") == "pickplace"
-    reduction = _text(browser, f"{row} td:nth-child(9)")
+    # A run is listed once pulled and gets its metrics a moment later: the table must redraw
+    # when they come (the next refresh, at most 5 s on), not keep the first "–".
+    reduction = _wait(
+        browser,
+        lambda d: (text := _text(d, f"{row} td:nth-child(9)")) != "–" and text,
+        timeout_s=12,
+        what="the shaped run's reduction",
+    )
     assert float(reduction) > 50.0  # ZV⊗ZVD at the model's modes removes most of it
     button = _css(browser, "#overlay-btn")
     assert button.is_enabled()

@@ -193,7 +193,8 @@ export async function refresh() {
       });
     }
     // Redraw only when something changed: a redraw under the person's pointer loses clicks.
-    const signature = JSON.stringify(runs.map((r) => [r.run_id, r.report, meta.has(r.run_id)]));
+    // A run is listed as soon as it is pulled and gets its metrics a moment later: both count.
+    const signature = JSON.stringify(runs.map((r) => [r.run_id, r.report, meta.has(r.run_id), r.metrics]));
     if (signature !== lastSignature) render();
     lastSignature = signature;
   } catch (err) {
