@@ -20,7 +20,7 @@ import traceback
 from datetime import UTC, datetime
 from pathlib import Path
 
-from bench._util import environment
+from bench.measure import environment
 
 # Small-matrix work is slowed 10x and more by OpenBLAS waking its worker threads on a
 # shared 2-core machine; benchmarks measure single-threaded BLAS unless told otherwise.

@@ -25,7 +25,7 @@ import sys
 import time
 from pathlib import Path
 
-from bench._util import summarize, time_interleaved
+from bench.measure import summarize, time_interleaved
 from target.drivers import get_driver
 
 __all__ = ["run"]

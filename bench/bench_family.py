@@ -60,7 +60,7 @@ def run_stage(
     seed: int, root: Path, *, controller: str = "keep", method: str = "seed"
 ) -> dict[str, Any]:
     """Tune one family stage end to end; its figures (never raises for a tune error)."""
-    from host.client import HostClient
+    from host.http_client import HostClient
     from host.stack import LocalStack, StackConfig
     from host.stage_family import draw_stage
 
@@ -285,7 +285,7 @@ def _suffix(args) -> str:
 
 def _merge(args) -> int:
     """Stages run by several processes (``--keep-dir``), as one result."""
-    from bench._util import environment
+    from bench.measure import environment
 
     found = sorted(
         (json.loads(p.read_text()) for d in args.merge for p in d.glob("family-*/stage.json")),
@@ -321,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.merge:
         return _merge(args)
-    from bench._util import environment
+    from bench.measure import environment
 
     t0 = time.perf_counter()
     result = run(

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import httpx
 
-from bench._util import percentile
+from bench.measure import percentile
 from common.errors import LsctlTimeoutError
 
 __all__ = ["run"]

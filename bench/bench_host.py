@@ -43,7 +43,7 @@ from pathlib import Path
 
 import httpx
 
-from bench._util import percentile
+from bench.measure import percentile
 
 __all__ = ["run"]
 

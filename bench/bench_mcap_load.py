@@ -1,6 +1,6 @@
 """Benchmark: load a one-hour 1 kHz run (3.6 M samples) from MCAP into a DataFrame.
 
-The run is recorded by the real ``target.recorder.Recorder`` (both channels:
+The run is recorded by the real ``target.runfiles.recorder.Recorder`` (both channels:
 per-tick protobuf ``/samples`` and compact ``/batch``, zstd chunks, flushed every
 second) from synthetic but plausible signals: repeated 1 m ramps, a lagging
 base quantised to 1 µm, a decaying tip oscillation, a noisy accelerometer.
@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bench._util import ratio, summarize, time_repeats
+from bench.measure import ratio, summarize, time_repeats
 from common.wire import FLAG_BITS, SAMPLE_DTYPE, SAMPLE_FIELDS
 from pipelines.io import load_mcap
-from target.recorder import Recorder
+from target.runfiles.recorder import Recorder
 
 __all__ = ["run"]
 

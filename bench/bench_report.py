@@ -2,7 +2,7 @@
 
 Two simulated 5 s runs at 1 kHz (the seed's 0 → 1 m in 1 s ramp on the Table 2
 model with the seed's PD; one shaped by examples/pickplace.yaml, one unshaped),
-recorded as real MCAP files by ``target.recorder.Recorder``. Measured:
+recorded as real MCAP files by ``target.runfiles.recorder.Recorder``. Measured:
 ``pipelines.report.write_report`` end to end (load both runs, metrics, the
 100-point tip-mass sweep of Figure 15 — the appendix's ``n=100`` — the shaper's
 frequency sensitivity, four PNGs, HTML, JSON), median of repeats, and the
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench._util import ratio, summarize, time_interleaved, time_repeats
+from bench.measure import ratio, summarize, time_interleaved, time_repeats
 from common.models import FlexibleParams, simulate_closed_loop
 from common.schemas import load_document
 from common.wire import SAMPLE_DTYPE
@@ -59,7 +59,7 @@ def _samples(shaper, seed: int) -> np.ndarray:
 
 
 def _record(run_dir: Path, run_id: str, samples: np.ndarray, shaper_yaml: str) -> Path:
-    from target.recorder import Recorder
+    from target.runfiles.recorder import Recorder
 
     meta = {
         "stage_id": "bench",

@@ -1,6 +1,6 @@
 """Benchmark: flexible-model fit on 3.5 s of 1 kHz closed-loop ramp data.
 
-Ours (``pipelines.sysid.identify_flexible``: exact modal simulation + bounded
+Ours (``pipelines.sysid.linear.identify_flexible``: exact modal simulation + bounded
 trust-region least squares) against a literal port of the seed appendix's
 routine, run on the same data in the same process:
 
@@ -23,7 +23,7 @@ Data: Table 2 with the appendix's weighed tip mass m_t = 1.481 kg (inside the
 appendix's bounds), the seed's PD in the loop, 0 → 1 m in 1 s, Tf = 3.5 s,
 5 µm rms encoder noise then 1 µm quantisation.
 
-A second part times the gray-box ``flexible-nl`` fit (pipelines.sysid_nl) against
+A second part times the gray-box ``flexible-nl`` fit (pipelines.sysid.nonlinear) against
 the linear ``flexible`` fit in the same run, on the default simulated stage
 (target.sim_plant.SimPlant in process, the seed's PD, the 10 V clamp): the demo's
 three unshaped 1 m ramps at 1.481/2.019/2.599 kg, 4 s each. Linear: the first
@@ -50,7 +50,12 @@ import numpy as np
 from scipy.optimize import minimize
 
 from common.controllers import DiscreteTF
-from pipelines.sysid import APPENDIX_BOUNDS, FLEXIBLE_KEYS, appendix_x0_clipped, identify_flexible
+from pipelines.sysid.linear import (
+    APPENDIX_BOUNDS,
+    FLEXIBLE_KEYS,
+    appendix_x0_clipped,
+    identify_flexible,
+)
 
 TS = 1e-3
 TRUE = {"m_b": 12.8, "m_t": 1.481, "b_b": 45.0, "b_t": 3.2, "k_t": 333.0, "k_m": 13.0}
@@ -236,7 +241,7 @@ def _timed(fn, repeats: int):
 
 def run_nl(repeats: int = 3) -> dict:
     """The gray-box fit against the linear one on the same data, same process."""
-    from pipelines.sysid_nl import NlRun, identify_flexible_nl
+    from pipelines.sysid.nonlinear import NlRun, identify_flexible_nl
     from target.sim_plant import default_plant
 
     plant = default_plant()

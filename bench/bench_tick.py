@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench._util import ratio, summarize, time_interleaved, time_repeats
+from bench.measure import ratio, summarize, time_interleaved, time_repeats
 from common.controllers import ControllerStepper, DiscreteTF
 from common.models import FlexibleParams, PlantStepper, plant_discrete
 from common.profiles import Ramp

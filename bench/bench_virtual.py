@@ -86,8 +86,8 @@ def _recorder_us_per_sample(n: int = 20000, repeats: int = 5) -> dict:
 
     from common import sample_pb
     from common.wire import SAMPLE_DTYPE, SAMPLE_FIELDS
-    from target import mcap_chunks
-    from target.recorder import Recorder, _samples_protobuf_each
+    from target.runfiles import chunks
+    from target.runfiles.recorder import Recorder, _samples_protobuf_each
 
     rng = np.random.default_rng(0)
     samples = np.zeros(n, SAMPLE_DTYPE)
@@ -102,7 +102,7 @@ def _recorder_us_per_sample(n: int = 20000, repeats: int = 5) -> dict:
         for k in range(repeats):
             for mode in per:
                 t0 = time.perf_counter()
-                # share_gil=False: as in the recorder's own process (target.recorder_proc,
+                # share_gil=False: as in the recorder's own process (target.runfiles.recorder_proc,
                 # the target's default); the baseline is the per-message path in the same mode.
                 with Recorder(
                     Path(tmp), fsync=False, share_gil=False, _per_message=mode == "per_message"
@@ -121,7 +121,7 @@ def _recorder_us_per_sample(n: int = 20000, repeats: int = 5) -> dict:
             t0 = time.perf_counter()
             data = encode(part)
             encode_us[mode].append((time.perf_counter() - t0) / len(part) * 1e6)
-            add = mcap_chunks.add_messages if mode == "bulk" else mcap_chunks.add_messages_each
+            add = chunks.add_messages if mode == "bulk" else chunks.add_messages_each
             w = Writer(io.BytesIO(), compression=CompressionType.ZSTD)
             w.start()
             schema = w.register_schema("s", "protobuf", b"")

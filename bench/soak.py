@@ -127,7 +127,7 @@ class _TelemetryWatch:
 
 def run_soak(minutes: float, period_s: float = 5.0, data_dir: Path | None = None) -> dict:
     """Run the soak for ``minutes`` [min]; return the result dict (also written to JSON)."""
-    from host.client import HostClient
+    from host.http_client import HostClient
     from host.stack import LocalStack, StackConfig
 
     token = secrets.token_urlsafe(16)

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from host.client import HostClient
+from host.http_client import HostClient
 from host.stack import LocalStack, StackConfig
 from host.tune import TuneConfig, TuneResult, tune
 

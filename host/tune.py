@@ -19,7 +19,7 @@
    it leaves; deploy it; the shaped verification moves, checked the same way;
 7. write ``tune.json`` (the runs are in ``out_dir/runs``).
 
-All traffic goes through the host's REST API (:class:`host.client.HostClient`);
+All traffic goes through the host's REST API (:class:`host.http_client.HostClient`);
 the decisions are the pipeline's (:mod:`pipelines.tune_decisions`,
 :mod:`pipelines.move_feasibility`, :mod:`pipelines.controller_choice`); the
 steps are in :mod:`host.tune_steps`.
@@ -36,7 +36,7 @@ from typing import Any
 
 from common.errors import ValidationError
 from common.schemas import dump_yaml
-from host.client import HostClient
+from host.http_client import HostClient
 from pipelines.move_feasibility import MoveMargins
 from pipelines.tune_decisions import check_not_clipped, cover_rigid_modes, rigid_modes
 

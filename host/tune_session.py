@@ -17,7 +17,7 @@ from typing import Any
 
 from common.errors import LimitError, StateError
 from common.schemas import EncoderParams, LimitsFile
-from host.client import HostClient
+from host.http_client import HostClient
 from pipelines.move_feasibility import (
     LoopController,
     MoveLimits,

@@ -89,7 +89,7 @@ def step_test(s: TuneSession, guard: MoveGuard) -> dict[str, Any]:
     lowered (bisection) and the report says so.
     """
     from pipelines.io import load_run
-    from pipelines.sysid_run import identify_run
+    from pipelines.sysid.runs import identify_run
 
     cfg = s.cfg
     here = s.position_m()
@@ -507,18 +507,18 @@ def identify(
     """The flexible model from the unshaped verification runs (each run's tip mass known).
 
     ``flexible-nl`` jointly over the runs when the pipeline has it
-    (``pipelines.sysid_run.identify_runs``), with the free responses for b_t;
+    (``pipelines.sysid.runs.identify_runs``), with the free responses for b_t;
     otherwise the linear ``flexible`` fit on the first run with m_t fixed to
     that run's tip mass. On a simulated stage each estimate gets the
     simulator's truth beside it.
     """
-    from pipelines import sysid_run
+    from pipelines.sysid import runs as sysid_runs
     from pipelines.tune_decisions import check_model_modes, compare_to_truth
 
     cfg = s.cfg
     paths = [Path(u["path"]) for u in unshaped]
     masses = {u["run_id"]: u["tip_mass_kg"] for u in unshaped}
-    joint = getattr(sysid_run, "identify_runs", None)
+    joint = getattr(sysid_runs, "identify_runs", None)
     try:
         if joint is not None:
             free = sorted(s.runs_dir.glob("*.mcap"))
@@ -533,7 +533,7 @@ def identify(
                 f"system ID: flexible, eq. (3), on {first['run_id']} (m_t fixed to its tip "
                 f"mass, {first['tip_mass_kg']:.3f} kg)"
             )
-            result, info = sysid_run.identify_run(
+            result, info = sysid_runs.identify_run(
                 first["path"], "flexible", fix={"m_t": first["tip_mass_kg"]}, t_max_s=t_max
             )
             model = "flexible"

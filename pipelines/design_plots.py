@@ -15,8 +15,8 @@ import numpy as np
 from common.controllers import DiscreteTF
 from common.design import DesignReport, Margins, RootLocus, loop_response, predict_move
 from common.models import PlantParams, StateSpaceModel, simulate_closed_loop
-from pipelines.figures import pyplot as _pyplot
-from pipelines.figures import save_figure as _save
+from pipelines.mpl_backend import pyplot as _pyplot
+from pipelines.mpl_backend import save_figure as _save
 
 __all__ = [
     "plot_bode",

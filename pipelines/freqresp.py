@@ -272,7 +272,7 @@ def plot_bode(
     Path
         The file written.
     """
-    from pipelines.figures import pyplot, save_figure
+    from pipelines.mpl_backend import pyplot, save_figure
 
     plt = pyplot()
     keep = (fr.freq_hz > 0) & (fr.freq_hz <= f_max_hz)

@@ -143,7 +143,7 @@ def load_mcap(
     ValidationError
         Not an MCAP file, truncated or corrupt, or not an lsctl run.
     """
-    from pipelines import _mcapscan
+    from pipelines import runfile_reader
 
     path = Path(path)
     if channel not in ("batch", "samples"):
@@ -154,8 +154,8 @@ def load_mcap(
         raise ValidationError(f"{path}: cannot open: {err.strerror}", field="path") from err
     with f:
         try:
-            summary = _mcapscan.read_summary(f)
-            metadata = _mcapscan.read_metadata(f, summary)
+            summary = runfile_reader.read_summary(f)
+            metadata = runfile_reader.read_metadata(f, summary)
         except Exception as err:  # any struct/decoding error means a bad file
             text = (
                 err.message if isinstance(err, ValidationError) else f"{type(err).__name__}: {err}"
@@ -182,7 +182,7 @@ def load_mcap(
             )
         try:
             if use_batch:
-                samples, events = _mcapscan.read_batches(f, summary)
+                samples, events = runfile_reader.read_batches(f, summary)
             else:
                 samples, events = _read_viewable_samples(f, summary, max_duration_s)
         except ValidationError as err:

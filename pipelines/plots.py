@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipelines.figures import pyplot as _pyplot
-from pipelines.figures import save_figure as _save
+from pipelines.mpl_backend import pyplot as _pyplot
+from pipelines.mpl_backend import save_figure as _save
 
 __all__ = [
     "plot_frequency_sensitivity",

@@ -287,7 +287,7 @@ def _length(x_m: float) -> str:
 
 def plot_prediction(pred: Prediction, path: str | Path) -> Path:
     """Three stacked panels (position, voltage, tip deflection), measured vs predicted; PNG."""
-    from pipelines.figures import pyplot, save_figure
+    from pipelines.mpl_backend import pyplot, save_figure
 
     plt = pyplot()
     t = pred.t_s

@@ -11,11 +11,11 @@ Two closed-loop simulators, both ``simulate(params, controller, tip_mass_kg, ref
 -> (2, n) [base, tip] [m]`` from rest at 0:
 
 * :func:`simulate_linear`: eq. (3) with the controller, unclamped, exact (modal
-  ``lsim`` of the closed loop, :func:`pipelines.sysid_sim.modal_lsim`);
+  ``lsim`` of the closed loop, :func:`pipelines.sysid.sim.modal_lsim`);
 * :func:`gray_box_simulator`: the flexible-nl model of ``lsctl analyze sysid`` (eq. 3
   plus Coulomb and break-away friction, the c_q·v|v| term and the back-EMF line, each
   only when ``params`` has it) with the controller's output limit and the amplifier's
-  clamp, stepped by :func:`pipelines.sysid_nlsim.simulate_cl`. That kernel returns the
+  clamp, stepped by :func:`pipelines.sysid.nonlinear_sim.simulate_cl`. That kernel returns the
   base position; the tip is the base filtered by the tip's own dynamics, m_t ÿ_t =
   k_t (y_b − y_t) + b_t (ẏ_b − ẏ_t), discretised with a first-order hold on the base
   (exact for a base piecewise linear within a period; on the seed's ramp it is within
@@ -39,7 +39,7 @@ from common.profiles import Profile, make_profile
 from common.schemas import LimitsFile, MoveRequest, ShaperFile
 from common.shapers import discretize_shaper
 from pipelines.metrics import move_metrics
-from pipelines.sysid_sim import modal_lsim
+from pipelines.sysid.sim import modal_lsim
 
 __all__ = [
     "DEFAULT_DWELL_S",
@@ -162,7 +162,7 @@ def gray_box_simulator(
     anti_windup : bool
         The controller's anti-windup.
     """
-    from pipelines.sysid_nlsim import discretise, simulate_cl
+    from pipelines.sysid.nonlinear_sim import discretise, simulate_cl
 
     for name, value in (("controller_limit_v", controller_limit_v), ("clamp_v", clamp_v)):
         if not (math.isfinite(value) and value > 0):

@@ -82,11 +82,11 @@ def _recording(
 ) -> tuple[Any, Any, list[str]]:
     """Recorder, run index and the runs recovered at start-up (None if not installed)."""
     try:
-        from target.recorder import Recorder
-        from target.runstore import RunIndex
+        from target.runfiles.recorder import Recorder
+        from target.runfiles.store import RunIndex
     except ImportError:
         return None, None, []
-    from target.recorder_proc import RecorderProcess, lock_run_dir
+    from target.runfiles.recorder_proc import RecorderProcess, lock_run_dir
 
     # Wait for whoever still writes here (the recorder process of a killed target
     # closing its last run), then recover what a crash left.

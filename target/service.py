@@ -126,9 +126,9 @@ class TargetService:
         The running loop.
     cfg : TargetConfig
         Endpoints, stage id, telemetry and status periods.
-    recorder : target.recorder.Recorder or None
+    recorder : target.runfiles.recorder.Recorder or None
         Where the samples of each move's run go (None: no recording).
-    run_index : target.runstore.RunIndex or None
+    run_index : target.runfiles.store.RunIndex or None
         The runs on disk, served in chunks.
     info : dict, optional
         Extra start-up facts reported in status (real-time policy, recovered runs).

@@ -47,7 +47,7 @@ def make_samples(n: int, *, start_seq: int = 0, rate_hz: float = 1000.0, seed: i
 
 def record_run(run_dir: Path, run_id: str, samples, *, batch: int = 50, events=(), **finish):
     """Record ``samples`` as one run with a real Recorder; return the Recorder's status."""
-    from target.recorder import Recorder
+    from target.runfiles.recorder import Recorder
 
     with Recorder(run_dir, fsync=False) as rec:
         rec.start_run(run_id, METADATA, time_origin_ns=1_700_000_000_000_000_000)

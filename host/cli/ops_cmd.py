@@ -1,7 +1,7 @@
 """Operator commands: ``up``, ``host``, ``deploy``, ``move``, ``status``, ``tail``,
 ``stop``, ``estop``, ``reset``, ``runs list|pull|recover``.
 
-Each parses its arguments, calls :class:`host.client.HostClient` (or starts
+Each parses its arguments, calls :class:`host.http_client.HostClient` (or starts
 processes), and prints a short table or one JSON object with ``--json``. Exit
 codes are :data:`host.cli.common_opts.EXIT_CODES`; a move that ends failed or
 aborted exits with ``move_failed``.
@@ -41,7 +41,7 @@ _JSON_OPT = typer.Option(False, "--json", help="Print one JSON object.")
 
 
 def _client(host: str | None, token: str | None) -> Any:
-    from host.client import HostClient
+    from host.http_client import HostClient
 
     return HostClient(host, token)
 
@@ -385,8 +385,8 @@ def runs_recover(
     file: Path = typer.Argument(..., exists=True, dir_okay=False, help="Truncated MCAP."),
     out: Path | None = typer.Option(None, "--out", help="Write the recovered file here."),
 ) -> None:
-    """Rewrite a run file a crash left truncated (python -m target.recover)."""
-    args = [sys.executable, "-m", "target.recover", str(file)]
+    """Rewrite a run file a crash left truncated (python -m target.runfiles.recover)."""
+    args = [sys.executable, "-m", "target.runfiles.recover", str(file)]
     if out is not None:
         args += ["--out", str(out)]
     sys.stdout.flush()

@@ -58,7 +58,7 @@ def _paths(runs: Path | None, out: Path | None) -> tuple[Path, Path]:
 
 def _config(workers: int, freq_tol_pct: float, zeta_tol_pct: float, timeout_s: float):
     from pipelines.runs_table import DriftConfig
-    from pipelines.scheduler import SchedulerConfig
+    from pipelines.scheduler.schedule import SchedulerConfig
 
     return SchedulerConfig(
         workers=workers,
@@ -105,8 +105,8 @@ def run_once_cmd(
     """Analyse every run of the store not analysed yet, then exit."""
 
     def go() -> None:
-        from pipelines.scheduler import run_once
-        from pipelines.scheduler_dask import executor_factory
+        from pipelines.scheduler.dask_executor import executor_factory
+        from pipelines.scheduler.schedule import run_once
 
         runs_dir, out_dir = _paths(runs, out)
         factory = executor_factory(executor)
@@ -141,7 +141,7 @@ def serve_cmd(
     """Analyse new runs every --interval-s seconds until Ctrl-C."""
 
     def go() -> None:
-        from pipelines.scheduler import serve
+        from pipelines.scheduler.schedule import serve
 
         runs_dir, out_dir = _paths(runs, out)
         try:

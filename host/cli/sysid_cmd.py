@@ -68,8 +68,8 @@ def sysid(
     def go() -> None:
         from common.errors import ValidationError
         from common.schemas import dump_yaml
-        from pipelines.sysid_bounds import BOUND_PRESETS, parse_bounds
-        from pipelines.sysid_run import (
+        from pipelines.sysid.bounds import BOUND_PRESETS, parse_bounds
+        from pipelines.sysid.runs import (
             MODELS,
             identify_run,
             identify_runs,

@@ -103,7 +103,7 @@ def tune_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """On a live target: measure modes, design and deploy a shaper, verify it per load."""
-    from host.client import HostClient
+    from host.http_client import HostClient
     from host.tune import TuneConfig, tune
 
     def go() -> dict:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from host.client import HostClient
+from host.http_client import HostClient
 from host.stack import LocalStack, StackConfig
 
 TOKEN = "test-token-0123456789"

@@ -18,7 +18,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from host.client import HostClient
+from host.http_client import HostClient
 from host.stack import LocalStack
 from tests.host.conftest import EXAMPLES, TOKEN, kill_stack, start_stack
 

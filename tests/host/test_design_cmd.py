@@ -138,7 +138,7 @@ def _record(tmp_path: Path) -> Path:
     from common.schemas import PlantFile, dump_yaml
     from common.wire import SAMPLE_DTYPE
     from pipelines.prediction import simulate_run
-    from target.recorder import Recorder
+    from target.runfiles.recorder import Recorder
 
     ref = np.concatenate([np.arange(0, 300) * 1e-3 * 0.5, np.full(700, 0.15)])
     sim = simulate_run(FlexibleParams(), pd_z(2750, 0.95, 1000), ref, encoder_resolution_m=1e-6)

@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from common.errors import ValidationError
-from host.client import HostClient
+from host.http_client import HostClient
 from host.stack import LocalStack
 from tests.host.conftest import SHORT_MOVE, TOKEN, kill_stack, start_stack
 

@@ -8,7 +8,7 @@ import time
 import httpx
 import pytest
 
-from host.client import HostClient
+from host.http_client import HostClient
 from tests.host.conftest import EXAMPLES, SHORT_MOVE, TOKEN
 
 pytestmark = pytest.mark.slow

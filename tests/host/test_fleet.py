@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from host.client import HostClient
 from host.fleet import FleetConfig, LocalFleet
+from host.http_client import HostClient
 
 pytestmark = pytest.mark.slow
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import httpx
 import pytest
 
-from host.client import HostClient
+from host.http_client import HostClient
 from tests.host.conftest import EXAMPLES, TOKEN
 
 pytestmark = pytest.mark.slow

@@ -20,7 +20,7 @@ import time
 
 import pytest
 
-from host.client import HostClient
+from host.http_client import HostClient
 from tests._relay import Relay
 from tests.host.conftest import TOKEN, kill_stack, start_stack
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import pytest
 
 from common.errors import LimitError
-from host.client import HostClient
+from host.http_client import HostClient
 from host.stack import LocalStack, StackConfig
 from host.stage_family import draw_stage
 from host.tune import TuneConfig, tune

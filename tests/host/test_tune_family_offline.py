@@ -33,7 +33,7 @@ from pipelines.move_feasibility import (
     predict_move,
     predict_open_loop_step,
 )
-from pipelines.sysid import identify_mass_damper
+from pipelines.sysid.linear import identify_mass_damper
 from target.sim_plant import SimPlant
 
 CTRL = LoopController.from_document(SEED_CONTROLLER)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from host.client import HostClient
+from host.http_client import HostClient
 from host.stack import LocalStack, StackConfig
 from host.tune import TuneConfig, tune
 from pipelines.io import load_run

@@ -180,7 +180,7 @@ def record(
     move: str = '{"position_m": 1.0, "profile": "ramp"}',
 ) -> Path:
     """Record ``samples`` with the target's Recorder and the target's metadata keys."""
-    from target.recorder import Recorder
+    from target.runfiles.recorder import Recorder
 
     plant_file = plant_file or default_plant()
     meta = {

@@ -2,7 +2,7 @@
 
 The same directory of runs (real MCAP files of the seed's Table 2 closed loop,
 as in test_scheduler) is analysed twice: by ``run_once`` with the default
-process pool and with :class:`pipelines.scheduler_dask.DaskExecutor` on a
+process pool and with :class:`pipelines.scheduler.dask_executor.DaskExecutor` on a
 ``distributed.LocalCluster`` on loopback. The reference is the process pool's
 own runs table: every row must be equal (timestamps and paths aside).
 """
@@ -20,8 +20,8 @@ distributed = pytest.importorskip(
 )
 
 from pipelines.runs_table import read_table  # noqa: E402
-from pipelines.scheduler import SchedulerConfig, run_once  # noqa: E402
-from pipelines.scheduler_dask import DaskExecutor, dask_address, executor_factory  # noqa: E402
+from pipelines.scheduler.dask_executor import DaskExecutor, dask_address, executor_factory  # noqa: E402
+from pipelines.scheduler.schedule import SchedulerConfig, run_once  # noqa: E402
 from tests.pipelines.test_scheduler import FAST, record  # noqa: E402
 
 pytestmark = pytest.mark.slow
@@ -98,7 +98,7 @@ def crash_analyze(run_path: str, work_dir: str, options: dict) -> dict:
 
     if Path(run_path).stem.endswith("-mcrash"):
         os._exit(13)
-    from pipelines.scheduler_analysis import analyze_run
+    from pipelines.scheduler.analysis import analyze_run
 
     return analyze_run(run_path, work_dir, options)
 

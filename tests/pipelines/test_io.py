@@ -196,15 +196,15 @@ def test_mcap_that_is_not_an_lsctl_run_is_refused(tmp_path):
 
 
 def test_fast_summary_reader_agrees_with_the_mcap_package(run_file):
-    """pipelines._mcapscan parses the summary itself; the mcap package is the reference."""
+    """pipelines.runfile_reader parses the summary itself; the mcap package is the reference."""
     from mcap.reader import make_reader
 
-    from pipelines import _mcapscan
+    from pipelines import runfile_reader
 
     path, _ = run_file
     with open(path, "rb") as f:
-        ours = _mcapscan.read_summary(f)
-        metadata = _mcapscan.read_metadata(f, ours)
+        ours = runfile_reader.read_summary(f)
+        metadata = runfile_reader.read_metadata(f, ours)
         f.seek(0)
         reader = make_reader(f)
         ref = reader.get_summary()

@@ -51,7 +51,7 @@ sim:
 @pytest.fixture(scope="module")
 def linear_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One 0.2 m ramp at 0.3 m/s (the seed's PD, unshaped) on a real target + host."""
-    from host.client import HostClient
+    from host.http_client import HostClient
     from host.stack import LocalStack, StackConfig
 
     root = tmp_path_factory.mktemp("prediction")
@@ -162,7 +162,7 @@ def test_identified_model_round_trips_through_python_control(rate_hz):
     """
     from scipy.signal import lsim, lti
 
-    from pipelines.sysid import identify_mass_damper
+    from pipelines.sysid.linear import identify_mass_damper
 
     t = np.arange(0.0, 2.0, 1e-3)
     u = np.full(t.size, 2.0)

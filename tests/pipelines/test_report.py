@@ -74,7 +74,7 @@ def _simulated_run(shaper, seed: int, tip_mass_kg: float = 1.481) -> np.ndarray:
 def _record(
     run_dir: Path, run_id: str, samples: np.ndarray, shaper_yaml: str, tip_mass_kg: float = 1.481
 ) -> Path:
-    from target.recorder import Recorder
+    from target.runfiles.recorder import Recorder
 
     meta = {
         "stage_id": "stage1",

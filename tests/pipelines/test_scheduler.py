@@ -1,4 +1,4 @@
-"""Scheduled analysis (pipelines.scheduler): exactly once across crashes, failures isolated.
+"""Scheduled analysis (pipelines.scheduler.schedule): exactly once across crashes.
 
 Runs are real MCAP files written by the target's Recorder from the linear
 closed loop of the seed's Table 2 model with its PD, eq. (2) (common.models);
@@ -23,16 +23,16 @@ import pytest
 
 from common.models import FlexibleParams, closed_loop, modes, plant_discrete, simulate_closed_loop
 from common.wire import SAMPLE_DTYPE
-from pipelines import scheduler
 from pipelines.runs_table import DriftConfig, read_table, trend
-from pipelines.scheduler import (
+from pipelines.scheduler import schedule
+from pipelines.scheduler.schedule import (
     ProcessExecutor,
     SchedulerConfig,
     analyze_run,
     pending_runs,
     run_once,
 )
-from pipelines.sysid import SEED_CONTROLLER
+from pipelines.sysid.linear import SEED_CONTROLLER
 
 REPO = Path(__file__).resolve().parents[2]
 TABLE2_YAML = (REPO / "examples" / "table2.yaml").read_text()
@@ -89,7 +89,7 @@ def _free_samples(tip_mass_kg: float, seed: int) -> np.ndarray:
 def record(
     run_dir: Path, run_id: str, tip_mass_kg: float = 1.481, seed: int = 0, *, free=False
 ) -> Path:
-    from target.recorder import Recorder
+    from target.runfiles.recorder import Recorder
 
     meta = {
         "stage_id": "stage1",
@@ -208,7 +208,7 @@ _DRIVER = textwrap.dedent(
     """
     import sys, time
     from pathlib import Path
-    from pipelines import scheduler
+    from pipelines.scheduler import schedule
     from tests.pipelines import test_scheduler as T
 
     def slow_on_b(run_path, work_dir, options):
@@ -219,8 +219,8 @@ _DRIVER = textwrap.dedent(
             time.sleep(600)  # killed here
         return T.counting_analyze(run_path, work_dir, options)
 
-    scheduler.run_once(sys.argv[1], sys.argv[2], 0,
-                       config=scheduler.SchedulerConfig(report_options=T.FAST),
+    schedule.run_once(sys.argv[1], sys.argv[2], 0,
+                       config=schedule.SchedulerConfig(report_options=T.FAST),
                        analyze=slow_on_b)
     """
 )
@@ -385,7 +385,7 @@ def test_scheduler_lock_refuses_a_second_scheduler(tmp_path):
     (tmp_path / "runs").mkdir()
     out = tmp_path / "out"
     out.mkdir()
-    held = scheduler._Lock(out / scheduler.LOCK)
+    held = schedule._Lock(out / schedule.LOCK)
     try:
         with pytest.raises(Exception, match="another scheduler"):
             run_once(tmp_path / "runs", out, 0)

@@ -1,4 +1,4 @@
-"""System identification (pipelines.sysid) on data simulated independently.
+"""System identification (pipelines.sysid.linear) on data simulated independently.
 
 Reference data come from python-control (``c2d`` + ``feedback`` +
 ``forced_response``, i.e. the appendix's ``lsim(feedback(Cz*Gz,1,1,1), yd, t)``),
@@ -20,13 +20,13 @@ from numpy.testing import assert_allclose
 
 from common.errors import ValidationError
 from common.schemas import load_document
-from pipelines.sysid import (
+from pipelines.sysid.linear import (
     APPENDIX_BOUNDS,
     appendix_x0_clipped,
     identify_flexible,
     identify_mass_damper,
 )
-from pipelines.sysid_sim import modal_lsim
+from pipelines.sysid.sim import modal_lsim
 
 TABLE2 = {"m_b": 12.8, "m_t": 1.5, "b_b": 45.0, "b_t": 3.2, "k_t": 333.0, "k_m": 13.0}
 TABLE1 = {"m": 13.0, "b": 61.0, "k_m": 31.0}
@@ -275,7 +275,7 @@ def test_cli_json_and_plant_file(ramp_run, tmp_path):
 def test_identify_run_reads_an_mcap_run_and_its_controller(tmp_path):
     """A real MCAP run (target Recorder) of Table 2 with m_t = 1.481 kg (the appendix's
     weighed tip) and the seed's PD recorded in its metadata."""
-    from pipelines.sysid_run import identify_run
+    from pipelines.sysid.runs import identify_run
     from tests.pipelines.test_scheduler import record
 
     path = record(tmp_path, "stage1-20261213T000000-ramp", tip_mass_kg=1.481, seed=1)

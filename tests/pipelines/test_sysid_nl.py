@@ -1,4 +1,4 @@
-"""The gray-box ``flexible-nl`` identification (pipelines.sysid_nl) on the real simulator.
+"""The gray-box ``flexible-nl`` identification (pipelines.sysid.nonlinear) on the real simulator.
 
 Data: closed-loop runs of target.sim_plant.SimPlant (the ``sim`` driver's physics:
 Coulomb friction and Stribeck stiction, c_q v|v|, the back-EMF line, the frame's
@@ -24,9 +24,9 @@ from typer.testing import CliRunner
 
 from common.controllers import DiscreteTF
 from common.errors import ValidationError
-from pipelines.sysid import identify_flexible
-from pipelines.sysid_nl import NL_KEYS
-from pipelines.sysid_run import identify_runs, parse_tip_masses
+from pipelines.sysid.linear import identify_flexible
+from pipelines.sysid.nonlinear import NL_KEYS
+from pipelines.sysid.runs import identify_runs, parse_tip_masses
 from target.sim_plant import default_plant
 from tests.pipelines._sysid_runs import (
     feasible_ramp,
@@ -360,7 +360,7 @@ def test_rest_sysid_on_a_run_the_host_stored(tmp_path):
     ``bounds`` is a 422 naming the parameter."""
     import httpx
 
-    from host.client import HostClient
+    from host.http_client import HostClient
     from host.stack import LocalStack, StackConfig
 
     token = "test-token-0123456789"

@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from common.wire import encode_json, run_key
-from host.client import HostClient
+from host.http_client import HostClient
 from tests.host.conftest import TOKEN, kill_stack, start_stack
 from tests.reliability.conftest import SLOW_MOVE, close_observer, move_ended, observe
 

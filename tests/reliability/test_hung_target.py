@@ -13,7 +13,7 @@ import time
 import httpx
 import pytest
 
-from host.client import HostClient
+from host.http_client import HostClient
 from tests.host.conftest import TOKEN
 from tests.reliability.conftest import SLOW_MOVE, move_ended, run_entry, wait_for
 

@@ -25,7 +25,7 @@ import httpx
 import pytest
 
 from common.schemas import LimitsFile, WatchdogParams
-from host.client import HostClient
+from host.http_client import HostClient
 from tests._relay import Relay
 from tests.host.conftest import TOKEN, kill_stack, start_stack
 from tests.reliability.conftest import (

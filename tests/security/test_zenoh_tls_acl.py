@@ -205,7 +205,7 @@ def test_acl_lets_only_the_host_command_the_target(tmp_path, pki):
 @pytest.mark.slow
 def test_host_process_over_tls_with_acl(tmp_path, pki):
     """``python -m host --zenoh-config tls-host.json5`` against an ACL target: REST works."""
-    from host.client import HostClient
+    from host.http_client import HostClient
     from host.stack import LocalStack, StackConfig
 
     port = free_port()

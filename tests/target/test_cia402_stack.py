@@ -32,7 +32,7 @@ from mcap.reader import make_reader
 
 from common import sample_pb
 from common.wire import FLAG_BITS
-from host.client import HostClient
+from host.http_client import HostClient
 from host.stack import LocalStack, StackConfig
 from tests.target._cia402_emulator import Emulator
 

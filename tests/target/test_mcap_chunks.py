@@ -14,8 +14,8 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from common import sample_pb
-from target import mcap_chunks
-from target.recorder import Recorder
+from target.runfiles import chunks
+from target.runfiles.recorder import Recorder
 from tests._runfiles import METADATA, make_samples
 
 ORIGIN_NS = 1_700_000_000_000_000_000
@@ -53,8 +53,8 @@ def _write(add, *, chunk_size: int) -> bytes:
 @pytest.mark.parametrize("chunk_size", [4 * 1024 * 1024, 3000])
 def test_bulk_file_is_byte_identical_to_add_message_each(chunk_size):
     """Also when chunks fill mid-batch (3000 B) and log times run backwards."""
-    want = _write(mcap_chunks.add_messages_each, chunk_size=chunk_size)
-    got = _write(mcap_chunks.add_messages, chunk_size=chunk_size)
+    want = _write(chunks.add_messages_each, chunk_size=chunk_size)
+    got = _write(chunks.add_messages, chunk_size=chunk_size)
     assert got == want
     messages = [
         (c.topic, m.sequence, m.log_time, m.publish_time, m.data)
@@ -70,7 +70,7 @@ def test_bulk_file_is_byte_identical_to_add_message_each(chunk_size):
 def test_message_records_layout_matches_the_library():
     """One record = opcode, length u64, channel u16, sequence u32, log and publish u64, data."""
     times = np.array([5, 2**40], dtype=np.int64)
-    records, lengths = mcap_chunks.message_records(3, 2**32 - 1, times, [b"xy", b""])
+    records, lengths = chunks.message_records(3, 2**32 - 1, times, [b"xy", b""])
     from mcap.data_stream import RecordBuilder
     from mcap.records import Message
 
@@ -90,7 +90,7 @@ def test_without_the_writer_internals_it_falls_back_to_add_message():
             self.calls.append((args, kwargs))
 
     plain = Plain()
-    mcap_chunks.add_messages(plain, 1, 7, np.array([1, 2]), [b"a", b"b"])
+    chunks.add_messages(plain, 1, 7, np.array([1, 2]), [b"a", b"b"])
     assert [c[1]["sequence"] for c in plain.calls] == [7, 8]
 
 
@@ -130,8 +130,8 @@ def test_fixed_size_payload_array_gives_the_same_file_as_bytes_each():
     times = ORIGIN_NS + np.arange(len(samples), dtype=np.int64) * 1_000_000
     files = []
     for add, data in (
-        (mcap_chunks.add_messages_each, [row.tobytes() for row in payloads]),
-        (mcap_chunks.add_messages, payloads),
+        (chunks.add_messages_each, [row.tobytes() for row in payloads]),
+        (chunks.add_messages, payloads),
     ):
         out = io.BytesIO()
         w = Writer(out, compression=CompressionType.ZSTD, chunk_size=20_000)

@@ -122,7 +122,7 @@ def test_bad_steps_are_refused_and_change_nothing(sim_loop, fields, error, text)
 
 def test_the_mass_damper_fit_of_a_step_run_predicts_its_terminal_speed(sim_loop):
     # eq. (1) of the seed, K_m/(M s² + b s): the terminal speed is K_m u / b
-    from pipelines.sysid import identify_mass_damper
+    from pipelines.sysid.linear import identify_mass_damper
 
     loop = sim_loop()
     samples, events = _step_move(loop)

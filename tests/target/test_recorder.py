@@ -24,8 +24,8 @@ from common import runformat as rf
 from common.errors import ValidationError
 from common.wire import SAMPLE_FIELDS
 from pipelines.io import load_mcap
-from target.recorder import Recorder
-from target.runstore import RunIndex
+from target.runfiles.recorder import Recorder
+from target.runfiles.store import RunIndex
 from tests._runfiles import METADATA, bits, make_samples, record_run, tmpfs
 
 EVENTS = [
@@ -284,7 +284,7 @@ _FSIZE_CHILD = textwrap.dedent(
     import json, resource, signal, sys
     from pathlib import Path
     sys.path.insert(0, sys.argv[2])
-    from target.recorder import Recorder
+    from target.runfiles.recorder import Recorder
     from tests._runfiles import METADATA, make_samples
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # get EFBIG instead of being killed
     resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
@@ -352,7 +352,7 @@ def test_recorder_process_round_trip_and_backlog(tmp_path, report_thread):
     """The child gets sample bytes as they are in memory (send_bytes, no pickling):
     the file holds them bit-exact, behind() sees the backlog drain to nothing, and
     the closed run is told once, with or without the report thread."""
-    from target.recorder_proc import RecorderProcess
+    from target.runfiles.recorder_proc import RecorderProcess
 
     samples = make_samples(20_000)
     ended = []

@@ -25,8 +25,8 @@ from common import runformat as rf
 from common.errors import ValidationError
 from common.wire import SAMPLE_FIELDS
 from pipelines.io import load_mcap
-from target.recover import default_out_path, recover_file
-from target.runstore import RunIndex
+from target.runfiles.recover import default_out_path, recover_file
+from target.runfiles.store import RunIndex
 from tests._runfiles import bits, make_samples, record_run
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -36,7 +36,7 @@ _WRITER_CHILD = textwrap.dedent(
     import sys, time
     from pathlib import Path
     sys.path.insert(0, sys.argv[2])
-    from target.recorder import Recorder
+    from target.runfiles.recorder import Recorder
     from tests._runfiles import METADATA, make_samples
     rec = Recorder(Path(sys.argv[1]))           # defaults: 1 s flush, fsync on
     rec.start_run("stage1-crash", METADATA)
@@ -188,7 +188,7 @@ def test_cli_reports_messages_kept(tmp_path):
     _cut(tmp_path / "r-cli.mcap", cut, 0.7)
     (tmp_path / "r-cli.mcap").unlink()
     done = subprocess.run(
-        [sys.executable, "-m", "target.recover", str(cut), "--json"],
+        [sys.executable, "-m", "target.runfiles.recover", str(cut), "--json"],
         capture_output=True,
         text=True,
         cwd=ROOT,
@@ -203,7 +203,7 @@ def test_cli_reports_messages_kept(tmp_path):
 
     (tmp_path / "junk.mcap").write_text("nope")
     done = subprocess.run(
-        [sys.executable, "-m", "target.recover", str(tmp_path / "junk.mcap")],
+        [sys.executable, "-m", "target.runfiles.recover", str(tmp_path / "junk.mcap")],
         capture_output=True,
         text=True,
         cwd=ROOT,

@@ -1,7 +1,7 @@
 """Run files carry every CRC MCAP defines: chunk, data section and summary.
 
 Real MCAP files written by the recorder (``tests/_runfiles.record_run``) and by
-the recovery of a truncated one (``target.recover``), read back with the mcap
+the recovery of a truncated one (``target.runfiles.recover``), read back with the mcap
 library's CRC validation on (``StreamReader(validate_crcs=True)`` checks every
 chunk and the Data End record's data-section CRC; ``make_reader(...,
 validate_crcs=True)`` the chunks through the summary). The reference CRCs are
@@ -21,7 +21,7 @@ from mcap.reader import make_reader
 from mcap.records import DataEnd, Footer
 from mcap.stream_reader import CRCValidationError, StreamReader
 
-from target.recover import recover_file
+from target.runfiles.recover import recover_file
 from tests._runfiles import make_samples, record_run
 
 _CHUNK = 0x06

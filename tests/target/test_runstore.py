@@ -11,7 +11,7 @@ import json
 import pytest
 
 from common.errors import NotFoundError, ValidationError
-from target.runstore import MAX_CHUNK_BYTES, RunIndex
+from target.runfiles.store import MAX_CHUNK_BYTES, RunIndex
 from tests._runfiles import make_samples, record_run
 
 

@@ -193,10 +193,11 @@ def run_series(
 def run_meta(path: Path, samples: int | None) -> dict[str, Any]:
     """The :class:`RunMetaOut` fields of the run file at ``path`` (its metadata only)."""
     from common import runformat as rf
-    from pipelines import _mcapscan
+    from pipelines import runfile_reader
 
     with open(path, "rb") as f:
-        meta = _mcapscan.read_metadata(f, _mcapscan.read_summary(f)).get(rf.RUN_METADATA_NAME, {})
+        summary = runfile_reader.read_summary(f)
+        meta = runfile_reader.read_metadata(f, summary).get(rf.RUN_METADATA_NAME, {})
     try:
         move = yaml.safe_load(meta.get("move") or "null")
     except yaml.YAMLError:

@@ -5,7 +5,7 @@ CLI's options as JSON: ``model``, ``tip_mass_kg`` (``{run_id: kg}``, over the
 runs' metadata), ``free`` (free-response run ids: b_t from their base-stopped
 decay), ``fix``, ``bounds`` (``{name: [low, high]}``), ``bounds_preset``
 (``default`` | ``appendix``) and ``t_max_s``. The reply is the CLI's ``--json``
-object (:func:`pipelines.sysid_run.identify_runs`): ``params``, ``fit``
+object (:func:`pipelines.sysid.runs.identify_runs`): ``params``, ``fit``
 (``nrmse``, ``at_bounds`` naming each bound a parameter ended at, ``sources``),
 ``per_run`` for ``flexible-nl``, ``modes``, ``notes``. An empty interval in
 ``bounds`` is a 422 naming the parameter.
@@ -59,7 +59,7 @@ class SysIdIn(BaseModel):
     summary="Identify a plant model from stored runs (lsctl analyze sysid)",
 )
 async def sysid(body: SysIdIn, _auth: AuthDep, runs: RunsDep) -> dict[str, Any]:
-    from pipelines.sysid_run import identify_runs
+    from pipelines.sysid.runs import identify_runs
 
     paths = [runs.mcap_path(r) for r in body.runs]
     free = [runs.mcap_path(r) for r in body.free]

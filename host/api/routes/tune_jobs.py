@@ -125,7 +125,7 @@ async def start_tune(
 ) -> TuneAccepted:
     """Start ``lsctl tune`` on an online target; refused while another job runs. The
     options are checked (``TuneConfig``) before anything moves."""
-    from host.client import HostClient
+    from host.http_client import HostClient
     from host.tune import TuneConfig, tune
 
     stage = services.zenoh.resolve(body.target)

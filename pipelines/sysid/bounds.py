@@ -1,7 +1,7 @@
 """Bounds of the flexible-model fits: defaults, the user's ``NAME=LO:HI``, hits.
 
-Shared by the linear ``flexible`` fit (:mod:`pipelines.sysid`) and the gray-box
-``flexible-nl`` fit (:mod:`pipelines.sysid_nl`): the same parsing, the same
+Shared by the linear ``flexible`` fit (:mod:`pipelines.sysid.linear`) and the gray-box
+``flexible-nl`` fit (:mod:`pipelines.sysid.nonlinear`): the same parsing, the same
 ValidationError for an empty interval, and the same report of a parameter that
 ends at a bound (``fit.at_bounds``: one string per parameter naming the bound,
 ``fit.bounds_hit``: ``{name: "lower" | "upper"}``).

@@ -23,8 +23,8 @@ from mcap.reader import make_reader
 from common import runformat as rf
 from common.errors import NotFoundError, ValidationError
 from common.wire import validate_run_id
-from target.recorder import write_index_entry
-from target.recover import recover_file
+from target.runfiles.recorder import write_index_entry
+from target.runfiles.recover import recover_file
 
 __all__ = ["MAX_CHUNK_BYTES", "RunIndex"]
 
@@ -131,7 +131,7 @@ class RunIndex:
     def recover_incomplete(self) -> list[str]:
         """At start-up: turn files a crash left into valid runs; return their run ids.
 
-        A ``.part`` is rewritten by :func:`target.recover.recover_file` into
+        A ``.part`` is rewritten by :func:`target.runfiles.recover.recover_file` into
         ``<run_id>.mcap`` marked ``recovered`` (and ``truncated``); a finished
         ``.mcap`` whose index entry is missing gets one. A ``.part`` that is not
         MCAP at all stays, listed as incomplete with the reason. Call this before

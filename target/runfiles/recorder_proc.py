@@ -1,4 +1,4 @@
-"""The recorder in a process of its own, behind the :class:`target.recorder.Recorder` calls.
+"""The recorder in its own process, behind :class:`target.runfiles.recorder.Recorder`.
 
 The recorder does a lot of Python work per sample (one JSON message per tick
 for the viewable channel, MCAP record building). In the loop's process that
@@ -41,7 +41,7 @@ _CHILD_SWITCH_INTERVAL_S = 0.0005
 
 
 class RecorderProcess:
-    """A :class:`target.recorder.Recorder` running in a spawned child process.
+    """A :class:`target.runfiles.recorder.Recorder` running in a spawned child process.
 
     Parameters
     ----------
@@ -291,7 +291,7 @@ def _child_main(cmd_r, status_q, run_dir: str, fsync: bool, flush_interval_s: fl
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
     sys.setswitchinterval(_CHILD_SWITCH_INTERVAL_S)
-    from target.recorder import Recorder
+    from target.runfiles.recorder import Recorder
 
     lock = lock_run_dir(Path(run_dir))  # released when this process exits
 

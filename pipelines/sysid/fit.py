@@ -1,4 +1,4 @@
-"""The fitting engine of :mod:`pipelines.sysid`: bounded least squares, fit quality,
+"""The fitting engine of :mod:`pipelines.sysid.linear`: bounded least squares, fit quality,
 confidence intervals and the identifiable combinations (see that module's docstring).
 """
 
@@ -15,7 +15,7 @@ from threadpoolctl import threadpool_limits
 from common.errors import ValidationError
 from common.models import FlexibleParams, MassDamperParams, PlantParams
 from common.schemas import PlantFile
-from pipelines.sysid_bounds import bounds_hit, describe_hits
+from pipelines.sysid.bounds import bounds_hit, describe_hits
 
 __all__ = [
     "FLEXIBLE_KEYS",
@@ -48,7 +48,7 @@ class SysIdResult:
     ----------
     model : str
         ``"flexible-two-mass"`` or ``"mass-damper"`` (as in a plant file), or
-        ``"flexible-nl"`` (the gray-box model of :mod:`pipelines.sysid_nl`).
+        ``"flexible-nl"`` (the gray-box model of :mod:`pipelines.sysid.nonlinear`).
     params : dict
         Physical parameters (SI, plant-file keys); without a fixed parameter
         their common scale is not identified (see ``scale_source``).

@@ -4,10 +4,10 @@ Loads the run, picks the columns the model needs (``ref_m``/``base_m`` for the
 flexible model's closed-loop ramp, ``u_v``/``base_m`` for the mass–damper's
 open-loop step), finds the controller that was in the loop (the run's metadata,
 else the given file, else the seed's PD) and the clamp (the run's deployed
-limits' ``output_limit_v`` and the controller's), and calls :mod:`pipelines.sysid`.
+limits' ``output_limit_v`` and the controller's), and calls :mod:`pipelines.sysid.linear`.
 
 :func:`identify_runs` is the multi-run entry (``lsctl analyze sysid RUN [RUN ...]``):
-the gray-box ``flexible-nl`` fit of :mod:`pipelines.sysid_nl` jointly over runs,
+the gray-box ``flexible-nl`` fit of :mod:`pipelines.sysid.nonlinear` jointly over runs,
 each with its own known tip mass, and b_t from free responses when given.
 """
 
@@ -24,7 +24,12 @@ import numpy as np
 from common.controllers import DiscreteTF
 from common.errors import ValidationError
 from common.schemas import ControllerFile, load_document
-from pipelines.sysid import SEED_CONTROLLER, SysIdResult, identify_flexible, identify_mass_damper
+from pipelines.sysid.linear import (
+    SEED_CONTROLLER,
+    SysIdResult,
+    identify_flexible,
+    identify_mass_damper,
+)
 
 __all__ = [
     "MODELS",
@@ -147,7 +152,7 @@ def identify_run(
     t_max_s : float, optional
         Use only samples with t − t₀ ≤ ``t_max_s`` [s] (the appendix fits 3.5 s).
     freq_constraint_hz, constraint_on
-        See :func:`pipelines.sysid.identify_flexible`.
+        See :func:`pipelines.sysid.linear.identify_flexible`.
     bounds, bounds_preset
         ``name -> (low, high)`` over the preset (``"default"``: physical and
         wide; ``"appendix"``: the seed's box), flexible model only.
@@ -293,7 +298,7 @@ def b_t_from_free_runs(
     Each run's decay (:func:`pipelines.free_response.analyze_free_response`) gives,
     in its ``base_stopped`` regime (the last regime when no split was found),
     f_d and ζ from the damped-sinusoid fit (the decrement's where the fit
-    failed); b_t = 2 ζ ω_n m_t (:func:`pipelines.sysid_nl.b_t_from_free_response`).
+    failed); b_t = 2 ζ ω_n m_t (:func:`pipelines.sysid.nonlinear.b_t_from_free_response`).
     The runs' values are averaged.
 
     Returns
@@ -302,7 +307,7 @@ def b_t_from_free_runs(
         b_t and one ``{"run_id", "m_t", "regime", "damped_freq_hz", "zeta", "b_t"}`` per run.
     """
     from pipelines.free_response import analyze_free_response
-    from pipelines.sysid_nl import b_t_from_free_response
+    from pipelines.sysid.nonlinear import b_t_from_free_response
 
     rows = []
     for p in paths:
@@ -339,8 +344,8 @@ def b_t_from_free_runs(
 
 
 def _nl_run(path: Path, given_tips, controller_path, t_max_s):
-    from pipelines.sysid import _check_rate_and_series, _controller_at
-    from pipelines.sysid_nl import NlRun
+    from pipelines.sysid.linear import _check_rate_and_series, _controller_at
+    from pipelines.sysid.nonlinear import NlRun
 
     df, meta = load_table(path)
     t = _column(df, "t_s", "flexible-nl")
@@ -424,7 +429,7 @@ def identify_runs(
         ``sources``) and, for ``flexible-nl``, ``per_run``; the dict has
         ``controller_source``, ``n_samples``, ``runs`` and ``free``.
     """
-    from pipelines.sysid_nl import identify_flexible_nl
+    from pipelines.sysid.nonlinear import identify_flexible_nl
 
     paths = [Path(p) for p in paths]
     if isinstance(bounds, str):

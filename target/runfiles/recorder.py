@@ -5,7 +5,7 @@ owns the file. The format is :mod:`common.runformat`. Each chunk is closed and
 written once it holds ``0.8 * flush_interval_s`` of samples (or, when samples
 stop arriving, after ``flush_interval_s`` of wall time), so a process killed with
 SIGKILL loses at most the last ``flush_interval_s`` of samples: the ``.part`` file
-it leaves is turned into a valid run by :mod:`target.recover`. A flush is also
+it leaves is turned into a valid run by :mod:`target.runfiles.recover`. A flush is also
 fsynced unless the last fsync is less than ``0.5 * flush_interval_s`` of wall time
 old (in real time: every flush; with a virtual clock: about twice a second).
 
@@ -45,7 +45,7 @@ from common import sample_pb
 from common.errors import ValidationError
 from common.strict_json import strict_json
 from common.wire import SAMPLE_DTYPE, SAMPLE_FIELDS, encode_batch, validate_run_id
-from target import mcap_chunks
+from target.runfiles import chunks
 
 __all__ = ["Recorder", "write_index_entry"]
 
@@ -141,11 +141,11 @@ class Recorder:
     share_gil : bool
         True in the real-time loop's process: ``/samples`` is encoded in small
         slices with the GIL offered between them. False in a process of its own
-        (:mod:`target.recorder_proc`), where that only costs time.
+        (:mod:`target.runfiles.recorder_proc`), where that only costs time.
     on_run_end : callable, optional
         Called on the writer thread once a :meth:`finish_run` has been handled (the
         run closed, or its closing failed), when :meth:`status` already shows it:
-        :mod:`target.recorder_proc` reports it at once.
+        :mod:`target.runfiles.recorder_proc` reports it at once.
     """
 
     def __init__(
@@ -168,7 +168,7 @@ class Recorder:
         self._max_queue = int(max_queue)
         self._fsync = bool(fsync)
         # In the loop's process: encode in small slices and offer the GIL between them.
-        # In a process of its own (target.recorder_proc): nobody to offer it to.
+        # In a process of its own (target.runfiles.recorder_proc): nobody to offer it to.
         self._share_gil = bool(share_gil)
         # The straightforward /samples path (the protobuf runtime's SerializeToString and
         # one Writer.add_message per sample): the baseline of benchmarks and tests.
@@ -438,9 +438,9 @@ class Recorder:
         assert run.writer is not None and run.file is not None
         run.writer.flush()  # the /batch (and /events) chunk
         if self._per_message:
-            add, encode = mcap_chunks.add_messages_each, _samples_protobuf_each
+            add, encode = chunks.add_messages_each, _samples_protobuf_each
         else:
-            add, encode = mcap_chunks.add_messages, sample_pb.encode_payloads
+            add, encode = chunks.add_messages, sample_pb.encode_payloads
         samples_id = run.channels[rf.TOPIC_SAMPLES]
         step = _SLICE if self._share_gil else _SLICE_ALONE
         pending = np.concatenate(run.pending)  # slices of `step`, not of the batches' size
@@ -531,7 +531,7 @@ def write_index_entry(run_dir: Path, entry: dict, *, fsync: bool = True) -> Path
     run_dir : Path
         Directory of the run files.
     entry : dict
-        At least ``run_id``; as listed by :meth:`target.runstore.RunIndex.list`.
+        At least ``run_id``; as listed by :meth:`target.runfiles.store.RunIndex.list`.
     fsync : bool
         Sync the entry to disk before it replaces the old one (survives a power
         cut; atomic against a crash of the process either way).

@@ -4,7 +4,7 @@
 the workers of a Dask scheduler at ``tcp://HOST:PORT`` instead of the local
 process pool; the journal, the commits and the runs table stay with the
 coordinator (this process), so the exactly-once protocol of
-:mod:`pipelines.scheduler` is unchanged. The workers must see the run store
+:mod:`pipelines.scheduler.schedule` is unchanged. The workers must see the run store
 and the output directory at the same paths as the coordinator (one machine,
 or a shared file system), since a worker reads ``<run_id>.mcap`` and writes
 its report into ``<out>/.work/`` itself; and they must run the same lsctl
@@ -83,7 +83,7 @@ class _Future:
 
 
 class DaskExecutor:
-    """The :class:`pipelines.scheduler_executors.Executor` calls on a Dask cluster.
+    """The :class:`pipelines.scheduler.executors.Executor` calls on a Dask cluster.
 
     Parameters
     ----------

@@ -1,6 +1,6 @@
 """Gray-box identification of the flexible stage: ``--model flexible-nl``.
 
-The model (:mod:`pipelines.sysid_nlsim`) is eq. (3) of the seed plus the three
+The model (:mod:`pipelines.sysid.nonlinear_sim`) is eq. (3) of the seed plus the three
 things that make a real stage's ramp response differ from it: Coulomb friction
 ``coulomb_n`` (holding the base while it is stopped), a speed-dependent viscous
 term ``viscous_quadratic_n_s2_m2``·v|v|, and the amplifier's back-EMF line
@@ -32,7 +32,7 @@ Search. The tip-mode frequency is the only parameter with a multi-modal cost
 (a wrong k_t can lock onto another ripple): after a first fit from the start,
 k_t is scanned over 0.3–30 Hz (base held, the mean tip mass) with the other
 parameters held, and the fit is repeated from the best few scan points and from
-any k_t measured otherwise (``k_t_hints``: :func:`pipelines.sysid_run.identify_runs`
+any k_t measured otherwise (``k_t_hints``: :func:`pipelines.sysid.runs.identify_runs`
 passes the free responses' base-held mode, m_t ω_n²). With b_t fixed from those
 free responses to a light tip damping (ζ 0.004–0.04), the cost in k_t is sharply
 rippled and the scan alone locked onto a wrong valley (tune's runs on the stage
@@ -54,9 +54,9 @@ from threadpoolctl import threadpool_limits
 from common.controllers import DiscreteTF
 from common.errors import ValidationError
 from common.models import FlexibleParams, closed_loop, modes, plant_discrete
-from pipelines.sysid_bounds import bounds_hit, check_bounds, describe_hits
-from pipelines.sysid_fit import SysIdResult
-from pipelines.sysid_nlsim import controller_steady_state, discretise, simulate_cl
+from pipelines.sysid.bounds import bounds_hit, check_bounds, describe_hits
+from pipelines.sysid.fit import SysIdResult
+from pipelines.sysid.nonlinear_sim import controller_steady_state, discretise, simulate_cl
 
 __all__ = [
     "NL_KEYS",
@@ -174,7 +174,7 @@ def default_bounds_nl(runs: Sequence[NlRun]) -> dict[str, tuple[float, float]]:
 
 def appendix_bounds_nl(runs: Sequence[NlRun]) -> dict[str, tuple[float, float]]:
     """The seed appendix's box for the linear parameters; the others as the defaults."""
-    from pipelines.sysid import APPENDIX_BOUNDS
+    from pipelines.sysid.linear import APPENDIX_BOUNDS
 
     out = default_bounds_nl(runs)
     out.update({k: APPENDIX_BOUNDS[k] for k in NL_LINEAR_KEYS})
@@ -260,9 +260,9 @@ def simulate_nl(
 
 def _start(runs: Sequence[NlRun], bounds, fix, x0) -> dict[str, float]:
     """Start: the user's x0, else the rigid-body regression of the data
-    (:func:`pipelines.sysid_nlstart.rigid_start`), else the runs' plant-file belief
+    (:func:`pipelines.sysid.nonlinear_start.rigid_start`), else the runs' plant-file belief
     (``prior``), else generic values on the tip mass's scale."""
-    from pipelines.sysid_nlstart import rigid_start
+    from pipelines.sysid.nonlinear_start import rigid_start
 
     mt = _mean_tip(runs)
     lo, hi = bounds["no_load_speed_m_s"]

@@ -1,6 +1,6 @@
 """Executors for the scheduled analysis: one interface, a process pool, an in-process one.
 
-:class:`Executor` is what :mod:`pipelines.scheduler` calls (``submit``, ``map``,
+:class:`Executor` is what :mod:`pipelines.scheduler.schedule` calls (``submit``, ``map``,
 ``as_completed``, ``kill``, ``shutdown``); a Dask ``distributed.Client`` offers
 the same calls (``kill`` = restart the workers) and can be wrapped to replace
 the process pool.

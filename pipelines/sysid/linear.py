@@ -11,7 +11,7 @@
 
 The objective is the appendix's: the sum of squared differences between the
 measured and the simulated base position. The model is simulated exactly and
-fast (ZOH plant, closed loop, :func:`pipelines.sysid_sim.modal_lsim`), and the
+fast (ZOH plant, closed loop, :func:`pipelines.sysid.sim.modal_lsim`), and the
 residual vector is minimised by ``scipy.optimize.least_squares`` (trust-region
 reflective, bounded).
 
@@ -61,8 +61,8 @@ from common.models import (
     modes,
     plant_discrete,
 )
-from pipelines.sysid_bounds import BOUND_PRESETS, check_bounds
-from pipelines.sysid_fit import (
+from pipelines.sysid.bounds import BOUND_PRESETS, check_bounds
+from pipelines.sysid.fit import (
     FLEXIBLE_KEYS,
     MASS_DAMPER_KEYS,
     FitProblem,
@@ -73,7 +73,7 @@ from pipelines.sysid_fit import (
     merge_bounds,
     solve,
 )
-from pipelines.sysid_sim import modal_lsim
+from pipelines.sysid.sim import modal_lsim
 
 __all__ = [
     "APPENDIX_BOUNDS",
@@ -357,7 +357,7 @@ def identify_flexible(
             )
 
     if clamp_v is not None:
-        from pipelines.sysid_nl import linear_clamped_simulator
+        from pipelines.sysid.nonlinear import linear_clamped_simulator
 
         simulate = linear_clamped_simulator(
             ref, rate, ctrl, anti_windup=anti_windup, clamp_v=float(clamp_v),

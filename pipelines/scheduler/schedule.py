@@ -51,8 +51,8 @@ from pathlib import Path
 
 from common.errors import StateError, ValidationError
 from pipelines.runs_table import DriftConfig, upsert_row
-from pipelines.scheduler_analysis import ROW_FILE, analyze_run
-from pipelines.scheduler_executors import Executor, ProcessExecutor, SerialExecutor
+from pipelines.scheduler.analysis import ROW_FILE, analyze_run
+from pipelines.scheduler.executors import Executor, ProcessExecutor, SerialExecutor
 
 __all__ = [
     "Executor",

@@ -1,6 +1,6 @@
 """A start for the gray-box fit from the data alone: an equation-error regression.
 
-The output-error fit (:mod:`pipelines.sysid_nl`) has local minima when it starts
+The output-error fit (:mod:`pipelines.sysid.nonlinear`) has local minima when it starts
 far from the stage (another stage's masses and gains trade off against each
 other along the ramp). The rigid-body force balance of the moving parts is
 linear in the unknowns once the base's speed v and acceleration a are estimated

@@ -11,7 +11,7 @@ stopped, and a complete summary and footer.
 
 Usage::
 
-    python -m target.recover IN.mcap[.part] [--out OUT.mcap] [--json]
+    python -m target.runfiles.recover IN.mcap[.part] [--out OUT.mcap] [--json]
 """
 
 from __future__ import annotations
@@ -445,7 +445,7 @@ def _decompress(chunk: Chunk) -> bytes:
 def main(argv: list[str] | None = None) -> int:
     """Command line: recover one file; print a summary (or one JSON object)."""
     parser = argparse.ArgumentParser(
-        prog="python -m target.recover",
+        prog="python -m target.runfiles.recover",
         description="Rewrite a truncated MCAP run (e.g. left by a crash) into a valid file.",
     )
     parser.add_argument("src", type=Path, help="the truncated .mcap or .mcap.part file")

@@ -1,0 +1,1 @@
+"""Scheduled analysis of the run store: every new run analysed exactly once."""

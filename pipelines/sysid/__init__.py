@@ -1,0 +1,1 @@
+"""System identification of the stage from recorded runs: linear and gray-box fits."""
