@@ -21,6 +21,7 @@ from pydantic import (
 )
 from pydantic import ValidationError as PydanticValidationError
 
+from common import lab_defaults as _lab
 from common.errors import SchemaVersionError, ValidationError
 from common.pydantic_errors import validation_error
 
@@ -174,11 +175,11 @@ class ControllerFile(FileModel):
     """
 
     kind: Literal["controller"] = "controller"
-    sample_rate_hz: PositiveFloat = 1000.0
+    sample_rate_hz: PositiveFloat = _lab.SEED_SAMPLE_RATE_HZ
     form: Literal["tf"] = "tf"
     num: list[FiniteFloat] = Field(min_length=1, max_length=64)
     den: list[FiniteFloat] = Field(min_length=1, max_length=64)
-    output_limit_v: PositiveFloat = 10.0
+    output_limit_v: PositiveFloat = _lab.OUTPUT_LIMIT_V
     anti_windup: bool = True
     description: str = ""
 
@@ -219,7 +220,7 @@ class AmplifierParams(_Strict):
     limited). None: an ideal force source.
     """
 
-    limit_v: PositiveFloat = 10.0
+    limit_v: PositiveFloat = _lab.OUTPUT_LIMIT_V
     no_load_speed_m_s: PositiveFloat | None = 3.5
 
 
@@ -227,7 +228,7 @@ class EncoderParams(_Strict):
     """Quadrature encoder and counter card: resolution and the card's speed limit."""
 
     resolution_m: PositiveFloat = 1e-6
-    max_speed_m_s: PositiveFloat = 1.25
+    max_speed_m_s: PositiveFloat = _lab.ENCODER_MAX_SPEED_M_S
 
 
 class AccelerometerParams(_Strict):
@@ -276,10 +277,9 @@ class SimParams(_Strict):
     encoder: EncoderParams = EncoderParams()
     accelerometer: AccelerometerParams = AccelerometerParams()
     support: SupportModeParams | None = SupportModeParams()
-    tip_mass_kg: PositiveFloat | None = 1.481  # true (weighed) tip mass; None: params.m_t
-    true_params: dict[str, NonNegFloat] = Field(
-        default_factory=lambda: {"b_b": 70.0, "b_t": 0.83, "k_t": 365.0}
-    )
+    # true (weighed) tip mass; None: params.m_t
+    tip_mass_kg: PositiveFloat | None = _lab.UNLOADED_TIP_MASS_KG
+    true_params: dict[str, NonNegFloat] = Field(default_factory=lambda: dict(_lab.SIM_TRUE_PARAMS))
     noise_seed: int = 0
 
     @model_validator(mode="after")
@@ -347,12 +347,13 @@ class LimitsFile(FileModel):
     """``kind: limits`` — what the safety layer enforces every tick."""
 
     kind: Literal["limits"] = "limits"
-    travel_min_m: FiniteFloat = -0.05
-    travel_max_m: FiniteFloat = Field(1.45, validate_default=True)  # checked against min
-    velocity_max_m_s: PositiveFloat = 1.25
-    accel_max_m_s2: PositiveFloat = 20.0
-    output_limit_v: PositiveFloat = 10.0
-    following_error_max_m: PositiveFloat = 0.25
+    travel_min_m: FiniteFloat = _lab.TRAVEL_MIN_M
+    # checked against travel_min_m
+    travel_max_m: FiniteFloat = Field(_lab.TRAVEL_MAX_M, validate_default=True)
+    velocity_max_m_s: PositiveFloat = _lab.ENCODER_MAX_SPEED_M_S
+    accel_max_m_s2: PositiveFloat = _lab.ACCEL_MAX_M_S2
+    output_limit_v: PositiveFloat = _lab.OUTPUT_LIMIT_V
+    following_error_max_m: PositiveFloat = _lab.FOLLOWING_ERROR_MAX_M
     # A live accelerometer is never bit-identical for long (noise, motion): during a
     # move, this long an unchanged reading trips ``sensor_stuck``; 0 turns the check
     # off (a stage without a tip accelerometer) [s].

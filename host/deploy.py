@@ -13,6 +13,7 @@ from __future__ import annotations
 from typing import Any
 
 from common.errors import ValidationError
+from common.lab_defaults import default_limits_file, table2_plant_file
 from common.schemas import (
     ControllerFile,
     DeployCommand,
@@ -25,15 +26,12 @@ from host.zenoh_client import ZenohClient
 
 __all__ = ["SEED_PLANT", "active_plant", "deploy", "known_limits"]
 
-#: The plant a target runs before any upload: Table 2 of the seed (the target's default).
-SEED_PLANT = PlantFile(
-    name="table2",
-    model="flexible-two-mass",
-    params={"m_b": 12.8, "m_t": 1.5, "b_b": 45.0, "k_t": 333.0, "b_t": 3.2, "k_m": 13.0},
-)
+#: The plant a target runs before any upload: Table 2 of the seed (the target's default,
+#: the same file, its ``sim`` section included).
+SEED_PLANT = table2_plant_file()
 
 #: Limits a target runs with before any upload (``LimitsFile`` defaults, name "default").
-DEFAULT_LIMITS = LimitsFile(name="default")
+DEFAULT_LIMITS = default_limits_file()
 
 
 def active_plant(registry: Registry, status: dict[str, Any]) -> PlantFile | None:

@@ -31,20 +31,18 @@ from typing import Any
 
 import numpy as np
 
+from common.lab_defaults import TABLE2_PARAMS
 from common.schemas import FrictionParams, PlantFile, SimParams, dump_yaml
 
 __all__ = [
     "FOLLOW_MARGIN",
     "LOAD_FACTORS",
     "RANGES",
-    "TABLE2_PARAMS",
     "Stage",
     "draw_stage",
     "draw_stages",
 ]
 
-#: The plant file's ``params``: the seed's Table 2 (what the user believes).
-TABLE2_PARAMS = {"m_b": 12.8, "m_t": 1.5, "b_b": 45.0, "k_t": 333.0, "b_t": 3.2, "k_m": 13.0}
 
 #: Uniform ranges of the drawn quantities (SI units in the names).
 RANGES: dict[str, tuple[float, float]] = {
@@ -58,7 +56,7 @@ RANGES: dict[str, tuple[float, float]] = {
 }
 
 #: The seed's K_m / m_b [N/V per kg] (Table 2: 13 N/V, 12.8 kg).
-SEED_KM_PER_KG = 13.0 / 12.8
+SEED_KM_PER_KG = TABLE2_PARAMS["k_m"] / TABLE2_PARAMS["m_b"]
 #: Verification tip masses as multiples of the unloaded tip.
 LOAD_FACTORS = (1.0, 1.3, 1.7)
 #: Stiction as a multiple of Coulomb friction.

@@ -35,15 +35,13 @@ from pathlib import Path
 from typing import Any
 
 from common.errors import ValidationError
+from common.lab_defaults import MODE_LOADS_KG, TABLE3_MODES, VERIFY_LOADS_KG, seed_controller_doc
 from common.schemas import dump_yaml
 from host.http_client import HostClient
 from pipelines.move_feasibility import MoveMargins
 from pipelines.tune_decisions import check_not_clipped, cover_rigid_modes, rigid_modes
 
 __all__ = [
-    "SEED_CONTROLLER",
-    "SEED_LOADS_KG",
-    "SEED_TABLE3_MODES",
     "LoadResult",
     "TuneConfig",
     "TuneResult",
@@ -53,35 +51,11 @@ __all__ = [
     "tune",
 ]
 
-#: The seed's PD compensator, eq. (2): C(z) = 2750 (z - 0.95) / z at 1 kHz.
-SEED_CONTROLLER = {
-    "kind": "controller",
-    "name": "seed-pd",
-    "sample_rate_hz": 1000.0,
-    "form": "tf",
-    "num": [2750.0, -2612.5],
-    "den": [1.0, 0.0],
-    "output_limit_v": 10.0,
-}
-
-#: Tip masses of the seed's "Vibration Sensitivity Routine" [kg]: unloaded 1.481
-#: (weighed), plus loads of 0.289, 0.291 and 0.538 kg.
-SEED_LOADS_KG = {
-    "unloaded": 1.481,
-    "+0.289": 1.481 + 0.289,
-    "+0.538": 1.481 + 0.538,
-    "+0.289+0.538": 1.481 + 0.289 + 0.538,
-    "fully loaded": 1.481 + 0.289 + 0.291 + 0.538,
-}
-
 _METHODS = ("seed", "auto")
 _PROFILES = ("ramp", "trapezoid", "scurve")
 _CONTROLLER_MODES = ("keep", "design")
 #: Largest initial tip displacement [m]: twice the seed's 10.1 cm unshaped baseline.
 _MAX_PLUCK_M = 0.2
-
-#: Table 3 of the seed: measured (f_d [Hz], ζ) of the unloaded and fully loaded tip.
-SEED_TABLE3_MODES = ((2.500, 0.0178), (1.829, 0.0582))
 
 
 @dataclass
@@ -168,12 +142,8 @@ class TuneConfig:
 
     out_dir: Path
     target: str | None = None
-    mode_loads_kg: Sequence[float] = (SEED_LOADS_KG["unloaded"], SEED_LOADS_KG["fully loaded"])
-    verify_loads_kg: Sequence[float] = (
-        SEED_LOADS_KG["unloaded"],
-        SEED_LOADS_KG["+0.538"],
-        SEED_LOADS_KG["fully loaded"],
-    )
+    mode_loads_kg: Sequence[float] = MODE_LOADS_KG
+    verify_loads_kg: Sequence[float] = VERIFY_LOADS_KG
     distance_m: float = 1.0
     velocity_m_s: float = 1.0
     velocity_auto: bool = True
@@ -198,7 +168,7 @@ class TuneConfig:
     rigid_v_tol: float = 0.05
     sysid: bool = True
     shaper_name: str = "tuned"
-    controller: dict[str, Any] = field(default_factory=lambda: dict(SEED_CONTROLLER))
+    controller: dict[str, Any] = field(default_factory=seed_controller_doc)
 
     def __post_init__(self) -> None:
         from pipelines.controller_choice import DESIGN_FORMS
@@ -380,7 +350,7 @@ def tune(client: HostClient, cfg: TuneConfig, progress: Progress = print) -> Tun
         modes = [
             {"tip_mass_kg": m, "damped_freq_hz": fd, "zeta": z}
             for m, (fd, z) in zip(
-                (cfg.mode_loads_kg[0], cfg.mode_loads_kg[-1]), SEED_TABLE3_MODES, strict=True
+                (cfg.mode_loads_kg[0], cfg.mode_loads_kg[-1]), TABLE3_MODES, strict=True
             )
         ]
         modes_source = "the seed's Table 3 (not measured)"

@@ -18,14 +18,8 @@ from __future__ import annotations
 import math
 
 from common.errors import ValidationError
-from common.schemas import (
-    ControllerFile,
-    DeployCommand,
-    LimitsFile,
-    PlantFile,
-    ShaperFile,
-    SimParams,
-)
+from common.lab_defaults import default_limits_file, seed_controller_file, table2_plant_file
+from common.schemas import DeployCommand, PlantFile, ShaperFile
 from target.loop import Active
 
 __all__ = [
@@ -36,24 +30,10 @@ __all__ = [
     "default_active",
 ]
 
-DEFAULT_CONTROLLER = ControllerFile(
-    name="seed-pd",
-    sample_rate_hz=1000.0,
-    num=[2750.0, -2612.5],
-    den=[1.0, 0.0],
-    output_limit_v=10.0,
-    description="The seed's phase-lead PD: C(z) = 2750 (z - 0.95) / z at 1 kHz",
-)
-
-DEFAULT_PLANT = PlantFile(
-    name="table2",
-    model="flexible-two-mass",
-    params={"m_b": 12.8, "m_t": 1.5, "b_b": 45.0, "k_t": 333.0, "b_t": 3.2, "k_m": 13.0},
-    sim=SimParams(),
-    description="Table 2 of the seed, with the default simulated-stage physics",
-)
-
-DEFAULT_LIMITS = LimitsFile(name="default")
+# The seed lab report's defaults, built from common.lab_defaults.
+DEFAULT_CONTROLLER = seed_controller_file()
+DEFAULT_PLANT = table2_plant_file()
+DEFAULT_LIMITS = default_limits_file()
 
 
 def _shaper_stepper(shaper: ShaperFile, rate_hz: float):

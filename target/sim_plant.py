@@ -33,20 +33,17 @@ import numpy as np
 from scipy.linalg import expm
 
 from common.errors import ValidationError
+from common.lab_defaults import table2_plant_file
 from common.schemas import PlantFile, SimParams
 from target import sim_kernel as _k
 
 __all__ = [
     "FAULT_KINDS",
-    "UNLOADED_TIP_MASS_KG",
     "SimPlant",
     "TipMass",
     "continuous_matrices",
     "default_plant",
 ]
-
-#: The weighed unloaded tip mass [kg] (the appendix pins m_t to [1.48, 1.49]).
-UNLOADED_TIP_MASS_KG = 1.481
 
 #: Sensor faults :meth:`SimPlant.inject_fault` accepts.
 FAULT_KINDS = ("encoder-glitch", "accel-stuck", "nan", "over-speed", "clear")
@@ -59,12 +56,8 @@ def default_plant() -> PlantFile:
 
     The same content as ``examples/sim-stage.yaml``.
     """
-    return PlantFile(
-        name="sim-stage",
-        model="flexible-two-mass",
-        params={"m_b": 12.8, "m_t": 1.5, "b_b": 45.0, "k_t": 333.0, "b_t": 3.2, "k_m": 13.0},
-        sim=SimParams(),
-        description="Table 2 of the seed; the simulated stage of docs/simulated-stage.md",
+    return table2_plant_file(
+        "sim-stage", "Table 2 of the seed; the simulated stage of docs/simulated-stage.md"
     )
 
 

@@ -21,8 +21,9 @@ import pytest
 from typer.testing import CliRunner
 
 from common.errors import ValidationError
+from common.lab_defaults import SEED_LOADS_KG, seed_controller_doc
 from host.cli.main import app
-from host.tune import SEED_LOADS_KG, TuneConfig
+from host.tune import TuneConfig
 from pipelines.free_response import analyze_free_response, design_regime, modes_from_run
 from target.sim_plant import SimPlant
 
@@ -230,7 +231,7 @@ def test_rigid_modes_of_the_step_model_with_the_seed_pd():
     # eq. (2) C(z) = 2750 (z - 0.95)/z, the closed loop's poles mapped s = ln(z)/T
     import scipy.signal as sig
 
-    from host.tune import SEED_CONTROLLER, rigid_modes
+    from host.tune import rigid_modes
 
     m, b, k_m = 14.28, 73.84, 11.14
     numd, dend, _ = sig.cont2discrete(([k_m], [m, b, 0.0]), 1e-3, method="zoh")
@@ -241,7 +242,7 @@ def test_rigid_modes_of_the_step_model_with_the_seed_pd():
     s = np.log(np.roots(char).astype(complex)) / 1e-3
     osc = [p for p in s if p.imag > 1e-6]
     assert len(osc) == 1
-    (mode,) = rigid_modes({"m": m, "b": b, "k_m": k_m}, SEED_CONTROLLER)
+    (mode,) = rigid_modes({"m": m, "b": b, "k_m": k_m}, seed_controller_doc())
     assert mode["damped_freq_hz"] == pytest.approx(osc[0].imag / (2 * math.pi), rel=1e-6)
     assert mode["zeta"] == pytest.approx(-osc[0].real / abs(osc[0]), rel=1e-6)
 

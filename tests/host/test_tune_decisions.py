@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import pytest
 
+from common import lab_defaults as lab
+from common.lab_defaults import seed_controller_doc
 from common.models import FlexibleParams
 from common.models.closed_loop import closed_loop_modes
 from common.schemas import dump_yaml, parse_document
 from host.stage_family import draw_stage
-from host.tune import SEED_CONTROLLER
 from pipelines.controller_choice import design_for_moves
 from pipelines.move_feasibility import MoveLimits, MoveMargins
 from pipelines.tune_decisions import (
@@ -29,7 +30,16 @@ from pipelines.tune_decisions import (
 )
 from target.sim_plant import default_plant
 
-LIMITS = MoveLimits(-0.05, 1.45, 1.25, "velocity_max_m_s", 0.25, 10.0)
+# the default limits (common.lab_defaults) and the seed's PD, eq. (2)
+LIMITS = MoveLimits(
+    lab.TRAVEL_MIN_M,
+    lab.TRAVEL_MAX_M,
+    lab.ENCODER_MAX_SPEED_M_S,
+    "velocity_max_m_s",
+    lab.FOLLOWING_ERROR_MAX_M,
+    lab.OUTPUT_LIMIT_V,
+)
+SEED_CONTROLLER = seed_controller_doc()
 
 
 def _tip_mode_hz(params: FlexibleParams) -> float:

@@ -19,9 +19,9 @@ import math
 import numpy as np
 import pytest
 
+from common.lab_defaults import TABLE2_PARAMS, seed_controller_doc
 from common.schemas import dump_yaml, load_document
-from host.stage_family import LOAD_FACTORS, RANGES, TABLE2_PARAMS, draw_stage, draw_stages
-from host.tune import SEED_CONTROLLER
+from host.stage_family import LOAD_FACTORS, RANGES, draw_stage, draw_stages
 from pipelines.move_feasibility import (
     LoopController,
     MoveLimits,
@@ -36,7 +36,7 @@ from pipelines.move_feasibility import (
 from pipelines.sysid.linear import identify_mass_damper
 from target.sim_plant import SimPlant
 
-CTRL = LoopController.from_document(SEED_CONTROLLER)
+CTRL = LoopController.from_document(seed_controller_doc())
 LIMITS = MoveLimits(-0.05, 1.45, 1.25, "velocity_max_m_s", 0.25, 10.0)
 MARGINS = MoveMargins()  # tune's defaults: 10 % on speed
 

@@ -17,6 +17,7 @@ import scipy.signal as sig
 from numpy.testing import assert_allclose
 
 from common.errors import ValidationError
+from common.lab_defaults import TABLE2_PARAMS, UNLOADED_TIP_MASS_KG
 from common.schemas import (
     AccelerometerParams,
     AmplifierParams,
@@ -25,9 +26,9 @@ from common.schemas import (
     SimParams,
     load_document,
 )
-from target.sim_plant import UNLOADED_TIP_MASS_KG, SimPlant, default_plant
+from target.sim_plant import SimPlant, default_plant
 
-TABLE2 = {"m_b": 12.8, "m_t": 1.5, "b_b": 45.0, "k_t": 333.0, "b_t": 3.2, "k_m": 13.0}
+TABLE2 = dict(TABLE2_PARAMS)  # the seed lab report, Table 2
 NO_FRICTION = FrictionParams(
     coulomb_n=0.0, stiction_n=0.0, viscous_quadratic_n_s2_m2=0.0, stribeck_velocity_m_s=0.005
 )
