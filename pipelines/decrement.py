@@ -44,6 +44,7 @@ import numpy as np
 from scipy import signal
 
 from common.errors import ValidationError
+from common.strict_json import strict_json
 from pipelines.filters import DEFAULT_CUTOFF_HZ, lowpass, sample_rate_from_time
 
 __all__ = [
@@ -126,23 +127,20 @@ class DecrementResult:
     extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        """JSON form (DESIGN.md's decrement shape plus ``regimes``); NaN becomes None."""
-        out = {
-            "damped_freq_hz": self.damped_freq_hz,
-            "zeta": self.zeta,
-            "log_decrement": self.log_decrement,
-            "cycles": [_clean(asdict(c)) for c in self.cycles],
-            "regimes": [_clean({**asdict(r), "n_cycles": r.n_cycles}) for r in self.regimes],
-            "detected_by": self.detected_by,
-            "primary_regime": self.primary_regime,
-            "sample_rate_hz": self.sample_rate_hz,
-            "cutoff_hz": self.cutoff_hz,
-        }
-        return _clean(out)
-
-
-def _clean(d: dict) -> dict:
-    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+        """JSON form (docs/cli.md#decrement, plus ``regimes``); NaN becomes None."""
+        return strict_json(
+            {
+                "damped_freq_hz": self.damped_freq_hz,
+                "zeta": self.zeta,
+                "log_decrement": self.log_decrement,
+                "cycles": [asdict(c) for c in self.cycles],
+                "regimes": [{**asdict(r), "n_cycles": r.n_cycles} for r in self.regimes],
+                "detected_by": self.detected_by,
+                "primary_regime": self.primary_regime,
+                "sample_rate_hz": self.sample_rate_hz,
+                "cutoff_hz": self.cutoff_hz,
+            }
+        )
 
 
 def zeta_from_log_decrement(delta: float | np.ndarray) -> float | np.ndarray:
