@@ -26,7 +26,7 @@ __all__ = ["run_demo", "write_demo_report"]
 def run_demo(
     out_dir: Path, *, fast: bool = False, progress: Callable[[str], None] = print
 ) -> dict[str, Any]:
-    """Run the seed scenario; the DESIGN.md demo table.
+    """Run the seed scenario; the demo table of docs/cli.md#demo.
 
     Parameters
     ----------

@@ -258,7 +258,7 @@ class TuneResult:
     shaper_choice: dict[str, Any] | None = None
 
     def table(self) -> dict[str, Any]:
-        """DESIGN.md's demo ``--json`` shape (plus ``modes``, ``sysid``, ``controller``,
+        """The demo's ``--json`` shape, docs/cli.md#demo (plus ``modes``, ``sysid``, ``controller``,
         ``moves`` (the verification move and every feasibility check) and ``truth``)."""
         return {
             "loads": [

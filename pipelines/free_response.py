@@ -69,7 +69,7 @@ def analyze_free_response(
     Returns
     -------
     dict
-        DESIGN.md's decrement shape ``{"damped_freq_hz", "zeta", "log_decrement",
+        docs/cli.md#decrement: ``{"damped_freq_hz", "zeta", "log_decrement",
         "cycles": [...]}`` (of the primary regime, the one with the most cycles)
         plus ``"regimes"`` (each with its ``"fit"``), ``"fit"`` (the primary
         regime's fit, or None), ``"primary_regime"``, ``"column"``, ``"detected_by"``.

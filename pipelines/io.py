@@ -8,7 +8,7 @@ seconds; dtypes as in :data:`common.wire.SAMPLE_DTYPE`), in that order.
   the viewable ``/samples`` channel are never decompressed), plus the ``lsctl.run``
   metadata and the ``/events``. A file with only ``/samples`` loads from those.
 - CSV (``.csv``) and Parquet (``.parquet``/``.pq``): a header row / columns named
-  ``t_s`` and any sample fields (DESIGN.md "CSV input"). ``t_s`` is required and
+  ``t_s`` and any sample fields (docs/cli.md#csv-input). ``t_s`` is required and
   must increase; missing float columns become NaN, a missing ``seq`` becomes
   0, 1, 2, ... and a missing ``flags`` 0. Other columns are kept after the sample fields.
 

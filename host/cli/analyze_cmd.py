@@ -1,7 +1,7 @@
 """CLI commands (registered by host.cli.main): ``lsctl analyze ...`` and ``lsctl report``.
 
 Thin: each command loads the run(s), calls one pipelines function and prints a
-readable table or, with ``--json``, exactly one JSON object (DESIGN.md shapes).
+readable table or, with ``--json``, exactly one JSON object (docs/cli.md#json-output).
 Heavy imports (pandas, scipy, matplotlib) happen inside the commands.
 """
 

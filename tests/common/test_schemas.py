@@ -17,7 +17,7 @@ from common.schemas import (
     load_documents,
 )
 
-# DESIGN.md "Files a user writes": the three documents verbatim.
+# docs/cli.md#files-a-user-writes: the three documents verbatim.
 DESIGN_FILES = """
 kind: shaper
 name: pickplace

@@ -64,7 +64,7 @@ def seed_file():
 
 
 def test_example_file_is_the_seed_shaper(seed_file):
-    # DESIGN.md "Files a user writes": zv at f_d 2.500 Hz ζ 0.0178, zvd at f_d 1.829 Hz ζ 0.0582.
+    # docs/cli.md#files-a-user-writes: zv at f_d 2.500 Hz ζ 0.0178, zvd at f_d 1.829 Hz ζ 0.0582.
     assert seed_file.name == "pickplace"
     assert [(m.method, m.damped_freq_hz, m.zeta) for m in seed_file.modes] == [
         ("zv", 2.5, 0.0178),

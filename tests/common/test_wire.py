@@ -52,7 +52,7 @@ def test_encode_batch_refuses_other_dtypes():
 
 
 def test_keys_follow_the_design():
-    # DESIGN.md "Wire": lsctl/<id>/telemetry, status, cmd/<verb>, runs/**, alive
+    # docs/wire.md#key-expressions: lsctl/<id>/telemetry, status, cmd/<verb>, runs/**, alive
     assert wire.telemetry_key("s1") == "lsctl/s1/telemetry"
     assert wire.status_key("s1") == "lsctl/s1/status"
     assert wire.cmd_key("s1", "move") == "lsctl/s1/cmd/move"

@@ -1,9 +1,9 @@
 """``lsctl analyze decrement|freqresp|design-shaper`` and ``lsctl report``: --json shapes.
 
-Shapes from DESIGN.md ("--json output"): decrement ``{"damped_freq_hz", "zeta",
+Shapes from docs/cli.md#json-output: decrement ``{"damped_freq_hz", "zeta",
 "log_decrement", "cycles": [...]}`` (plus ``regimes`` and ``fit``); shapers
 ``{"impulses": [{"time_s", "amplitude"}...], "duration_s"}``. Inputs are CSV files
-(DESIGN.md "CSV input") of synthetic free responses with known f_d and ζ (seed
+(docs/cli.md#csv-input) of synthetic free responses with known f_d and ζ (seed
 Table 3) and of a chirp through a known second-order mode.
 """
 

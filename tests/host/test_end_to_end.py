@@ -106,7 +106,7 @@ def test_deploy_move_poll_download(stack, tmp_path):
 def test_shaper_detail_has_impulses_and_sensitivity(client):
     client.upload("shaper", (EXAMPLES / "pickplace.yaml").read_text())
     out = client.get_item("shaper", "pickplace")
-    # The seed's ZV (x) ZVD: 2 x 3 = 6 impulses over 747 ms (DESIGN.md "The seed scenario").
+    # The seed's ZV (x) ZVD: 2 x 3 = 6 impulses over 747 ms (docs/cli.md#the-seed-scenario).
     assert len(out["impulses"]) == 6
     assert out["duration_s"] == pytest.approx(0.747, abs=1e-3)
     assert sum(i["amplitude"] for i in out["impulses"]) == pytest.approx(1.0, abs=1e-9)

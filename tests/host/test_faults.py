@@ -36,7 +36,7 @@ def test_target_killed_during_a_move_then_restarted(fresh_stack):
         _wait(lambda: c.status().get("move") is not None, 5.0)
         time.sleep(0.3)
         fresh_stack.kill("target", signal.SIGKILL)
-        # DESIGN: /targets shows the change within 2 s.
+        # docs/ARCHITECTURE.md#host-host (presence): /targets shows the change within 2 s.
         assert _wait(lambda: not _online(c), 2.0) <= 2.0
         assert "liveliness" in c.targets()[0]["reason"]
         rec = c.wait_move(move["id"], timeout_s=5.0)

@@ -1,6 +1,6 @@
 """``lsctl shaper design`` / ``lsctl shaper show`` through the real Typer app.
 
-References: DESIGN.md "CLI" (``--json`` is exactly ``{"impulses": [{"time_s",
+References: docs/cli.md#shapers (``--json`` is exactly ``{"impulses": [{"time_s",
 "amplitude"}...], "duration_s"}``, times from 0) and host/cli/common_opts.py (bad
 input exits 2 with the field named on stderr); impulse values from the seed's
 appendix formulas (ZVD: [1, 2K, K²]/(1+K)² at 0, Td/2, Td).
@@ -122,7 +122,7 @@ def test_show_seed_example_and_plot(runner, tmp_path):
         (["--method", "zv", "--freq", "-2", "--zeta", "0"], "freq_hz"),
         (["--method", "nope", "--freq", "2", "--zeta", "0"], "method"),
         (["--method", "zv", "--freq", "700", "--zeta", "0"], "Nyquist"),
-        (["--method", "zv", "--freq", "2"], "--zeta"),  # required, as DESIGN.md writes it
+        (["--method", "zv", "--freq", "2"], "--zeta"),  # required: docs/cli.md#commands
     ],
 )
 def test_bad_input_exits_2_naming_the_field(runner, args, field):

@@ -1,7 +1,7 @@
 """Loaders: real MCAP runs from the recorder, CSV and Parquet, and the errors on bad files.
 
 Reference values: the samples written (round trip), and the columns of
-DESIGN.md "CSV input".
+docs/cli.md#csv-input.
 """
 
 from __future__ import annotations

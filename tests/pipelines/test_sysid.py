@@ -190,7 +190,7 @@ def test_frequency_constraint_is_met(ramp_run):
 
 
 def test_skipped_ticks_are_filled(ramp_run):
-    # the target skips a late tick (DESIGN.md): two samples missing from the record
+    # the target skips a late tick (docs/target.md#timing): two samples missing from the record
     t, ref, y = ramp_run
     keep = np.ones(t.size, dtype=bool)
     keep[[700, 1500]] = False
