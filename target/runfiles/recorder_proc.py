@@ -11,13 +11,20 @@ blocks the publisher thread, never the loop.
 The child closes an open run when the pipe closes, so a target killed with
 SIGKILL still leaves a complete (not truncated) file of everything it sent;
 if the child dies too, the start-up recovery rewrites what is on disk. The
-child ignores SIGINT and SIGTERM: the parent decides when it ends.
+child ignores SIGINT and SIGTERM: the parent decides when it ends. It never
+outlives the parent for long: a watchdog thread sees the parent go (its
+parent pid changes) and then stops sending reports nobody reads (a full
+report pipe would block the child's exit forever), lets the main loop close
+the run with what the command pipe still holds, and ends the child after
+``_ORPHAN_GRACE_S`` whatever it is doing (a run left open is recovered at
+the next start).
 """
 
 from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import os
 import queue
 import signal
 import sys
@@ -38,6 +45,10 @@ _PIPE_BYTES = 1 << 20  # Linux's default pipe-max-size
 # GIL hand-over in the child: its pipe reader must not wait 5 ms (Python's default)
 # behind the writer thread while the target's publisher waits on a full pipe.
 _CHILD_SWITCH_INTERVAL_S = 0.0005
+# A child whose parent is gone: how often it looks, and how long it may take to close
+# the open run before it ends itself [s].
+_PARENT_CHECK_S = 0.2
+_ORPHAN_GRACE_S = 60.0
 
 
 class RecorderProcess:
@@ -73,7 +84,14 @@ class RecorderProcess:
         self._status_q = ctx.Queue()
         self._proc = ctx.Process(
             target=_child_main,
-            args=(cmd_r, self._status_q, str(run_dir), bool(fsync), float(flush_interval_s)),
+            args=(
+                cmd_r,
+                self._status_q,
+                str(run_dir),
+                bool(fsync),
+                float(flush_interval_s),
+                os.getpid(),
+            ),
             name="lsctl-recorder",
             daemon=False,
         )
@@ -218,7 +236,12 @@ class RecorderProcess:
                 self._cmd.send(("close",))
             self._closed = True
             self._cmd.close()
-        self._proc.join(timeout_s)
+        # Reports are read while waiting: the child's exit waits for its last ones to
+        # be written into the report pipe, which a full pipe would hold up.
+        deadline = time.monotonic() + timeout_s
+        while self._proc.is_alive() and time.monotonic() < deadline:
+            self._take_waiting()
+            self._proc.join(0.05)
         if self._proc.is_alive():
             self._proc.kill()
             self._proc.join(5)
@@ -286,11 +309,33 @@ def lock_run_dir(run_dir: Path, timeout_s: float = 30.0):
             time.sleep(0.02)
 
 
-def _child_main(cmd_r, status_q, run_dir: str, fsync: bool, flush_interval_s: float) -> None:
+def _watch_parent(parent_pid: int, gone: threading.Event, status_q: Any) -> None:
+    """The child's watchdog thread: once the parent is gone (this process's parent pid is
+    no longer ``parent_pid``), reports stop (:data:`gone`), the report queue no longer
+    holds up the exit, and after ``_ORPHAN_GRACE_S`` the process ends."""
+    while os.getppid() == parent_pid:
+        time.sleep(_PARENT_CHECK_S)
+    gone.set()
+    with contextlib.suppress(Exception):
+        status_q.cancel_join_thread()  # its pipe may be full: nobody reads it any more
+    time.sleep(_ORPHAN_GRACE_S)
+    os._exit(70)  # still closing the run: the next start recovers it
+
+
+def _child_main(
+    cmd_r, status_q, run_dir: str, fsync: bool, flush_interval_s: float, parent_pid: int = 0
+) -> None:
     """The child: forward every command to a Recorder; report status ~20 times a second."""
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
     sys.setswitchinterval(_CHILD_SWITCH_INTERVAL_S)
+    gone = threading.Event()
+    threading.Thread(
+        target=_watch_parent,
+        args=(parent_pid or os.getppid(), gone, status_q),
+        name="lsctl-recorder-parent",
+        daemon=True,
+    ).start()
     from target.runfiles.recorder import Recorder
 
     lock = lock_run_dir(Path(run_dir))  # released when this process exits
@@ -299,6 +344,8 @@ def _child_main(cmd_r, status_q, run_dir: str, fsync: bool, flush_interval_s: fl
     last_report = 0.0
 
     def report() -> None:
+        if gone.is_set():
+            return  # nobody reads them
         st = rec.status()
         st["child_queue_depth"] = st.pop("queue_depth", 0)
         st["processed"] = processed
@@ -316,13 +363,16 @@ def _child_main(cmd_r, status_q, run_dir: str, fsync: bool, flush_interval_s: fl
     try:
         while True:
             if not cmd_r.poll(_STATUS_PERIOD_S):
+                if gone.is_set():
+                    break  # the parent is gone and nothing is left to read
                 report()
                 last_report = time.monotonic()
                 continue
             try:
                 item = cmd_r.recv()
             except (EOFError, OSError):
-                break  # the target died: close the open run with what it sent
+                gone.set()  # no "close" first: the target died (nobody reads reports)
+                break  # close the open run with what it sent
             kind = item[0]
             if kind == "close":
                 break
@@ -349,6 +399,8 @@ def _child_main(cmd_r, status_q, run_dir: str, fsync: bool, flush_interval_s: fl
         rec.close()
         with contextlib.suppress(Exception):
             report()
+            if gone.is_set():
+                status_q.cancel_join_thread()
             status_q.close()
             status_q.join_thread()
         lock.close()
