@@ -37,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from common.lab_defaults import OUTPUT_LIMIT_V, SEED_PD_NUM
+
 __all__ = ["run", "run_stage"]
 
 DEFAULT_STAGES = 6
@@ -183,7 +185,8 @@ def baseline_trip(seed: int) -> dict[str, Any]:
         e_prev, prev, peak = 0.0, plant.base_m, 0.0
         for r in ref:
             e = r - plant.base_m
-            plant.step(max(-10.0, min(10.0, 2750.0 * e - 2612.5 * e_prev)))
+            u_v = SEED_PD_NUM[0] * e + SEED_PD_NUM[1] * e_prev  # eq. (2), unsaturated
+            plant.step(max(-OUTPUT_LIMIT_V, min(OUTPUT_LIMIT_V, u_v)))
             e_prev = e
             peak = max(peak, abs(plant.base_m - prev) * 1e3)
             prev = plant.base_m
@@ -251,7 +254,7 @@ def run(
     *,
     first_seed: int = 0,
     controller: str = "keep",
-    method: str = "seed",
+    method: str = DEFAULT_METHOD,
     keep_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Tune ``stages`` family stages (env ``BENCH_FAMILY_N``, default 6); the figures."""
@@ -277,8 +280,8 @@ def run(
 
 
 def _suffix(args) -> str:
-    suffix = "" if (args.controller, args.method) == ("keep", "seed") else (
-        f"_{args.controller}" + ("" if args.method == "seed" else f"_{args.method}")
+    suffix = "" if (args.controller, args.method) == ("keep", DEFAULT_METHOD) else (
+        f"_{args.controller}" + ("" if args.method == DEFAULT_METHOD else f"_{args.method}")
     )  # fmt: skip
     return suffix + (f"_{args.tag}" if args.tag else "")
 
@@ -309,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stages", type=int, default=DEFAULT_STAGES)
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--controller", choices=("keep", "design"), default="keep")
-    ap.add_argument("--method", choices=("seed", "auto"), default="seed")
+    ap.add_argument("--method", choices=("seed", "auto"), default=DEFAULT_METHOD)
     ap.add_argument("--keep-dir", type=Path, default=None, help="keep the stages' files here")
     ap.add_argument("--tag", default="", help="added to the results file's name")
     ap.add_argument(

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.measure import ratio, summarize, time_repeats
+from common.lab_defaults import OUTPUT_LIMIT_V, SEED_PD_GAIN_V_PER_M
 from common.wire import FLAG_BITS, SAMPLE_DTYPE, SAMPLE_FIELDS
 from pipelines.io import load_mcap
 from target.runfiles.recorder import Recorder
@@ -60,7 +61,7 @@ def _hour_of_samples(n: int) -> np.ndarray:
     out["tip_m"] = base + tip_osc
     out["base_true_m"] = base + rng.normal(0.0, 2e-7, n)
     out["accel_v"] = -((2 * np.pi * 2.5) ** 2) * tip_osc / 9.81 + rng.normal(0.0, 0.01, n)
-    out["u_v"] = np.clip(2750.0 * out["err_m"], -10.0, 10.0)
+    out["u_v"] = np.clip(SEED_PD_GAIN_V_PER_M * out["err_m"], -OUTPUT_LIMIT_V, OUTPUT_LIMIT_V)
     out["tet_us"] = rng.gamma(20.0, 0.25, n)
     out["late_us"] = rng.exponential(1.0, n)
     moving = (phase < 1.0) | ((phase >= 5.0) & (phase < 6.0))

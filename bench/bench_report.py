@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.measure import ratio, summarize, time_interleaved, time_repeats
+from common.lab_defaults import UNLOADED_TIP_MASS_KG
 from common.models import FlexibleParams, simulate_closed_loop
 from common.schemas import load_document
 from common.wire import SAMPLE_DTYPE
@@ -41,7 +42,7 @@ def _samples(shaper, seed: int) -> np.ndarray:
     t = np.arange(0, 5, 1e-3)
     ref_raw = np.clip(t - 0.5, 0, 1)
     ref = shape_reference(ref_raw, shaper, 1000.0)
-    sim = simulate_closed_loop(FlexibleParams(m_t=1.481), SEED_PD, ref)
+    sim = simulate_closed_loop(FlexibleParams(m_t=UNLOADED_TIP_MASS_KG), SEED_PD, ref)
     rng = np.random.default_rng(seed)
     out = np.zeros(t.size, SAMPLE_DTYPE)
     out["seq"] = np.arange(t.size)
@@ -67,7 +68,7 @@ def _record(run_dir: Path, run_id: str, samples: np.ndarray, shaper_yaml: str) -
         "tag": "bench",
         "sample_rate_hz": "1000.0",
         "software_version": "bench",
-        "tip_mass_kg": "1.481",
+        "tip_mass_kg": str(UNLOADED_TIP_MASS_KG),
         "plant": (EXAMPLES / "table2.yaml").read_text(),
         "controller": (EXAMPLES / "seed-pd.yaml").read_text(),
         "shaper": shaper_yaml,
@@ -127,9 +128,9 @@ def run() -> dict:
 
         report_s = summarize(time_repeats(report, REPEATS))
 
-        params = FlexibleParams(m_t=1.481)
+        params = FlexibleParams(m_t=UNLOADED_TIP_MASS_KG)
         ref_raw = np.clip(np.arange(0, 5, 1e-3), 0, 1)
-        masses = np.linspace(0.1 * 1.481, 2.5 * 1.481, N_MASSES)
+        masses = np.linspace(0.1 * UNLOADED_TIP_MASS_KG, 2.5 * UNLOADED_TIP_MASS_KG, N_MASSES)
         ours_vib: list[float] = []
         theirs_vib: list[float] = []
         times = time_interleaved(

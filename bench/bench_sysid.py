@@ -49,7 +49,15 @@ import control as ct
 import numpy as np
 from scipy.optimize import minimize
 
-from common.controllers import DiscreteTF
+from common.lab_defaults import (
+    OUTPUT_LIMIT_V,
+    SEED_PD_DEN,
+    SEED_PD_NUM,
+    TABLE2_PARAMS,
+    UNLOADED_TIP_MASS_KG,
+    VERIFY_LOADS_KG,
+    seed_pd_tf,
+)
 from pipelines.sysid.linear import (
     APPENDIX_BOUNDS,
     FLEXIBLE_KEYS,
@@ -58,9 +66,10 @@ from pipelines.sysid.linear import (
 )
 
 TS = 1e-3
-TRUE = {"m_b": 12.8, "m_t": 1.481, "b_b": 45.0, "b_t": 3.2, "k_t": 333.0, "k_m": 13.0}
-CZ = ct.tf([2750.0, -2612.5], [1.0, 0.0], TS)
-CZ_SEED = DiscreteTF((2750.0, -2612.5), (1.0, 0.0), 1000.0)
+# Table 2 with the weighed tip, and the seed's PD, eq. (2) (common.lab_defaults)
+TRUE = {**TABLE2_PARAMS, "m_t": UNLOADED_TIP_MASS_KG}
+CZ = ct.tf(list(SEED_PD_NUM), list(SEED_PD_DEN), TS)
+CZ_SEED = seed_pd_tf()
 
 
 def linear_track(X, Ts):
@@ -206,7 +215,7 @@ def run(cap_s: float = 60.0, repeats: int = 5) -> dict:
     return results
 
 
-DEMO_LOADS_KG = (1.481, 2.019, 2.599)
+DEMO_LOADS_KG = VERIFY_LOADS_KG
 
 
 def stage_ramp(tip_mass_kg: float, dwell_s: float = 3.0):
@@ -218,7 +227,7 @@ def stage_ramp(tip_mass_kg: float, dwell_s: float = 3.0):
     plant = SimPlant()
     plant.set_tip_mass(tip_mass_kg)
     plant.reset()
-    ctrl = ControllerStepper(CZ_SEED, output_limit_v=10.0)
+    ctrl = ControllerStepper(CZ_SEED, output_limit_v=OUTPUT_LIMIT_V)
     prof = Ramp(0.0, 1.0, 1.0)
     n = round((prof.duration_s + dwell_s) * 1000.0) + 1
     ref = np.array([prof.position_at(k * TS) for k in range(n)])
@@ -254,7 +263,8 @@ def run_nl(repeats: int = 3) -> dict:
     identify_flexible_nl(runs[:1])  # numba's compile/cache load out of the timing
     lin, lw, lc = _timed(
         lambda: identify_flexible(
-            t, runs[0].ref_m, runs[0].base_m, fix={"m_t": 1.481}, bounds_preset="default",
+            t, runs[0].ref_m, runs[0].base_m, fix={"m_t": UNLOADED_TIP_MASS_KG},
+            bounds_preset="default",
             clamp_v=10.0, x0=dict(plant.params),
         ),
         repeats,

@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from bench.measure import ratio, summarize, time_interleaved, time_repeats
-from common.controllers import ControllerStepper, DiscreteTF
+from common.controllers import ControllerStepper
+from common.lab_defaults import OUTPUT_LIMIT_V, seed_pd_tf
 from common.models import FlexibleParams, PlantStepper, plant_discrete
 from common.profiles import Ramp
 from common.schemas import load_document
@@ -36,7 +37,7 @@ TICKS = 10_000
 REPEATS = 11
 TARGET_US = 5.0
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
-SEED_PD = DiscreteTF((2750.0, -2612.5), (1.0, 0.0), FS_HZ)
+SEED_PD = seed_pd_tf()  # eq. (2) at FS_HZ, 1 kHz
 
 
 def _reference() -> list[float]:
@@ -53,7 +54,7 @@ def _taps():
 class _Ours:
     def __init__(self, taps) -> None:
         self.shaper = ShaperStepper.from_taps(taps)
-        self.ctrl = ControllerStepper(SEED_PD, output_limit_v=10.0)
+        self.ctrl = ControllerStepper(SEED_PD, output_limit_v=OUTPUT_LIMIT_V)
         self.plant = PlantStepper(FlexibleParams(), FS_HZ)
 
     def reset(self) -> None:

@@ -22,6 +22,7 @@ from scipy.signal import lfilter
 
 from common.controllers import DiscreteTF
 from common.errors import ValidationError
+from common.lab_defaults import seed_pd_tf
 from common.models import FlexibleParams, simulate_closed_loop
 from common.schemas import ShaperFile
 from common.shapers import design_shaper, discretize_shaper, sensitivity_curve
@@ -36,7 +37,7 @@ __all__ = [
 ]
 
 #: The seed's controller, eq. (2): C(z) = 2750 (z - 0.95) / z at 1 kHz.
-SEED_PD = DiscreteTF((2750.0, -2612.5), (1.0, 0.0), 1000.0)
+SEED_PD = seed_pd_tf()
 
 
 def shape_reference(ref_raw_m: np.ndarray, shaper: ShaperFile | None, sample_rate_hz: float):

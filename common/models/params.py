@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass, fields, replace
 
 from common.errors import ValidationError
+from common.lab_defaults import TABLE1_PARAMS, TABLE2_PARAMS
 from common.schemas import PlantFile
 
 __all__ = ["FlexibleParams", "MassDamperParams", "PlantParams", "params_from_plant"]
@@ -47,12 +48,12 @@ class FlexibleParams:
         Amplifier/motor gain K_m = K_a K_t [N/V].
     """
 
-    m_b: float = 12.8
-    m_t: float = 1.5
-    b_b: float = 45.0
-    b_t: float = 3.2
-    k_t: float = 333.0
-    k_m: float = 13.0
+    m_b: float = TABLE2_PARAMS["m_b"]
+    m_t: float = TABLE2_PARAMS["m_t"]
+    b_b: float = TABLE2_PARAMS["b_b"]
+    b_t: float = TABLE2_PARAMS["b_t"]
+    k_t: float = TABLE2_PARAMS["k_t"]
+    k_m: float = TABLE2_PARAMS["k_m"]
 
     model = "flexible-two-mass"
 
@@ -82,9 +83,9 @@ class MassDamperParams:
         Amplifier/motor gain [N/V].
     """
 
-    m: float = 13.0
-    b: float = 61.0
-    k_m: float = 31.0
+    m: float = TABLE1_PARAMS["m"]
+    b: float = TABLE1_PARAMS["b"]
+    k_m: float = TABLE1_PARAMS["k_m"]
 
     model = "mass-damper"
 

@@ -13,6 +13,7 @@ from scipy.optimize import least_squares
 from threadpoolctl import threadpool_limits
 
 from common.errors import ValidationError
+from common.lab_defaults import UNLOADED_TIP_MASS_KG
 from common.models import FlexibleParams, MassDamperParams, PlantParams
 from common.schemas import PlantFile
 from pipelines.sysid.bounds import bounds_hit, describe_hits
@@ -126,7 +127,7 @@ class SysIdResult:
             # eq. (3)'s parameters at the first run's tip mass; the friction and the
             # back-EMF line are in the description (a plant file's model is linear)
             lin = {k: self.params[k] for k in ("m_b", "b_b", "b_t", "k_t", "k_m")}
-            lin["m_t"] = float((self.per_run or [{}])[0].get("m_t", 1.481))
+            lin["m_t"] = float((self.per_run or [{}])[0].get("m_t", UNLOADED_TIP_MASS_KG))
             extra = ", ".join(
                 f"{k} {self.params[k]:.6g}"
                 for k in ("coulomb_n", "viscous_quadratic_n_s2_m2", "no_load_speed_m_s")

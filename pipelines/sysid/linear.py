@@ -54,6 +54,7 @@ import numpy as np
 
 from common.controllers import DiscreteTF
 from common.errors import ValidationError
+from common.lab_defaults import UNLOADED_TIP_MASS_KG, seed_pd_tf
 from common.models import (
     PlantParams,
     closed_loop,
@@ -118,7 +119,7 @@ MASS_DAMPER_BOUNDS: dict[str, tuple[float, float]] = {
     "k_m": (0.01, 1e4),
 }
 #: The seed's PD, eq. (2): C(z) = 2750 (z − 0.95)/z at 1 kHz.
-SEED_CONTROLLER = DiscreteTF((2750.0, -2612.5), (1.0, 0.0), 1000.0)
+SEED_CONTROLLER = seed_pd_tf()
 
 _UNIFORM_TOL = 0.01
 
@@ -411,7 +412,7 @@ def default_bounds_flexible(
     k_t from the tip's frequency with the base held, 0.3–30 Hz at m̄, k_m ∈
     [0.01, 1000]·m̄.
     """
-    mt = float((fix or {}).get("m_t") or (x0 or {}).get("m_t") or 1.481)
+    mt = float((fix or {}).get("m_t") or (x0 or {}).get("m_t") or UNLOADED_TIP_MASS_KG)
     w_lo, w_hi = 2 * math.pi * 0.3, 2 * math.pi * 30.0
     return {
         "m_b": (0.1 * mt, 200.0 * mt),
