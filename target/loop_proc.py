@@ -77,6 +77,10 @@ _B_REC = STATUS_BITS["recording"]
 _B_STOPPING = STATUS_BITS["stopping"]
 _WATCH_MASK = 63  # check the service's heartbeat every 64 ticks
 _VIRTUAL_BATCH = 1024  # virtual clock: ticks between two publications at most
+# Virtual clock, ticks in Python: publish (the heartbeat with it) at least this often
+# [ns]; a driver that waits on its bus each tick (cia402 in lockstep, ~1 ms) would
+# otherwise go quiet for a whole batch, longer than the service's loop_lost_s.
+_VIRTUAL_PUBLISH_NS = 5_000_000
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 
 
@@ -431,6 +435,7 @@ class ProcLoop(Loop):
             tick = self.tick
             limit = min(ahead, _VIRTUAL_BATCH)
             k = 0
+            published_ns = time.monotonic_ns()
             while k < limit:
                 if fast is not None:
                     k += fast(self, limit - k, records)  # ordinary ticks, compiled
@@ -445,6 +450,11 @@ class ProcLoop(Loop):
                     self.flush()
                 if self.move is None and not self.recording:
                     break
+                now_ns = time.monotonic_ns()
+                if now_ns - published_ns > _VIRTUAL_PUBLISH_NS:
+                    self.publish()
+                    self.watch_service()
+                    published_ns = now_ns
             self.publish()
             self.watch_service()
             if self.snap_due:
