@@ -6,11 +6,9 @@ Threads:
   schema validation, the stability check, building steppers and profiles) and
   hand the finished objects to the loop through :meth:`Loop.call`, which runs
   them between two ticks; nothing is half-applied.
-- One publisher thread follows the loop's sample ring: it publishes telemetry
-  batches (``≤ telemetry_batch`` samples, sequence-numbered by the samples'
-  ``seq``, target time ``t_s`` in each), feeds the recorder with the samples of
-  the open run and the loop's events in sequence order, and publishes status
-  every ``status_period_s``.
+- One publisher thread (:class:`target.publisher.Publisher`) follows the loop's
+  sample ring: telemetry batches, the recorder's feed, status every
+  ``status_period_s``.
 
 Key expressions, encodings and codecs come from :mod:`common.wire`; docs/wire.md
 is the contract. One queryable on ``lsctl/<id>/cmd/**`` answers every command
@@ -24,12 +22,10 @@ as soon as that reply is sent.
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import math
 import os
 import queue
-import threading
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -47,13 +43,11 @@ from common.wire import (
     ENCODING_BATCH,
     ENCODING_JSON,
     ENCODING_OCTETS,
-    FLAG_BITS,
     alive_key,
     cmd_key,
     cmd_prefix,
     concrete_key,
     decode_json,
-    encode_batch,
     encode_reply_error,
     encode_reply_ok,
     encode_status,
@@ -72,20 +66,14 @@ from target.config import TargetConfig
 from target.deployment import build_active
 from target.lifecycle import State
 from target.loop import Loop, MoveStart
+from target.publisher import Publisher
 
 __all__ = ["MAX_CHUNK_BYTES", "MAX_COMMAND_BYTES", "TargetService", "make_run_id", "zenoh_config"]
 
 #: Largest command payload accepted [bytes] (the host's default ``max_body_bytes``).
 MAX_COMMAND_BYTES = 1 << 20
 
-_REC = FLAG_BITS["recording"]
 _TIMING_MAX_AGE_S = 0.1  # timing percentiles in status are recomputed at most this often
-# Samples queued at the recorder before the virtual clock is held back (as batches:
-# 400 of real time's 50 samples, 20 of the virtual clock's 1000).
-_REC_HIGH_SAMPLES = 20_000
-# The loop in its own process on the virtual clock: how often the publisher looks at
-# its ring [s] (it runs ahead by up to half the ring, and waits for this process).
-_REMOTE_VIRTUAL_POLL_S = 0.002
 
 
 def zenoh_config(
@@ -155,24 +143,16 @@ class TargetService:
         self._session: Any = None
         self._decls: list[Any] = []
         self._token: Any = None
-        self._telemetry_pub: Any = None
         self._status_pub: Any = None
         self._json: Any = None  # zenoh.Encoding of JSON replies (set by open)
         self._octets: Any = None
-        self._stop = threading.Event()
-        self._drain_lock = threading.Lock()  # virtual clock: the loop drains too
-        self._thread: threading.Thread | None = None
-        self._read = 0
-        self._pending: collections.deque = collections.deque()
-        self._run_open = False
-        self._recent_events: collections.deque = collections.deque(maxlen=20)
+        self.publisher = Publisher(
+            loop, cfg, recorder, self._publish_status, self._publisher_error, self._remote
+        )
         self._hosts: set[str] = set()  # hosts whose liveliness token is present
         self._timing: dict | None = None
         self._timing_at = -math.inf
         self._files_yaml: tuple[Any, dict[str, str]] | None = None  # (Active, its YAML)
-        self.published = 0
-        self.lost = 0
-        self.batches = 0
         self._verbs = {
             "status": self._cmd_status,
             "deploy": self._cmd_deploy,
@@ -197,7 +177,7 @@ class TargetService:
         s = self._session
         self._json = zenoh.Encoding(ENCODING_JSON)
         self._octets = zenoh.Encoding(ENCODING_OCTETS)
-        self._telemetry_pub = s.declare_publisher(
+        telemetry_pub = s.declare_publisher(
             telemetry_key(self.stage_id),
             encoding=zenoh.Encoding(ENCODING_BATCH),
             congestion_control=zenoh.CongestionControl.BLOCK,
@@ -217,16 +197,9 @@ class TargetService:
         self._decls.append(
             s.liveliness().declare_subscriber(host_alive_key("*"), self._on_host, history=True)
         )
-        if self.loop.virtual and not self._remote:
-            # The loop ticks far faster than telemetry_period_s: it hands over each batch
-            # itself, on its own thread, so the recorder's process works alongside it
-            # instead of after it, and no GIL passes between two busy threads.
-            self.loop.reader_lead = self._batch()
-            self.loop.hand_over = self._hand_over
-        self._thread = threading.Thread(
-            target=self._publish_loop, name="lsctl-publisher", daemon=True
-        )
-        self._thread.start()
+        # On the virtual clock the loop hands over each batch itself, on its own thread,
+        # so no GIL passes between two busy threads (target.publisher).
+        self.publisher.start(telemetry_pub)
         self._token = s.liveliness().declare_token(alive_key(self.stage_id))
 
     def close(self) -> None:
@@ -236,9 +209,7 @@ class TargetService:
         if self._token is not None:
             self._token.undeclare()
             self._token = None
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=10.0)
+        self.publisher.stop(timeout_s=10.0)
         if self.recorder is not None:
             self.recorder.set_on_run_end(None)
         for decl in self._decls:
@@ -352,18 +323,18 @@ class TargetService:
         # True until the last run's file is closed and listed (a host waits for it).
         st["run_busy"] = bool(
             self.loop.recording
-            or self._run_open
-            or self._pending
+            or self.publisher.busy()
             or not self.loop.events.empty()
             or rec.get("writing")
             or rec.get("queue_depth")
         )
+        pub = self.publisher
         st["telemetry"] = {
-            "published": self.published,
-            "lost": self.lost + getattr(self.loop, "lost", 0),
-            "batches": self.batches,
+            "published": pub.published,
+            "lost": pub.lost + getattr(self.loop, "lost", 0),
+            "batches": pub.batches,
         }
-        st["events"] = list(self._recent_events)
+        st["events"] = list(pub.recent_events)
         st["hosts"] = sorted(self._hosts)
         st["clock"] = {"t0_monotonic_s": getattr(self.loop.clock, "t0_monotonic_s", None)}
         st.update(self.info)
@@ -534,8 +505,16 @@ class TargetService:
         if self._remote:  # the loop process answers with its time at the injection
             t_s = driver.inject_fault(cmd.kind, counts=cmd.counts)["t_s"]
             return {"injected": cmd.kind, "counts": cmd.counts, "t_s": t_s}
-        self.loop.call(lambda: driver.inject_fault(cmd.kind, counts=cmd.counts))
-        return {"injected": cmd.kind, "counts": cmd.counts, "t_s": self.loop.status().get("t_s")}
+        loop = self.loop
+
+        def inject() -> float:
+            driver.inject_fault(cmd.kind, counts=cmd.counts)
+            # The tick the fault follows, read on the loop's thread: a status read
+            # after the call returns may already see a later tick.
+            return loop.t_s
+
+        t_s = loop.call(inject)
+        return {"injected": cmd.kind, "counts": cmd.counts, "t_s": t_s}
 
     def _cmd_ack(self, data: dict) -> dict:
         try:
@@ -615,21 +594,7 @@ class TargetService:
             (lambda: self.loop.host_presence(host_id, alive), queue.SimpleQueue())
         )
 
-    # ------------------------------------------------------------------ publisher thread
-
-    def _wait_s(self, period_s: float) -> float:
-        """How long to sleep for about ``period_s`` [s]. On real time the wake-up is put
-        30 % into a loop period, just after a tick, so this thread's GIL use falls
-        where the loop sleeps, not where it spins towards its next deadline."""
-        t0 = getattr(self.loop.clock, "t0_monotonic_s", None)
-        if self._remote:  # another process: follow it closely on the virtual clock
-            return min(period_s, _REMOTE_VIRTUAL_POLL_S) if self.loop.virtual else period_s
-        if self.loop.virtual or not t0:
-            return period_s
-        tick_s = self.loop.period_s
-        now = time.monotonic()
-        k = math.ceil((now + period_s - t0) / tick_s)
-        return max(0.0, t0 + (k + 0.3) * tick_s - now)
+    # ------------------------------------------------------------------ timing and status
 
     def _quiet_window(self) -> None:
         """Real time: if the loop is about to spin towards its next deadline, wait until
@@ -643,10 +608,6 @@ class TargetService:
         if phase > 0.7:
             time.sleep((1.3 - phase) * tick_s)
 
-    def _batch(self) -> int:
-        """Samples per telemetry batch (and recorder write) [count]."""
-        return self.cfg.telemetry_batch_virtual if self.loop.virtual else self.cfg.telemetry_batch
-
     def _publish_status(self) -> None:
         """Publish status now (any thread; never raises)."""
         pub = self._status_pub
@@ -657,109 +618,6 @@ class TargetService:
         except Exception as err:
             self.info["publisher_error"] = f"{type(err).__name__}: {err}"
 
-    def _forward(self) -> None:
-        """Publish and record what the loop wrote (the publisher, or on the virtual clock
-        the loop's thread too: one at a time)."""
-        with self._drain_lock:
-            self._wait_for_recorder()
-            self._drain()
-
-    def _hand_over(self) -> None:
-        """Virtual clock, on the loop's thread: :meth:`_forward`.
-
-        Never raises into the loop: an error is reported in status (``publisher_error``)
-        and the loop tries again after ``telemetry_period_s``.
-        """
-        try:
-            self._forward()
-        except Exception as err:
-            self.info["publisher_error"] = f"{type(err).__name__}: {err}"
-            time.sleep(self.cfg.telemetry_period_s)
-
-    def _publish_loop(self) -> None:
-        next_status = 0.0
-        period = self.cfg.telemetry_period_s
-        while not self._stop.wait(self._wait_s(period)):
-            try:
-                self._forward()
-                if self.recorder is not None:
-                    self.recorder.poll()  # a closed run's status goes out now
-                now = time.monotonic()
-                if now >= next_status:
-                    next_status = now + self.cfg.status_period_s
-                    self._publish_status()
-            except Exception as err:  # keep publishing; report in status
-                self.info["publisher_error"] = f"{type(err).__name__}: {err}"
-        # Final drain after the loop stopped: the last samples and the run's end
-        # (stopping: nothing waits for the recorder).
-        try:
-            self._forward()
-        except Exception as err:
-            self.info["publisher_error"] = f"{type(err).__name__}: {err}"
-        self._publish_status()
-
-    def _wait_for_recorder(self) -> None:
-        """Virtual clock only: hold off while the recorder is far behind, so that the
-        loop (which hands its batches over through here) never outruns the recorder's
-        queue and a simulated run is never recorded with gaps."""
-        if not self.loop.virtual or self.recorder is None:
-            return
-        high = max(4, _REC_HIGH_SAMPLES // self._batch())
-        while not self._stop.is_set() and self.recorder.behind(high):
-            if not self.recorder.status().get("ok", True):
-                return  # failed or gone: its status says why; the loop goes on
-            time.sleep(0.002)
-
-    def _drain(self) -> None:
-        loop = self.loop
-        n = loop.ring_size
-        mask = n - 1
-        w = loop.written
-        r = self._read
-        if w - r > n - 1024:  # the ring was overwritten under us (real time only)
-            skip = w - r - (n - 1024)
-            self.lost += skip
-            r += skip
-        pending = self._pending
-        events = loop.events
-        while not events.empty():
-            pending.append(events.get_nowait())
-        batch = self._batch()
-        while r < w or (pending and pending[0][0] <= w):
-            if pending and pending[0][0] <= r:
-                self._apply_event(pending.popleft())
-                continue
-            end = min(w, r + batch, r - (r & mask) + n)
-            if pending:
-                end = min(end, pending[0][0])
-            chunk = loop.read_samples(r, end)
-            self._telemetry_pub.put(encode_batch(chunk))
-            self.published += len(chunk)
-            self.batches += 1
-            if self._run_open and self.recorder is not None:
-                recorded = (chunk["flags"] & _REC) != 0
-                if recorded.all():
-                    self.recorder.write(chunk)  # a move's batches: no copy
-                elif recorded.any():
-                    self.recorder.write(chunk[recorded])
-            r = end
-            loop.consumed = r
-        self._read = r
-        loop.consumed = r
-
-    def _apply_event(self, item: tuple) -> None:
-        _seq, kind, payload = item
-        rec = self.recorder
-        if kind == "run_start":
-            run_id, metadata = payload
-            if rec is not None:
-                rec.start_run(run_id, metadata)
-            self._run_open = True
-        elif kind == "run_end":
-            if rec is not None and self._run_open:
-                rec.finish_run(complete=payload["complete"], reason=payload["reason"])
-            self._run_open = False
-        else:
-            self._recent_events.append(payload)
-            if rec is not None and self._run_open:
-                rec.event(payload)
+    def _publisher_error(self, message: str) -> None:
+        """The publisher thread's last error, reported in status (``publisher_error``)."""
+        self.info["publisher_error"] = message
