@@ -117,14 +117,27 @@ def test_stuck_accelerometer_trips_after_accel_stuck_s(sim_target, tmp_path):
     samples, events, _meta, _n = read_run(fetch_run(client, ack["run_id"], tmp_path / "a.mcap"))
     assert [e["code"] for e in events if e["type"] == "fault"] == ["sensor_stuck"]
     k = int(np.flatnonzero(samples["flags"] & FAULT)[0])
-    # LimitsFile.accel_stuck_s = 0.2 s (the default) at 1 kHz: the 200th repeat of the
-    # reading frozen at the injection trips; output 0 and amplifier off in that tick.
-    assert samples["t_s"][k] - t_inject_s == pytest.approx(0.200, abs=0.002 + 1e-9)
+    # The check counts readings, not seconds: LimitsFile.accel_stuck_s = 0.2 s (the
+    # default) at 1 kHz is 200 repeats (Safety.set_limits). A deadline the real-time
+    # clock skips (an overrun on a loaded machine) takes no reading but moves t_s on,
+    # so the trip is counted in samples and is never earlier than 0.2 s in time.
+    # t_inject_s is the loop's t_s of the tick the injection followed (read on the
+    # loop's thread), so j is that tick's sample; the simulated driver's reading of
+    # tick j + 1 was sampled at the end of tick j's step, before the injection: it is
+    # the frozen one, and its 200th repeat (tick j + 201) trips.
+    t = samples["t_s"]
+    j = int(np.flatnonzero(t == t_inject_s)[0])
+    acc = samples["accel_v"]
+    assert acc[j + 1] != acc[j] and np.all(acc[j + 1 : k + 1] == acc[j + 1])
+    assert k - (j + 1) == 200, (k, j, t[k] - t_inject_s)
+    assert t[k] - t_inject_s >= 0.201 - 1e-9
+    # output 0 and amplifier off in the trip tick
     assert samples["u_v"][k] == 0.0 and not samples["flags"][k] & AMP
     assert samples["flags"][k - 1] & AMP
-    frozen = (samples["t_s"] > t_inject_s + 0.002) & (samples["t_s"] <= samples["t_s"][k])
-    before = samples["t_s"] < t_inject_s - 0.002
-    assert frozen.sum() >= 195 and before.sum() > 300
+    frozen = np.arange(len(t)) > j
+    frozen[k + 1 :] = False
+    before = np.arange(len(t)) < j
+    assert frozen.sum() == 201 and before.sum() > 300
     assert np.ptp(samples["accel_v"][frozen]) == 0.0  # frozen
     assert np.ptp(samples["accel_v"][before]) > 0.0  # alive (noise and motion) before
     inject(client, "clear")
