@@ -113,6 +113,10 @@ def test_seed_moves_on_cia402_match_sim_and_a_60_s_run_misses_no_tpdo(tmp_path):
         finally:
             stack.stop()
         log = (tmp_path / "cia402" / "logs" / "target.log").read_text()
+        # With the loop in a process of its own the driver (and its closing line) is there
+        loop_log = tmp_path / "cia402" / "target" / "loop-process.log"
+        if loop_log.exists():
+            log += loop_log.read_text()
         line = [x for x in log.splitlines() if x.startswith("cia402 driver stats ")][-1]
         driver_stats = json.loads(line.removeprefix("cia402 driver stats "))
         drive = emulator.status()
