@@ -171,7 +171,6 @@ class DriveEmulator:
         self._tpdo_stopped = False
         self._target = 0  # target torque [‰] applied
         self._target_velocity = 0  # target velocity [counts/s] applied (CSV)
-        self._brake = False
         self.stats = {"syncs": 0, "tpdos": 0, "rpdos": 0, "syncs_without_rpdo": 0, "emcy": 0}
         self.drive.power_up()
 
@@ -293,10 +292,9 @@ class DriveEmulator:
     def _command(self, cw: int) -> None:
         was = self.drive.state
         self.drive.command(cw)
-        if self.drive.state == st.QUICK_STOP_ACTIVE and was != st.QUICK_STOP_ACTIVE:
-            self._brake = True
-            if abs(self.sim.base_velocity_m_s) < _STOP_SPEED_M_S:
-                self.drive.stopped()
+        quick_stop = self.drive.state == st.QUICK_STOP_ACTIVE and was != st.QUICK_STOP_ACTIVE
+        if quick_stop and abs(self.sim.base_velocity_m_s) < _STOP_SPEED_M_S:
+            self.drive.stopped()
 
     def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self.stats["rpdos"] += 1

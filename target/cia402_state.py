@@ -122,11 +122,6 @@ class Drive402:
         """True when the drive applies the target (OPERATION ENABLED only)."""
         return self.state == OPERATION_ENABLED
 
-    @property
-    def controlword(self) -> int:
-        """The last controlword received."""
-        return self._cw
-
     # ------------------------------------------------------------------ inputs
 
     def _go(self, number: int, to: str) -> None:

@@ -310,11 +310,6 @@ class Channel:
         ctl = self._ctl
         return ctl[0] == ctl[4]
 
-    def free_slots(self) -> int:
-        """Slots free for the producer."""
-        ctl = self._ctl
-        return self.slots - (ctl[0] - ctl[4])
-
     def try_put(self, data: bytes) -> bool:
         """Post one message (producer only); False if it does not fit now.
 

@@ -186,7 +186,6 @@ class LoopClient:
         self._meta: dict[str, dict] = {}
         self._send_lock = threading.Lock()
         self._stop = threading.Event()
-        self._last_written = 0
         self._block: dict = {}
         self._shutting_down = False
         hdr[H_ATTACH] += 1
@@ -197,7 +196,6 @@ class LoopClient:
         self._link.start()
         hello = self.invoke("hello", os.getpid(), timeout_s=10.0)
         self.snap = hello
-        self._last_written = int(hello.get("samples", 0))
         self.active = _rebuild_active(hello["files"], self.rate_hz)
         self.sim_faults = bool(hello.get("sim_faults"))
 

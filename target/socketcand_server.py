@@ -111,7 +111,6 @@ class SocketcandServer:
         self._listener: socket.socket | None = None
         self._stopped = threading.Event()
         self.frames_in = 0
-        self.frames_out = 0
 
     # ------------------------------------------------------------------ serving
 
@@ -206,8 +205,7 @@ class SocketcandServer:
         with self._lock:
             clients = [c for c in self._clients if c is not exclude and c.ready_s <= now]
         for c in clients:
-            if c.send(line):
-                self.frames_out += 1
+            c.send(line)
 
     def send_frame(self, can_id: int, data: bytes) -> None:
         """Put a frame of the local node on the bus: every client in rawmode gets it."""

@@ -85,13 +85,6 @@ class Taps:
         acc.setflags(write=False)
         return cls(uniq, acc, float(sample_rate_hz))
 
-    @classmethod
-    def from_fir(cls, coefficients, sample_rate_hz: float) -> Taps:
-        """Build from a dense FIR numerator (index = delay in samples)."""
-        c = np.asarray(coefficients, dtype=float).ravel()
-        idx = np.flatnonzero(c)
-        return cls.from_pairs(idx, c[idx], sample_rate_hz)
-
     @property
     def n_taps(self) -> int:
         """Number of non-zero coefficients."""

@@ -149,10 +149,10 @@ def test_bad_discretization_inputs(kwargs, field):
     assert info.value.field == field
 
 
-def test_taps_from_fir_round_trip():
+def test_taps_to_fir_places_each_tap_at_its_delay():
     fir = np.array([0.25, 0.0, 0.0, 0.5, 0.0, 0.25])
-    taps = Taps.from_fir(fir, 1000.0)
-    assert taps.delays.tolist() == [0, 3, 5]
+    taps = Taps.from_pairs([0, 3, 5], [0.25, 0.5, 0.25], 1000.0)
+    assert taps.length == 6
     assert_allclose(taps.to_fir(), fir)
     assert taps.duration_s == pytest.approx(0.005)
 
