@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from common.lab_defaults import OUTPUT_LIMIT_V, SEED_PD_NUM
+from host.tune import DEFAULT_METHOD
 
 __all__ = ["run", "run_stage"]
 
@@ -59,7 +60,7 @@ def _two_sided_m(path: Path) -> float:
 
 
 def run_stage(
-    seed: int, root: Path, *, controller: str = "keep", method: str = "seed"
+    seed: int, root: Path, *, controller: str = "keep", method: str = DEFAULT_METHOD
 ) -> dict[str, Any]:
     """Tune one family stage end to end; its figures (never raises for a tune error)."""
     from host.http_client import HostClient

@@ -52,6 +52,8 @@ __all__ = [
 ]
 
 _METHODS = ("seed", "auto")
+#: ``lsctl tune``'s shaper choice when none is given (TuneConfig, the CLI, POST /tune).
+DEFAULT_METHOD = "auto"
 _PROFILES = ("ramp", "trapezoid", "scurve")
 _CONTROLLER_MODES = ("keep", "design")
 #: Largest initial tip displacement [m]: twice the seed's 10.1 cm unshaped baseline.
@@ -159,7 +161,7 @@ class TuneConfig:
     mode_regime: str = "first"
     free_response_s: float = 8.0
     dwell_s: float = 3.0
-    method: str = "seed"
+    method: str = DEFAULT_METHOD
     measure_modes: bool = True
     step_test: bool = True
     step_voltage_v: float = 2.0

@@ -561,17 +561,25 @@ def identify(
         out["mode_check"] = rows
         if not agree:
             usable = False
-            s.say(
-                "  not used: its closed-loop tip modes "
-                + ", ".join(f"{r['model_hz']:.2f} Hz" if r["model_hz"] else "none" for r in rows)
-                + " are not the measured "
-                + ", ".join(f"{r['measured_hz']:.2f} Hz" for r in rows)
-            )
+            s.say("  not used: " + "; ".join(_mode_text(r) for r in rows if not r["agrees"]))
     out["usable"] = bool(usable)
     if usable:
         fitted = StageModel.from_flexible(params, source=f"the identified {model} model")
         guard.models = [*guard.models, fitted]
     return out
+
+
+def _mode_text(row: dict[str, Any]) -> str:
+    """Why one measured mode disagrees with the identified model (check_model_modes' row)."""
+    cl = f"{row['model_hz']:.2f} Hz" if row["model_hz"] else "none"
+    text = (
+        f"at {row['tip_mass_kg']:.3f} kg the measured {row['measured_hz']:.2f} Hz is not "
+        f"between its closed-loop tip mode ({cl}) and its base-held mode "
+        f"({row['held_hz']:.2f} Hz)"
+    )
+    if row.get("base_stopped_hz"):
+        text += f", base stopped {row['base_stopped_hz']:.2f} Hz measured"
+    return text
 
 
 def _param_text(name: str, value: float, truth: dict[str, float] | None) -> str:
@@ -606,9 +614,15 @@ def design_shaper(
         k in params for k in ("m_b", "b_b", "b_t", "k_t", "k_m")
     )
     if cfg.method == "auto" and usable:
-        from pipelines.move_feasibility import shaper_simulator
         from pipelines.shaper_choice import choose_shaper
 
+        # predicted on the gray-box closed loop (choose_shaper's default: the
+        # controller's limit, the clamp and the fit's friction terms); a frictionless
+        # loop over-predicted the rigid-body ZV with a soft designed PD (family stage
+        # 1, PD 1.2 Hz, ζ 0.7, Coulomb 5 N: 99.0 / 99.5 / 99.7 % predicted, 94.4 /
+        # 90.1 / 91.6 % measured; with the friction 94.5 / 88.7 / 92.7 %)
+        if "no_load_speed_m_s" not in params and s.guard_no_load_speed_m_s:
+            params = {**params, "no_load_speed_m_s": s.guard_no_load_speed_m_s}
         choice = choose_shaper(
             params,
             _controller_file(controller),
@@ -619,9 +633,6 @@ def design_shaper(
             measured_modes=modes if cfg.measure_modes else None,
             dwell_s=cfg.dwell_s,
             shaper_name=cfg.shaper_name,
-            simulate=shaper_simulator(
-                float(controller.get("output_limit_v", 10.0)), s.guard_no_load_speed_m_s
-            ),
         )
         why = f"method auto (model-based, on the identified {sysid.get('model')} model): "
         return choice.shaper_file, why + choice.reason, choice.as_dict()

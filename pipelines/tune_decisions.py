@@ -387,48 +387,82 @@ def compare_to_truth(
     return out
 
 
+def _held_damped_hz(k_t: float, b_t: float, m_t: float) -> float:
+    """Damped frequency of the tip on its spring with the base held [Hz] (0: overdamped)."""
+    w_n = math.sqrt(k_t / m_t)
+    zeta = b_t / (2.0 * math.sqrt(k_t * m_t))
+    return w_n * math.sqrt(max(1.0 - zeta * zeta, 0.0)) / (2.0 * math.pi)
+
+
 def check_model_modes(
     params: dict[str, float],
     modes: Sequence[dict[str, Any]],
     controller: dict[str, Any],
     rel_tol: float = 0.15,
 ) -> tuple[bool, list[dict[str, Any]]]:
-    """Whether an identified flexible model has the measured closed-loop tip modes.
+    """Whether an identified flexible model has the measured tip modes.
 
-    The model closed with ``controller`` at each free response's tip mass must
-    have its tip mode (the one nearest its base-held √(k_t/m_t)) within
-    ``rel_tol`` of the measured damped frequency;
-    a fit that does not (a spring rate far off, traded against the masses) is
-    not used to predict moves or to choose a shaper.
+    Each free response is checked on what it measures:
+
+    - its first (base-moving) regime lies between the model's closed-loop tip
+      mode (``controller`` at the response's tip mass; the base free to swing on
+      the controller's stiffness) and the model's base-held mode √(k_t/m_t − …):
+      track friction holds the base for part of each cycle, and at a heavy load the
+      tip mode mixes with the rigid-body one (on the seed's stage at 2.599 kg the
+      model's closed-loop tip mode is 1.58 Hz, the base-held one 1.88 Hz and the
+      measured regime 1.877 Hz), so the measured frequency must fall inside
+      that interval widened by ``rel_tol``;
+    - its base-stopped regime, when it has one (``regimes``), is the base-held
+      mode itself, within ``rel_tol``.
+
+    A fit that does not agree (a spring rate far off, traded against the masses:
+    before the k_t fix of ``pipelines.sysid.nonlinear_start`` tune's fits landed
+    at +274 % to +22554 % or −97 %) is not used to predict moves or to choose a
+    shaper.
 
     Returns
     -------
     (bool, list of dict)
         Whether every mode agrees, and per mode ``tip_mass_kg``, ``measured_hz``,
-        ``model_hz`` (nearest; None when the model has none), ``error_pct``.
+        ``model_hz`` (the closed-loop tip mode; None when the model has none),
+        ``held_hz`` (the base-held mode), ``base_stopped_hz`` (measured, or None),
+        ``error_pct`` (of the measured first regime against the nearer end of the
+        interval: 0 inside it) and ``held_error_pct`` (base-stopped against
+        base-held, or None).
     """
     from common.schemas import parse_document
 
     ctrl = parse_document(controller, expected_kind="controller")
+    k_t, b_t = float(params["k_t"]), float(params.get("b_t", 0.0))
     rows, ok = [], True
     for mode in modes:
-        f_meas = float(mode["damped_freq_hz"])
+        m_t, f_meas = float(mode["tip_mass_kg"]), float(mode["damped_freq_hz"])
+        f_held = _held_damped_hz(k_t, b_t, m_t)
+        stopped = next(
+            (r for r in mode.get("regimes") or [] if r.get("name") == "base_stopped"), None
+        )
+        f_stop = (
+            float(stopped["damped_freq_hz"]) if stopped and stopped.get("damped_freq_hz") else None
+        )
         try:
             found = _flexible_modes(
                 float(params["m_b"]), float(params["b_b"]), float(params["k_m"]),
-                float(mode["tip_mass_kg"]), float(params["k_t"]),
-                float(params.get("b_t", 0.0)), ctrl,
+                m_t, k_t, b_t, ctrl,
             )  # fmt: skip
         except (ValidationError, ValueError, KeyError):
             found = []
-        if not found:
-            rows.append({"tip_mass_kg": mode["tip_mass_kg"], "measured_hz": f_meas,
-                         "model_hz": None, "error_pct": None})  # fmt: skip
-            ok = False
-            continue
-        near = _tip_mode(found, float(params["k_t"]), float(mode["tip_mass_kg"]))
-        err = 100.0 * (near.damped_freq_hz - f_meas) / f_meas
-        ok = ok and abs(err) <= 100.0 * rel_tol
-        rows.append({"tip_mass_kg": mode["tip_mass_kg"], "measured_hz": f_meas,
-                     "model_hz": near.damped_freq_hz, "error_pct": err})  # fmt: skip
+        f_cl = _tip_mode(found, k_t, m_t).damped_freq_hz if found else None
+        lo, hi = min(f_held, f_cl or f_held), max(f_held, f_cl or f_held)
+        nearest = min(max(f_meas, lo), hi)
+        err = 100.0 * (nearest - f_meas) / f_meas
+        held_err = 100.0 * (f_held - f_stop) / f_stop if f_stop else None
+        agree = (
+            f_cl is not None
+            and lo * (1.0 - rel_tol) <= f_meas <= hi * (1.0 + rel_tol)
+            and (held_err is None or abs(held_err) <= 100.0 * rel_tol)
+        )
+        ok = ok and agree
+        rows.append({"tip_mass_kg": m_t, "measured_hz": f_meas, "model_hz": f_cl,
+                     "held_hz": f_held, "base_stopped_hz": f_stop, "error_pct": err,
+                     "held_error_pct": held_err, "agrees": agree})  # fmt: skip
     return ok, rows

@@ -33,11 +33,13 @@ def tune_cmd(
         ),
     ] = None,
     method: Annotated[
-        str,
+        str | None,
         typer.Option(
-            "--method", help="seed (ZV⊗ZVD) or auto (model-based, when the pipeline has it)."
+            "--method",
+            help="auto (default: the shortest shaper predicted on the identified model to "
+            "remove >= 96 % at every load; the seed's when no credible model) or seed (ZV⊗ZVD).",
         ),
-    ] = "seed",
+    ] = None,
     move_m: Annotated[
         float, typer.Option("--move-m", help="Verification move length [m] (the seed: 1).")
     ] = 1.0,
@@ -111,11 +113,12 @@ def tune_cmd(
         if load:
             extra["verify_loads_kg"] = tuple(load)
         extra.update(_velocity_fields(velocity))
+        if method is not None:
+            extra["method"] = method
         cfg = TuneConfig(
             **extra,
             out_dir=out,
             target=target,
-            method=method,
             measure_modes=not table3,
             pluck_m=pluck,
             mode_regime=mode_regime,

@@ -11,6 +11,8 @@ no-load speed 3.5 m/s, tip 1.481 kg).
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from common import lab_defaults as lab
@@ -75,6 +77,35 @@ def test_a_fit_with_the_wrong_spring_is_not_credible():
     # a spring 4 x too stiff traded against the masses: its tip mode is ~2 x off
     ok, rows = check_model_modes({**truth, "k_t": 4 * 365.0}, modes, SEED_CONTROLLER)
     assert not ok and rows[0]["error_pct"] > 50
+
+
+def test_a_loaded_mode_between_the_closed_loop_and_the_base_held_one_is_credible():
+    # the demo's loaded free response (lsctl demo --fast, the default simulated stage,
+    # tip 2.599 kg): first (base-moving) regime 1.877 Hz, base-stopped 1.885 Hz. On
+    # the simulator's own eq. (3) with the seed's PD the tip's closed-loop mode is
+    # 1.58 Hz (it mixes with the rigid-body mode) and the base-held one
+    # sqrt(k_t/m_t)/2pi = 1.886 Hz: friction holds the base for part of each cycle,
+    # so the measurement lies between the two (the earlier check, 15 % of the
+    # closed-loop mode alone, refused the exact model: -15.8 %)
+    truth = {"m_b": 12.8, "b_b": 70.0, "b_t": 0.83, "k_t": 365.0, "k_m": 13.0}
+    loaded = {"tip_mass_kg": 2.599, "damped_freq_hz": 1.877,
+              "regimes": [{"name": "base_moving", "damped_freq_hz": 1.877},
+                          {"name": "base_stopped", "damped_freq_hz": 1.885}]}  # fmt: skip
+    ok, (row,) = check_model_modes(truth, [loaded], SEED_CONTROLLER)
+    assert ok and row["agrees"], row
+    assert row["model_hz"] < 1.65 and row["error_pct"] == 0.0
+    # base-held damped frequency of eq. (3)'s tip: sqrt(k/m - (b/2m)^2) / 2 pi
+    held = math.sqrt(365.0 / 2.599 - (0.83 / (2 * 2.599)) ** 2) / (2 * math.pi)
+    assert row["held_hz"] == pytest.approx(held, rel=1e-12)  # 1.8859 Hz
+    assert row["held_error_pct"] == pytest.approx(100 * (row["held_hz"] - 1.885) / 1.885)
+    # a spring 1.5 x too stiff: the base-moving frequency may still fall in the
+    # widened interval, but the base-stopped regime is the base-held mode (+22 %)
+    ok, (row,) = check_model_modes({**truth, "k_t": 1.5 * 365.0}, [loaded], SEED_CONTROLLER)
+    assert not ok and row["held_error_pct"] > 20
+    # the wrong valleys tune's fits fell into before the k_t start (-97 %, +274 %)
+    for k_t in (0.03 * 365.0, 3.74 * 365.0):
+        ok, _ = check_model_modes({**truth, "k_t": k_t}, [loaded], SEED_CONTROLLER)
+        assert not ok, k_t
 
 
 def test_the_truth_is_the_plant_files_sim_section():

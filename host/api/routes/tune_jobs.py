@@ -41,7 +41,11 @@ class TuneIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     target: Name = Field(description="the stage to tune (it runs minutes of moves on it)")
-    method: Literal["seed", "auto"] | None = None
+    method: Literal["seed", "auto"] | None = Field(
+        None,
+        description="the shaper choice; omitted: auto (model-based, the seed's ZV⊗ZVD "
+        "when no credible model is identified)",
+    )
     mode_loads_kg: list[PositiveFloat] | None = Field(
         None, description="tip masses [kg] of the free responses, unloaded first"
     )
