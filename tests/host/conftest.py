@@ -15,6 +15,7 @@ import pytest
 
 from host.http_client import HostClient
 from host.stack import LocalStack, StackConfig
+from tests._loop_procs import kill_loop_processes
 
 TOKEN = "test-token-0123456789"
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
@@ -35,9 +36,11 @@ def start_stack(data_dir: Path, **kwargs) -> LocalStack:
 
 
 def kill_stack(stack: LocalStack) -> None:
-    """SIGKILL both processes, then release the log files."""
+    """SIGKILL both processes and the target's loop process if it has one (a killed
+    target's loop process holds the stage for 30 s by design), release the log files."""
     for name in ("host", "target"):
         stack.kill(name, signal.SIGKILL)
+    kill_loop_processes(Path(stack.config.data_dir))
     stack.stop()
 
 

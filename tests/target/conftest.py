@@ -30,6 +30,7 @@ from common.wire import (
     telemetry_key,
 )
 from common.zenoh_config import zenoh_config
+from tests._loop_procs import kill_loop_processes
 
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLES = REPO / "examples"
@@ -238,6 +239,7 @@ def target_factory(tmp_path) -> Iterator:
         client.close()
         session.close()
         tp.kill(signal.SIGTERM)
+    kill_loop_processes(tmp_path)  # those of targets the test killed outright
 
 
 @pytest.fixture
