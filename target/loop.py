@@ -32,8 +32,9 @@ import math
 import queue
 import struct
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
@@ -45,7 +46,19 @@ from target.lifecycle import Lifecycle, State
 from target.safety import Safety
 from target.stats import TimingStats
 
+if TYPE_CHECKING:
+    import threading
+
+    from common.controllers import ControllerStepper
+    from common.profiles import OpenLoopStep, Profile
+    from common.schemas import ControllerFile, LimitsFile, PlantFile, ShaperFile
+    from common.shapers.discrete import ShaperStepper
+    from target.drivers.base import PreparedRun
+    from target.protocols import Clock, LoopDriver
+
 __all__ = ["Active", "Loop", "MoveStart"]
+
+_T = TypeVar("_T")
 
 # The tick compares states by identity with these: an Enum member lookup
 # (State.ACTIVE) costs ~65 ns, a module global ~10 ns.
@@ -78,12 +91,12 @@ class Active:
     handed to the loop whole.
     """
 
-    controller_file: Any
-    plant_file: Any
-    limits_file: Any
-    shaper_file: Any | None
-    controller: Any  # ControllerStepper: step(err_m) -> u_v, reset()
-    shaper: Any | None  # ShaperStepper: step(x) -> x_shaped, reset(x0)
+    controller_file: ControllerFile
+    plant_file: PlantFile
+    limits_file: LimitsFile
+    shaper_file: ShaperFile | None
+    controller: ControllerStepper  # step(err_m) -> u_v, reset()
+    shaper: ShaperStepper | None  # step(x) -> x_shaped, reset(x0)
     shaper_duration_s: float = 0.0
 
     @functools.cached_property
@@ -107,13 +120,13 @@ class MoveStart:
 
     cmd: MoveCommand
     run_id: str
-    profile: Any  # Profile: position_at(t_s) -> m, duration_s
+    profile: Profile  # position_at(t_s) -> m, duration_s
     start_m: float
     metadata: dict[str, str]
     hold_generation: int
     host_alive: bool = True  # False: the watchdog counts from the start of the move
     # Driver.prepare_run of the move's tip knobs, done off the loop; None: done at start.
-    prepared_run: Any = None
+    prepared_run: PreparedRun | None = None
 
 
 @dataclass
@@ -130,10 +143,10 @@ class _Move:
     stop_v_m_s: float = 0.0
     stop_done_s: float = math.inf
     host_deadline_s: float = math.inf
-    position_at: Any = None  # the profile's position_at, looked up once
+    position_at: Callable[[float], float] | None = None  # the profile's, looked up once
     wall_start_s: float = 0.0  # time.monotonic() at the start (virtual-clock speed)
     # An open-loop voltage step (common.profiles.OpenLoopStep) while it lasts, else None.
-    open_loop: Any = None
+    open_loop: OpenLoopStep | None = None
 
 
 class Loop:
@@ -161,8 +174,8 @@ class Loop:
 
     def __init__(
         self,
-        driver: Any,
-        clock: Any,
+        driver: LoopDriver,
+        clock: Clock,
         active: Active,
         *,
         stage_id: str,
@@ -199,7 +212,7 @@ class Loop:
         # hand_over (if set) is called on the loop's thread to take the samples (and
         # advance consumed); without it the loop waits for a reader thread.
         self.reader_lead = ring_size // 2
-        self.hand_over: Any = None
+        self.hand_over: Callable[[], None] | None = None
         self.move: _Move | None = None
         self.last_move: dict | None = None
         self.hold_m = 0.0
@@ -243,7 +256,7 @@ class Loop:
 
     # ------------------------------------------------------------------ cross-thread API
 
-    def call(self, fn: Any, timeout_s: float = 5.0) -> Any:
+    def call(self, fn: Callable[[], _T], timeout_s: float = 5.0) -> _T:
         """Run ``fn()`` on the loop's thread between ticks and return its result.
 
         Called from other threads (Zenoh callbacks). An :class:`LsctlError`
@@ -281,7 +294,7 @@ class Loop:
             fn, reply = mb.get_nowait()
             self._run_call(fn, reply)
 
-    def _run_call(self, fn: Any, reply: queue.SimpleQueue) -> None:
+    def _run_call(self, fn: Callable[[], Any], reply: queue.SimpleQueue) -> None:
         try:
             reply.put((True, fn()))
         except LsctlError as err:
@@ -657,7 +670,7 @@ class Loop:
         """True while a move or a recording is in progress (virtual clock: tick)."""
         return self.move is not None or self.recording
 
-    def run(self, stop: Any) -> None:
+    def run(self, stop: threading.Event) -> None:
         """Tick until ``stop`` (a ``threading.Event``) is set.
 
         With a real-time clock it ticks at every deadline; with a virtual clock
@@ -681,7 +694,7 @@ class Loop:
             self.running = False
             self._drain_mailbox()
 
-    def _run_virtual(self, stop: Any) -> None:
+    def _run_virtual(self, stop: threading.Event) -> None:
         clock = self.clock
         hand_over = self.hand_over
         while not stop.is_set():

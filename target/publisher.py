@@ -20,10 +20,13 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING
 
 from common.wire import FLAG_BITS, encode_batch
-from target.config import TargetConfig
+
+if TYPE_CHECKING:
+    from target.config import TargetConfig
+    from target.protocols import BatchPublisher, RunRecorder, SampleRing
 
 __all__ = ["Publisher"]
 
@@ -41,11 +44,12 @@ class Publisher:
 
     Parameters
     ----------
-    loop : Loop or target.shm_client.LoopClient
-        The loop whose sample ring and event queue are followed.
+    loop : target.protocols.SampleRing
+        The loop whose sample ring and event queue are followed (a
+        :class:`target.loop.Loop`, or a ``target.shm_client.LoopClient``).
     cfg : TargetConfig
         Telemetry batch sizes and periods, the status period.
-    recorder : target.runfiles.recorder.Recorder or None
+    recorder : target.protocols.RunRecorder or None
         Where the samples and events of each move's run go (None: no recording).
     publish_status : callable
         ``publish_status()`` publishes status now (never raises).
@@ -57,9 +61,9 @@ class Publisher:
 
     def __init__(
         self,
-        loop: Any,
+        loop: SampleRing,
         cfg: TargetConfig,
-        recorder: Any,
+        recorder: RunRecorder | None,
         publish_status: Callable[[], None],
         on_error: Callable[[str], None],
         remote: bool = False,
@@ -70,7 +74,7 @@ class Publisher:
         self._publish_status = publish_status
         self._on_error = on_error
         self._remote = remote
-        self._telemetry_pub: Any = None
+        self._telemetry_pub: BatchPublisher | None = None
         self._stop = threading.Event()
         self._drain_lock = threading.Lock()  # virtual clock: the loop drains too
         self._thread: threading.Thread | None = None
@@ -82,7 +86,7 @@ class Publisher:
         self.lost = 0
         self.batches = 0
 
-    def start(self, telemetry_pub: Any) -> None:
+    def start(self, telemetry_pub: BatchPublisher) -> None:
         """Start the thread, publishing telemetry batches on ``telemetry_pub``.
 
         On the virtual clock with the loop in this process, the loop hands its

@@ -27,9 +27,10 @@ import math
 import os
 import queue
 import time
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError as PydanticValidationError
 
@@ -65,8 +66,14 @@ from common.zenoh_config import zenoh_config as common_zenoh_config
 from target.config import TargetConfig
 from target.deployment import build_active
 from target.lifecycle import State
-from target.loop import Loop, MoveStart
+from target.loop import MoveStart
 from target.publisher import Publisher
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from target.loop import Active
+    from target.protocols import RunRecorder, RunStore, ServiceLoop
 
 __all__ = ["MAX_CHUNK_BYTES", "MAX_COMMAND_BYTES", "TargetService", "make_run_id", "zenoh_config"]
 
@@ -110,13 +117,16 @@ class TargetService:
 
     Parameters
     ----------
-    loop : Loop
-        The running loop.
+    loop : target.protocols.ServiceLoop
+        The running loop: a :class:`target.loop.Loop` in this process (driven
+        through ``Loop.call`` and its ``mailbox``), or a
+        ``target.shm_client.LoopClient`` (``remote``) whose commands cross to the
+        loop's process.
     cfg : TargetConfig
         Endpoints, stage id, telemetry and status periods.
-    recorder : target.runfiles.recorder.Recorder or None
+    recorder : target.protocols.RunRecorder or None
         Where the samples of each move's run go (None: no recording).
-    run_index : target.runfiles.store.RunIndex or None
+    run_index : target.protocols.RunStore or None
         The runs on disk, served in chunks.
     info : dict, optional
         Extra start-up facts reported in status (real-time policy, recovered runs).
@@ -124,10 +134,10 @@ class TargetService:
 
     def __init__(
         self,
-        loop: Loop,
+        loop: ServiceLoop,
         cfg: TargetConfig,
-        recorder: Any = None,
-        run_index: Any = None,
+        recorder: RunRecorder | None = None,
+        run_index: RunStore | None = None,
         info: dict | None = None,
     ) -> None:
         self.loop = loop
@@ -140,19 +150,19 @@ class TargetService:
         self.run_index = run_index
         self.info = dict(info or {})
         self.stage_id = cfg.stage_id
-        self._session: Any = None
-        self._decls: list[Any] = []
-        self._token: Any = None
-        self._status_pub: Any = None
-        self._json: Any = None  # zenoh.Encoding of JSON replies (set by open)
-        self._octets: Any = None
+        self._session: zenoh.Session | None = None
+        self._decls: list[Any] = []  # queryables and subscribers: undeclare() each
+        self._token: zenoh.LivelinessToken | None = None
+        self._status_pub: zenoh.Publisher | None = None
+        self._json: zenoh.Encoding | None = None  # of JSON replies (set by open)
+        self._octets: zenoh.Encoding | None = None
         self.publisher = Publisher(
             loop, cfg, recorder, self._publish_status, self._publisher_error, self._remote
         )
         self._hosts: set[str] = set()  # hosts whose liveliness token is present
         self._timing: dict | None = None
         self._timing_at = -math.inf
-        self._files_yaml: tuple[Any, dict[str, str]] | None = None  # (Active, its YAML)
+        self._files_yaml: tuple[Active, dict[str, str]] | None = None
         self._verbs = {
             "status": self._cmd_status,
             "deploy": self._cmd_deploy,
@@ -221,7 +231,7 @@ class TargetService:
 
     # ------------------------------------------------------------------ queries
 
-    def _on_command(self, query: Any) -> None:
+    def _on_command(self, query: zenoh.Query) -> None:
         """The command queryable: a verb runs only on its concrete key."""
         with query:  # finalised when the reply is out, whatever still refers to it
             key = str(query.key_expr)
@@ -232,7 +242,7 @@ class TargetService:
                 return
             self._reply(query, key, self._run(verb, query, self._verbs[verb]))
 
-    def _on_sim_fault(self, query: Any) -> None:
+    def _on_sim_fault(self, query: zenoh.Query) -> None:
         """Test-only queryable of the simulated stage's sensor faults."""
         with query:
             key = str(query.key_expr)
@@ -250,7 +260,7 @@ class TargetService:
     def _cmd_keys(self) -> list[str]:
         return [cmd_key(self.stage_id, verb) for verb in CMD_VERBS]
 
-    def _run(self, verb: str, query: Any, fn: Any) -> bytes:
+    def _run(self, verb: str, query: zenoh.Query, fn: Callable[[dict], dict]) -> bytes:
         """The JSON reply to one command (never raises)."""
         try:
             size = len(query.payload) if query.payload is not None else 0
@@ -274,7 +284,9 @@ class TargetService:
                 LsctlError(f"internal error in {verb}: {type(err).__name__}: {err}")
             )
 
-    def _reply(self, query: Any, key: str, payload: bytes, encoding: Any = None) -> None:
+    def _reply(
+        self, query: zenoh.Query, key: str, payload: bytes, encoding: zenoh.Encoding | None = None
+    ) -> None:
         """One reply on ``key``; a reply Zenoh refuses becomes an error reply."""
         try:
             query.reply(key, payload, encoding=encoding or self._json)
@@ -282,7 +294,7 @@ class TargetService:
             self._reply_err(query, LsctlError(f"reply on {key!r} failed: {err}"))
 
     def _refuse(
-        self, query: Any, key: str, err: LsctlError, own_keys: list[str], prefix: str = ""
+        self, query: zenoh.Query, key: str, err: LsctlError, own_keys: list[str], prefix: str = ""
     ) -> None:
         """One error reply to a query that runs nothing, on a concrete key it matches.
 
@@ -356,7 +368,7 @@ class TargetService:
         self._active_yaml(active)  # now, so that the next move does not wait for it
         return result
 
-    def _active_yaml(self, active: Any) -> dict[str, str]:
+    def _active_yaml(self, active: Active) -> dict[str, str]:
         """The YAML of ``active``'s files for run metadata, dumped once per deployment.
 
         Dumping four files takes ~1.5 ms; a move waits for none of it.
@@ -527,7 +539,7 @@ class TargetService:
         self.run_index.ack(run_id)
         return {"run_id": run_id, "deleted": True}
 
-    def _on_run_chunk(self, query: Any) -> None:
+    def _on_run_chunk(self, query: zenoh.Query) -> None:
         """The run-file queryable: bytes of one complete run on its concrete key."""
         with query:
             key = str(query.key_expr)
@@ -555,11 +567,11 @@ class TargetService:
             else:
                 self._reply(query, key, data, self._octets)
 
-    def _reply_err(self, query: Any, err: LsctlError) -> None:
+    def _reply_err(self, query: zenoh.Query, err: LsctlError) -> None:
         with contextlib.suppress(Exception):  # the query ends with the block all the same
             query.reply_err(encode_reply_error(err), encoding=self._json)
 
-    def _run_chunk(self, query: Any, run_id: str) -> bytes:
+    def _run_chunk(self, query: zenoh.Query, run_id: str) -> bytes:
         run_id = validate_run_id(run_id)  # one key chunk: no '/' in it
         if query.payload is not None and len(query.payload) > 4096:
             raise ValidationError("run chunk payload over 4096 bytes", field="payload")
@@ -575,7 +587,7 @@ class TargetService:
             raise NotFoundError(f"run {run_id!r} not found", field="run_id")
         return self.run_index.read_chunk(run_id, chunk.offset, chunk.length)
 
-    def _on_host(self, sample: Any) -> None:
+    def _on_host(self, sample: zenoh.Sample) -> None:
         import zenoh
 
         parts = str(sample.key_expr).split("/")
