@@ -28,6 +28,7 @@ from common.design import (
     wn_zeta_to_z,
 )
 from common.errors import UnstableError, ValidationError
+from common.lab_defaults import SEED_PD_GAIN_V_PER_M, SEED_PD_ZERO
 from common.models import (
     FlexibleParams,
     MassDamperParams,
@@ -45,7 +46,7 @@ TABLE1 = MassDamperParams(m=13.0, b=61.0, k_m=31.0)  # seed Table 1
 TABLE2 = FlexibleParams()  # seed Table 2 (m_b 12.8, m_t 1.5, b_b 45, k_t 333, b_t 3.2, K_m 13)
 PLANT1 = PlantFile(name="table1", model="mass-damper", params=TABLE1.as_dict())
 PLANT2 = PlantFile(name="table2", params=TABLE2.as_dict())
-SEED = pd_z(2750.0, 0.95, RATE)  # seed eq. (2)
+SEED = pd_z(SEED_PD_GAIN_V_PER_M, SEED_PD_ZERO, RATE)  # seed eq. (2)
 
 
 def _ctl_plant(params):

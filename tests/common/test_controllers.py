@@ -19,10 +19,11 @@ from scipy.signal import lfilter
 
 from common.controllers import ControllerStepper, DiscreteTF, lead_lag, pd, pd_z, pid
 from common.errors import ValidationError
+from common.lab_defaults import seed_pd_tf
 from common.models import MassDamperParams, PlantStepper
 from common.schemas import ControllerFile, dump_yaml, load_document
 
-SEED = DiscreteTF((2750.0, -2612.5), (1.0, 0.0), 1000.0)
+SEED = seed_pd_tf()  # eq. (2)
 
 
 def test_normalisation_monic_and_padded():

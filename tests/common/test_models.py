@@ -19,6 +19,7 @@ from scipy.signal import dlsim, lfilter, ss2tf
 
 from common.controllers import ControllerStepper, DiscreteTF, pd_z, pid
 from common.errors import UnstableError, ValidationError
+from common.lab_defaults import seed_pd_tf
 from common.models import (
     FlexibleParams,
     MassDamperParams,
@@ -42,7 +43,7 @@ from common.schemas import ControllerFile, PlantFile, load_document
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 T_S = 0.001
-SEED_PD = DiscreteTF((2750.0, -2612.5), (1.0, 0.0), 1000.0)  # eq. (2)
+SEED_PD = seed_pd_tf()  # eq. (2)
 
 
 def _load(name: str):

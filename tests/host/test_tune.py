@@ -21,7 +21,7 @@ import pytest
 from typer.testing import CliRunner
 
 from common.errors import ValidationError
-from common.lab_defaults import SEED_LOADS_KG, seed_controller_doc
+from common.lab_defaults import OUTPUT_LIMIT_V, SEED_LOADS_KG, SEED_PD_NUM, seed_controller_doc
 from host.cli.main import app
 from host.tune import TuneConfig
 from pipelines.free_response import analyze_free_response, design_regime, modes_from_run
@@ -37,7 +37,7 @@ def _pd_run(plant: SimPlant, ref, n: int) -> dict[str, np.ndarray]:
     e_prev = 0.0
     for k in range(n):
         e = ref(k * plant.dt_s) - plant.base_m
-        u = max(-10.0, min(10.0, 2750.0 * e - 2612.5 * e_prev))
+        u = max(-OUTPUT_LIMIT_V, min(OUTPUT_LIMIT_V, SEED_PD_NUM[0] * e + SEED_PD_NUM[1] * e_prev))
         e_prev = e
         out["tip"][k] = plant.tip_m
         out["enc"][k] = plant.base_m

@@ -19,7 +19,7 @@ import math
 import numpy as np
 import pytest
 
-from common.lab_defaults import TABLE2_PARAMS, seed_controller_doc
+from common.lab_defaults import OUTPUT_LIMIT_V, SEED_PD_NUM, TABLE2_PARAMS, seed_controller_doc
 from common.schemas import dump_yaml, load_document
 from host.stage_family import LOAD_FACTORS, RANGES, draw_stage, draw_stages
 from pipelines.move_feasibility import (
@@ -90,7 +90,7 @@ def _pd_peak_speed_m_s(plant: SimPlant, ref: np.ndarray) -> float:
     e_prev, prev, peak = 0.0, plant.base_m, 0.0
     for r in ref:
         e = r - plant.base_m
-        u = max(-10.0, min(10.0, 2750.0 * e - 2612.5 * e_prev))
+        u = max(-OUTPUT_LIMIT_V, min(OUTPUT_LIMIT_V, SEED_PD_NUM[0] * e + SEED_PD_NUM[1] * e_prev))
         e_prev = e
         plant.step(u)
         peak = max(peak, abs(plant.base_m - prev) * 1000.0)

@@ -15,6 +15,13 @@ from pathlib import Path
 import numpy as np
 
 from common.controllers import ControllerStepper
+from common.lab_defaults import (
+    SEED_CONTROLLER_NAME,
+    SEED_PD_DEN,
+    SEED_PD_NUM,
+    SEED_SAMPLE_RATE_HZ,
+    UNLOADED_TIP_MASS_KG,
+)
 from common.profiles import Ramp
 from common.schemas import ControllerFile, LimitsFile, PlantFile, dump_yaml
 from common.wire import FLAG_BITS, SAMPLE_DTYPE
@@ -31,7 +38,10 @@ __all__ = [
 ]
 
 SEED_PD = ControllerFile(
-    name="seed-pd", num=[2750.0, -2612.5], den=[1.0, 0.0], sample_rate_hz=1000.0
+    name=SEED_CONTROLLER_NAME,
+    num=list(SEED_PD_NUM),
+    den=list(SEED_PD_DEN),
+    sample_rate_hz=SEED_SAMPLE_RATE_HZ,
 )
 
 
@@ -119,7 +129,7 @@ def _loop(plant: SimPlant, ctrl: ControllerStepper, ref: np.ndarray, clamp_v: fl
 
 def ramp_run(
     plant_file: PlantFile | None = None,
-    tip_mass_kg: float = 1.481,
+    tip_mass_kg: float = UNLOADED_TIP_MASS_KG,
     *,
     controller: ControllerFile = SEED_PD,
     distance_m: float = 1.0,
@@ -152,7 +162,7 @@ def feasible_ramp(plant_file: PlantFile, tip_mass_kg: float, **kw):
 
 def free_response(
     plant_file: PlantFile | None = None,
-    tip_mass_kg: float = 1.481,
+    tip_mass_kg: float = UNLOADED_TIP_MASS_KG,
     *,
     pluck_m: float = 0.05,
     duration_s: float = 6.0,

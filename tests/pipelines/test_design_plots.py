@@ -11,12 +11,13 @@ import numpy as np
 
 from common.controllers import pd_z
 from common.design import DesignRequest, design_controller, root_locus
+from common.lab_defaults import SEED_PD_GAIN_V_PER_M, SEED_PD_ZERO, SEED_SAMPLE_RATE_HZ
 from common.models import MassDamperParams, plant_discrete
 from common.schemas import PlantFile
 from pipelines.design_plots import _root_locus_figure, plot_controller_locus, write_design_plots
 
 T = 1e-3
-SEED = pd_z(2750.0, 0.95, 1000.0)
+SEED = pd_z(SEED_PD_GAIN_V_PER_M, SEED_PD_ZERO, SEED_SAMPLE_RATE_HZ)  # eq. (2)
 
 
 def _markers(ax, marker: str) -> np.ndarray:

@@ -16,13 +16,13 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy import signal
 
-from common.controllers import DiscreteTF
 from common.errors import ValidationError
+from common.lab_defaults import seed_pd_tf
 from common.models import FlexibleParams, closed_loop, plant_discrete, simulate_closed_loop
 from pipelines.freqresp import frequency_response, pick_modes, plot_bode
 
 FS_HZ = 1000.0
-SEED_PD = DiscreteTF((2750.0, -2612.5), (1.0, 0.0), FS_HZ)  # eq. (2)
+SEED_PD = seed_pd_tf()  # eq. (2), at FS_HZ
 K_A = 9.81
 
 

@@ -22,6 +22,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from common import lab_defaults as lab
 from common.models import FlexibleParams, simulate_closed_loop
 from common.schemas import load_document
 from common.wire import SAMPLE_DTYPE
@@ -32,7 +33,7 @@ EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 PICKPLACE = load_document((EXAMPLES / "pickplace.yaml").read_text(), expected_kind="shaper")
 TABLE2_YAML = (EXAMPLES / "table2.yaml").read_text()
 SEED_PD_YAML = (EXAMPLES / "seed-pd.yaml").read_text()
-SEED_LOADS_KG = 1.481 + np.array([0.0, 0.289, 0.538, 0.289 + 0.538, 0.289 + 0.291 + 0.538])
+SEED_LOADS_KG = np.array(list(lab.SEED_LOADS_KG.values()))
 
 
 def _ramp(duration_s: float = 5.0, start_s: float = 0.0) -> np.ndarray:

@@ -35,6 +35,7 @@ from scipy.signal import impulse
 
 from common.controllers import DiscreteTF
 from common.errors import ValidationError
+from common.lab_defaults import TABLE2_PARAMS, VERIFY_LOADS_KG
 from common.models import FlexibleParams
 from common.schemas import ShaperFile, load_document
 from common.shapers import ShaperStepper
@@ -45,9 +46,9 @@ from pipelines.shaper_prediction import move_reference, simulate_linear
 ROOT = Path(__file__).resolve().parents[2]
 SEED_PD = load_document((ROOT / "examples" / "seed-pd.yaml").read_text(), "controller")
 #: Table 2 of the seed (eq. 3), without m_t (each load's is used).
-TABLE2 = {"m_b": 12.8, "b_b": 45.0, "b_t": 3.2, "k_t": 333.0, "k_m": 13.0}
+TABLE2 = {k: v for k, v in TABLE2_PARAMS.items() if k != "m_t"}  # Table 2, tip per load
 #: The seed's weighed tip and its two loads [kg] (appendix).
-SEED_LOADS = (1.481, 2.019, 2.599)
+SEED_LOADS = VERIFY_LOADS_KG
 #: The seed's Table 3: free-response modes unloaded and loaded.
 SEED_MODES = ({"damped_freq_hz": 2.500, "zeta": 0.0178}, {"damped_freq_hz": 1.829, "zeta": 0.0582})
 TARGET = 96.0

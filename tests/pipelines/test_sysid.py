@@ -19,6 +19,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from common.errors import ValidationError
+from common.lab_defaults import SEED_PD_DEN, SEED_PD_NUM, TABLE2_PARAMS
 from common.schemas import load_document
 from pipelines.sysid.linear import (
     APPENDIX_BOUNDS,
@@ -28,7 +29,7 @@ from pipelines.sysid.linear import (
 )
 from pipelines.sysid.sim import modal_lsim
 
-TABLE2 = {"m_b": 12.8, "m_t": 1.5, "b_b": 45.0, "b_t": 3.2, "k_t": 333.0, "k_m": 13.0}
+TABLE2 = dict(TABLE2_PARAMS)  # the seed lab report, Table 2
 TABLE1 = {"m": 13.0, "b": 61.0, "k_m": 31.0}
 TS = 1e-3
 
@@ -50,7 +51,7 @@ def _control_plant(p):
 
 def _control_closed_loop(p):
     Gz = ct.c2d(_control_plant(p), TS)
-    Cz = ct.ss(ct.tf([2750.0, -2612.5], [1.0, 0.0], TS))
+    Cz = ct.ss(ct.tf(list(SEED_PD_NUM), list(SEED_PD_DEN), TS))
     return ct.feedback(Gz * Cz, np.array([[1.0, 0.0]]))
 
 

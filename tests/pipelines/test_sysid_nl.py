@@ -24,6 +24,7 @@ from typer.testing import CliRunner
 
 from common.controllers import DiscreteTF
 from common.errors import ValidationError
+from common.lab_defaults import SEED_PD_DEN, SEED_PD_NUM, VERIFY_LOADS_KG
 from pipelines.sysid.linear import identify_flexible
 from pipelines.sysid.nonlinear import NL_KEYS
 from pipelines.sysid.runs import identify_runs, parse_tip_masses
@@ -37,7 +38,7 @@ from tests.pipelines._sysid_runs import (
     truth,
 )
 
-DEMO_LOADS_KG = (1.481, 2.019, 2.599)  # the demo's three verification loads
+DEMO_LOADS_KG = VERIFY_LOADS_KG  # the demo's three verification loads
 TOL = {"k_t": 0.02, "m_b": 0.03, "k_m": 0.03, "b_b": 0.05}  # issue 15
 
 
@@ -259,7 +260,7 @@ def test_empty_or_bad_bounds_are_validation_errors_naming_the_parameter(stage_ru
 
 def test_controller_at_another_rate_is_refused_not_re_rated():
     samples = ramp_run(default_plant(), 1.481, dwell_s=0.5)
-    slow = DiscreteTF((2750.0, -2612.5), (1.0, 0.0), 500.0)
+    slow = DiscreteTF(SEED_PD_NUM, SEED_PD_DEN, 500.0)
     with pytest.raises(ValidationError, match="500 does not match the data's 1000") as err:
         identify_flexible(samples["t_s"], samples["ref_m"], samples["base_m"], controller=slow)
     assert err.value.field == "controller"

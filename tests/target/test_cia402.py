@@ -21,6 +21,7 @@ import time
 import pytest
 
 from common.errors import LsctlTimeoutError, StateError, ValidationError
+from common.lab_defaults import OUTPUT_LIMIT_V, SEED_PD_NUM
 from target.cia402_sim import RATED_V
 from target.drivers import get_driver
 from target.sim_plant import SimPlant, default_plant
@@ -98,7 +99,7 @@ def test_lockstep_samples_equal_the_simulated_stage_one_period_later(fresh_emula
         assert s.base_m == pytest.approx(expect[0], abs=1e-12), k
         assert s.accel_v == pytest.approx(expect[1], abs=0.5e-3 + 1e-12), k
         e = min(k * 1e-3, 0.1) - s.base_m  # the seed's PD on a 0.1 m ramp
-        u = max(-10.0, min(10.0, 2750.0 * e - 2612.5 * e_prev))
+        u = max(-OUTPUT_LIMIT_V, min(OUTPUT_LIMIT_V, SEED_PD_NUM[0] * e + SEED_PD_NUM[1] * e_prev))
         e_prev = e
         drv.write(u)
         # the drive applies the target torque in per mille of the rated torque

@@ -19,12 +19,13 @@ import sys
 import pytest
 
 from common.errors import StateError, ValidationError
+from common.lab_defaults import TABLE2_PARAMS
 from common.schemas import PlantFile, SimParams
 from target.drivers import DRIVERS, get_driver
 from target.drivers.base import Driver, Sensors
 from target.drivers.sim import SimDriver
 
-_TABLE2 = {"m_b": 12.8, "m_t": 1.5, "b_b": 45.0, "k_t": 333.0, "b_t": 3.2, "k_m": 13.0}
+_TABLE2 = dict(TABLE2_PARAMS)  # the seed lab report, Table 2
 
 
 class DriverContract:

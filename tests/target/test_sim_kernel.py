@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
+from common.lab_defaults import TABLE2_PARAMS
 from common.schemas import (
     AccelerometerParams,
     AmplifierParams,
@@ -31,7 +32,7 @@ from common.schemas import (
 from target import sim_kernel as k
 from target.sim_plant import SimPlant
 
-TABLE2 = {"m_b": 12.8, "m_t": 1.5, "b_b": 45.0, "k_t": 333.0, "b_t": 3.2, "k_m": 13.0}
+TABLE2 = dict(TABLE2_PARAMS)  # the seed lab report, Table 2
 REPO = Path(__file__).parents[2]
 
 

@@ -17,7 +17,7 @@ import scipy.signal as sig
 from numpy.testing import assert_allclose
 
 from common.errors import ValidationError
-from common.lab_defaults import TABLE2_PARAMS, UNLOADED_TIP_MASS_KG
+from common.lab_defaults import SEED_PD_NUM, TABLE2_PARAMS, UNLOADED_TIP_MASS_KG
 from common.schemas import (
     AccelerometerParams,
     AmplifierParams,
@@ -59,7 +59,7 @@ def _pd_run(plant: SimPlant, ref, n: int) -> dict[str, np.ndarray]:
     e_prev = 0.0
     for k in range(n):
         e = ref(k * plant.dt_s) - plant.base_m
-        u = 2750.0 * e - 2612.5 * e_prev
+        u = SEED_PD_NUM[0] * e + SEED_PD_NUM[1] * e_prev
         e_prev = e
         u = max(-10.0, min(10.0, u))
         out["tip"][k] = plant.tip_m

@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from common.errors import LsctlTimeoutError, ValidationError
+from common.lab_defaults import OUTPUT_LIMIT_V, SEED_PD_NUM
 from common.wire import (
     IO_ENABLE,
     IO_STEP,
@@ -161,7 +162,8 @@ def test_closed_loop_at_1_khz_matches_local_sim_and_kill_times_out():
             # the node runs the same stage: bit-identical to a local one fed the same u
             assert (s.base_m, s.accel_v, s.tip_m) == (local.base_m, local.accel_v, local.tip_m)
             e = min(k * period, 0.1) - s.base_m  # PD of the seed on a 0.1 m ramp
-            u = max(-10.0, min(10.0, 2750.0 * e - 2612.5 * e_prev))
+            u_pd = SEED_PD_NUM[0] * e + SEED_PD_NUM[1] * e_prev
+            u = max(-OUTPUT_LIMIT_V, min(OUTPUT_LIMIT_V, u_pd))
             e_prev = e
             drv.write(u)
             local.step(u)
