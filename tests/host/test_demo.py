@@ -57,8 +57,18 @@ def test_json_has_the_design_shape(demo):
             "reduction_pct",
         }
     assert Path(table["report_dir"]) == out.resolve()
-    # ZV ⊗ ZVD: 2 x 3 impulses, as the seed's shaper
-    assert len(table["shaper"]["impulses"]) == 6
+    # tune's default shaper choice, --method auto: the model-based one, on the
+    # identified flexible-nl model (credible: its modes agree with the free responses')
+    choice = table["shaper_choice"]
+    assert choice is not None and table["sysid"]["usable"] is True
+    assert choice["meets_target"] is True
+    assert [row["tip_mass_kg"] for row in choice["per_load"]] == [
+        row["tip_mass_kg"] for row in table["loads"]
+    ]
+    for row in choice["per_load"]:
+        assert row["predicted_reduction_pct"] >= 96.0, row  # the choice's target
+        assert "seed_predicted_reduction_pct" in row
+    assert len(table["shaper"]["impulses"]) >= 4  # at least two modes convolved
     assert table["modes_source"] == "measured by free response"
 
 

@@ -102,6 +102,27 @@ def test_defaults_show_the_truth_beside_each_estimate(default_run):
         assert row["error_pct"] == pytest.approx(100 * (row["estimate"] - true) / true), name
 
 
+def test_defaults_choose_the_shaper_on_the_identified_model(default_run):
+    # --method auto is the default: the fit is credible (its modes agree with the
+    # free responses'), the shaper is the model-based choice, predicted on the
+    # gray-box loop with the fit's friction, and the result has per load both
+    # predictions and the measured reduction
+    _stage, result, _, lines = default_run
+    assert result.sysid["usable"] is True, result.sysid.get("mode_check")
+    assert all(row["agrees"] for row in result.sysid["mode_check"])
+    choice = result.shaper_choice
+    assert choice is not None and "method auto (model-based" in result.shaper_explanation
+    assert any("coulomb_n" in note for note in choice["notes"]), choice["notes"]
+    assert len(choice["per_load"]) == len(result.loads) == 3
+    for row, load in zip(choice["per_load"], result.loads, strict=True):
+        assert row["measured_reduction_pct"] == load.reduction_pct
+        assert row["seed_predicted_reduction_pct"] > 0
+        # the chosen one is predicted to meet the choice's 96 %; measured, the seed's bar
+        assert row["predicted_reduction_pct"] >= 96.0, row
+        assert load.reduction_pct >= 94.0, row
+    assert not any("without a credible" in line for line in lines)
+
+
 def test_a_designed_controller_removes_94_percent_at_every_load(design_run):
     _stage, result, status, _ = design_run
     assert not status.get("fault"), status

@@ -53,7 +53,9 @@ def tuned(tmp_path_factory):
         target_args=["--config", str(tmp / "target.yaml")],
     )
     with LocalStack(cfg) as stack, HostClient(stack.base_url, "stiff-token-1") as client:
-        result = tune(client, TuneConfig(out_dir=tmp / "out", sysid=False), lambda _line: None)
+        # the seed's choice (no identified model): ZV ⊗ ZVD and a ZV at the rigid-body mode
+        cfg_t = TuneConfig(out_dir=tmp / "out", sysid=False, method="seed")
+        result = tune(client, cfg_t, lambda _line: None)
     return result, tmp / "out" / "runs"
 
 
