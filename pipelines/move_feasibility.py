@@ -48,7 +48,6 @@ __all__ = [
     "predict_move",
     "predict_open_loop_step",
     "predict_pluck",
-    "shaper_simulator",
     "simulate",
 ]
 
@@ -662,29 +661,3 @@ def fastest_feasible_velocity(
             hi = mid
     snapped = math.floor(lo / resolution_m_s) * resolution_m_s
     return snapped if snapped >= velocity_min_m_s and feasible(snapped) else lo
-
-
-def shaper_simulator(
-    output_limit_v: float = 10.0,
-    no_load_speed_m_s: float | None = None,
-    anti_windup: bool = True,
-) -> Callable[..., np.ndarray]:
-    """A ``simulate(params, controller, tip_mass_kg, ref_m) -> (2, n)`` for
-    :func:`pipelines.shaper_choice.choose_shaper`: eq. (3) with the amplifier's clamp
-    and back-EMF line (``params["no_load_speed_m_s"]`` when the fit has it, else
-    ``no_load_speed_m_s``), as :func:`simulate` runs it; rows base and tip [m]."""
-
-    def simulate_move(params, controller, tip_mass_kg: float, ref_m: np.ndarray) -> np.ndarray:
-        v_nl = params.get("no_load_speed_m_s", no_load_speed_m_s)
-        model = replace(StageModel.from_flexible(params), no_load_speed_m_s=v_nl)
-        ctrl = LoopController(
-            tuple(float(v) for v in controller.num),
-            tuple(float(v) for v in controller.den),
-            float(controller.sample_rate_hz),
-            float(output_limit_v),
-            bool(anti_windup),
-        )
-        sim = simulate(model, tip_mass_kg, ctrl, ref_m)
-        return np.vstack([sim["base_m"], sim["tip_m"]])
-
-    return simulate_move
