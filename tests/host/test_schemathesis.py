@@ -2,7 +2,9 @@
 
 A real target (virtual clock) and a real uvicorn host (``host.stack.LocalStack``).
 Every operation of ``/openapi.json`` gets up to ``MAX_EXAMPLES`` generated
-requests (valid and invalid), bounded by ``TIME_LIMIT_S`` for the whole module.
+requests (valid and invalid), bounded by ``TIME_LIMIT_S`` for the whole module:
+the positive pass may use up to half of it, the negative pass the rest (on a loaded
+machine the positive pass alone used to take the whole budget).
 Checked on every response: no 5xx, and the response conforms to the schema
 (status code documented, body matching its schema, content type).
 
@@ -37,7 +39,7 @@ TIME_LIMIT_S = 150.0
 #: Operations whose generated examples would only stream forever.
 SKIP = {("GET", "/telemetry/stream")}
 
-_state: dict = {"t0": None, "deployed": [], "calls": 0, "by_status": {}}
+_state: dict = {"deadline": None, "deployed": [], "calls": 0, "by_status": {}}
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +98,7 @@ def _tidy(base_url: str, method: str, path: str, response) -> None:
 def _fuzz_operation(op, base_url: str, mode, failures: list) -> int:
     """Up to MAX_EXAMPLES generated requests of one operation; returns how many ran."""
     ran = 0
-    if time.monotonic() - _state["t0"] > TIME_LIMIT_S:
+    if time.monotonic() > _state["deadline"]:
         return ran  # past the budget: not even generate (hypothesis alone took minutes at load 25)
 
     @settings(
@@ -109,7 +111,7 @@ def _fuzz_operation(op, base_url: str, mode, failures: list) -> int:
     @given(case=op.as_strategy(generation_mode=mode))
     def run(case):
         nonlocal ran
-        if time.monotonic() - _state["t0"] > TIME_LIMIT_S:
+        if time.monotonic() > _state["deadline"]:
             return
         ran += 1
         label = f"{case.method.upper()} {case.path} ({mode.name.lower()})"
@@ -139,14 +141,18 @@ def test_api_conforms_and_never_5xx_and_the_deployment_stays_valid(fuzz_stack):
 
     base = fuzz_stack.base_url
     _state["deployed"].append(_active(base))
-    _state["t0"] = time.monotonic()
+    t0 = time.monotonic()
     failures: list[str] = []
     total = 0
     ops = [op for op in _operations(base) if (op.method.upper(), op.path) not in SKIP]
     assert len(ops) >= 20
-    for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
+    reached: dict[str, int] = {}  # operations that ran at least one case, per mode
+    for share, mode in ((0.5, GenerationMode.POSITIVE), (1.0, GenerationMode.NEGATIVE)):
+        _state["deadline"] = t0 + share * TIME_LIMIT_S
         for op in ops:
-            total += _fuzz_operation(op, base, mode, failures)
+            ran = _fuzz_operation(op, base, mode, failures)
+            total += ran
+            reached[mode.name.lower()] = reached.get(mode.name.lower(), 0) + (ran > 0)
     _state["calls"] = total
     assert total >= len(ops), total
     assert not failures, f"{len(failures)} failing cases of {total}:\n" + "\n".join(failures[:15])
@@ -158,5 +164,6 @@ def test_api_conforms_and_never_5xx_and_the_deployment_stays_valid(fuzz_stack):
             break
         time.sleep(0.2)
     final = _active(base)
-    print(f"schemathesis: {total} requests, by status {sorted(_state['by_status'].items())}")
+    by_status = sorted(_state["by_status"].items())
+    print(f"schemathesis: {len(ops)} operations (reached {reached}), {total} requests {by_status}")
     assert final in _state["deployed"], (final, _state["deployed"][-5:])
