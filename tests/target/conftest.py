@@ -3,6 +3,7 @@ Zenoh client session in the pytest process (multicast scouting off)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -219,33 +220,85 @@ def wait_alive(session, stage_id: str, timeout_s: float = 10.0) -> None:
     raise TimeoutError(f"liveliness token of {stage_id!r} not seen within {timeout_s} s")
 
 
-@pytest.fixture
-def target_factory(tmp_path) -> Iterator:
-    """``factory(virtual=True, extra=[...]) -> (TargetProcess, TargetClient)``; killed after."""
+@contextlib.contextmanager
+def target_pool(root: Path) -> Iterator:
+    """``factory(virtual=True, extra=[...]) -> (TargetProcess, TargetClient)`` under
+    ``root``; every target it started is stopped on exit."""
     import zenoh
 
     started: list[tuple[TargetProcess, object, TargetClient]] = []
 
     def factory(virtual: bool = True, extra: list[str] | None = None, name: str = "t1"):
-        tp = start_target_process(tmp_path / name, virtual=virtual, stage_id=name, extra=extra)
+        tp = start_target_process(root / name, virtual=virtual, stage_id=name, extra=extra)
         session = zenoh.open(client_config(tp.endpoint))
         client = TargetClient(session, tp.stage_id)
         started.append((tp, session, client))
         wait_alive(session, tp.stage_id)
         return tp, client
 
-    yield factory
-    for tp, session, client in started:
-        client.close()
-        session.close()
-        tp.kill(signal.SIGTERM)
-    kill_loop_processes(tmp_path)  # those of targets the test killed outright
+    try:
+        yield factory
+    finally:
+        for tp, session, client in started:
+            client.close()
+            session.close()
+            tp.kill(signal.SIGTERM)
+        kill_loop_processes(root)  # those of targets the test killed outright
+
+
+@pytest.fixture
+def target_factory(tmp_path) -> Iterator:
+    """``factory(virtual=True, extra=[...]) -> (TargetProcess, TargetClient)``; killed after."""
+    with target_pool(tmp_path) as factory:
+        yield factory
 
 
 @pytest.fixture
 def target(target_factory):
     """A virtual-clock sim target and a client."""
     return target_factory()
+
+
+@pytest.fixture(scope="module")
+def module_target(tmp_path_factory) -> Iterator:
+    """One virtual-clock sim target for the module's tests that need no fresh one (no
+    tick count, event list or position read from its start); ``shared_target`` puts it
+    back to its start-up deployment, ACTIVE and idle, before each test."""
+    with target_pool(tmp_path_factory.mktemp("shared")) as factory:
+        tp, client = factory()
+        yield tp, client, client.status()["active"]
+
+
+def reset_target(client: TargetClient, startup_active: dict) -> None:
+    """Stop a move, clear a fault and redeploy the start-up files (seed PD, default
+    limits, no shaper); fail unless the target reports that deployment again."""
+    from target.deployment import DEFAULT_CONTROLLER, DEFAULT_LIMITS
+
+    st = client.status()
+    if st["move"] is not None or st["run_busy"]:
+        client.call("stop")
+        st = client.wait_status(lambda s: s["move"] is None and not s["run_busy"])
+    if st["state"] == "FAULT":
+        client.call("reset")
+    client.call(
+        "deploy",
+        {
+            "controller": DEFAULT_CONTROLLER.model_dump(mode="json"),
+            "limits": DEFAULT_LIMITS.model_dump(mode="json"),
+            "clear_shaper": True,
+        },
+    )
+    st = client.status()
+    assert st["state"] == "ACTIVE" and st["active"] == startup_active, st
+
+
+@pytest.fixture
+def shared_target(module_target):
+    """``(TargetProcess, TargetClient)`` of the module's target, reset for this test."""
+    tp, client, startup_active = module_target
+    reset_target(client, startup_active)
+    yield tp, client
+    client.close()  # the test's subscriptions
 
 
 def example_docs(*names: str) -> dict:

@@ -1,7 +1,10 @@
 """The target process over real Zenoh on loopback: commands, telemetry, runs.
 
-Every test starts ``python -m target`` (sim stage) on a free port and talks to it
-from a Zenoh peer session in the pytest process (multicast scouting off).
+Every test talks to ``python -m target`` (sim stage, on a free port) from a Zenoh peer
+session in the pytest process (multicast scouting off). A test that reads the target from
+its start (tick count, first sequence number, real time, a kill) starts its own; the
+others share one virtual-clock target (``shared_target``), put back to its start-up
+deployment, ACTIVE and idle, before each of them.
 """
 
 from __future__ import annotations
@@ -62,10 +65,10 @@ def test_seed_move_end_to_end(target, tmp_path):
     assert samples["base_m"][-1] == pytest.approx(1.0, abs=0.01)
 
 
-def test_run_metadata_follows_each_deployment(target, tmp_path):
+def test_run_metadata_follows_each_deployment(shared_target, tmp_path):
     """The files' YAML in run metadata is dumped once per deployment (target/service.py
     ``_active_yaml``): every move's run must still carry the files active for it."""
-    _tp, client = target
+    _tp, client = shared_target
     docs = example_docs("seed-pd.yaml", "pickplace.yaml")
     client.call("deploy", docs)
     gains = []
@@ -93,12 +96,12 @@ def test_run_metadata_follows_each_deployment(target, tmp_path):
         assert ("pickplace" in shaper_yaml) is shaped
 
 
-def test_status_carries_the_active_limits_a_host_checks_moves_against(target):
+def test_status_carries_the_active_limits_a_host_checks_moves_against(shared_target):
     """host.deploy.known_limits reads status ``limits_file``: a host must check a move
     against the limits the target enforces, not the defaults."""
     from host.deploy import known_limits
 
-    _tp, client = target
+    _tp, client = shared_target
     wide = {"kind": "limits", "name": "wide", "travel_min_m": -0.05, "travel_max_m": 2.5}
     client.call("deploy", {"limits": wide})
     status = client.call("status")
@@ -131,8 +134,8 @@ def test_real_time_move_has_every_sample(target_factory, tmp_path):
     assert np.all(samples["tet_us"] > 0)  # measured on real time (0 on the virtual clock)
 
 
-def test_invalid_uploads_are_refused_and_change_nothing(target):
-    _tp, client = target
+def test_invalid_uploads_are_refused_and_change_nothing(shared_target):
+    _tp, client = shared_target
     client.call("deploy", example_docs("seed-pd.yaml", "pickplace.yaml"))
     before = client.status()["active"]
     seed = example_docs("seed-pd.yaml")["controller"]
@@ -275,8 +278,8 @@ def test_kill9_during_a_move_loses_at_most_the_last_second(tmp_path):
     assert samples.tobytes() == recorded[:n].tobytes()
 
 
-def test_runs_ack_and_chunk_errors(target, tmp_path):
-    _tp, client = target
+def test_runs_ack_and_chunk_errors(shared_target, tmp_path):
+    _tp, client = shared_target
     started = client.call("move", {"move_id": "a1", "position_m": 0.1, "dwell_s": 0.2})
     client.wait_move("a1")
     run_id = started["run_id"]
