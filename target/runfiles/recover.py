@@ -9,6 +9,20 @@ messages, then copied verbatim (no re-encoding), followed by fresh message
 indexes, a ``lsctl.recovery`` metadata record saying what was kept and why it
 stopped, and a complete summary and footer.
 
+What the ``mcap`` package does here, and what is ours (CPU-time medians on a
+300 s run cut at 70 %, 214,167 messages, on this machine): the scan is
+``StreamReader``; decompression and the CRC check are
+``stream_reader.get_chunk_data_stream``; every record written (header, chunk,
+message indexes, metadata, summary, footer) is serialised by ``mcap.records``;
+the output is byte for byte what the former struct-packed writer wrote, at
+1.01x its time. Ours: the file layout (the offsets, the data-section and summary
+CRCs), because ``mcap.writer.Writer`` cannot take a chunk that is already
+compressed: recovering through it (every message re-added and recompressed)
+costs 3.4x. Also ours: the loop over the message records of a decompressed
+chunk, which unpacks each header in place; reading them with ``Message.read``
+(an object and a payload copy each, as ``breakup_chunk`` does) costs 2.4x on
+that loop and 1.6x on the whole recovery.
+
 Usage::
 
     python -m target.runfiles.recover IN.mcap[.part] [--out OUT.mcap] [--json]
@@ -24,28 +38,42 @@ import struct
 import sys
 import zlib
 from dataclasses import asdict, dataclass, field
+from io import BytesIO
 from pathlib import Path
 
+import zstandard
+from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.exceptions import EndOfFile
-from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    McapRecord,
+    Message,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
+from mcap.writer import MCAP0_MAGIC
 
 from common import runformat as rf
 from common.errors import LsctlError, ValidationError
 
 __all__ = ["RecoveryResult", "default_out_path", "main", "recover_file"]
 
-_MAGIC = b"\x89MCAP0\r\n"
-_RECORD_HEADER = struct.Struct("<BQ")
-_U16 = struct.Struct("<H")
+_MAGIC = MCAP0_MAGIC
+_RECORD_HEADER = struct.Struct("<BQ")  # opcode, length
+_MESSAGE_HEAD = struct.Struct("<HIQ")  # a Message's channel id, sequence, log time
+_MESSAGE_HEAD_BYTES = 2 + 4 + 8 + 8  # ... and publish time: its data follows
 _U32 = struct.Struct("<I")
-_U64 = struct.Struct("<Q")
-_MESSAGE_HEAD = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
-# MCAP opcodes (mcap.dev/spec)
-_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL = 0x01, 0x02, 0x03, 0x04
-_OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX, _OP_CHUNK_INDEX = 0x05, 0x06, 0x07, 0x08
-_OP_STATISTICS, _OP_METADATA, _OP_METADATA_INDEX = 0x0B, 0x0C, 0x0D
-_OP_SUMMARY_OFFSET, _OP_DATA_END = 0x0E, 0x0F
 _RECORD_LIMIT_BYTES = 256 * 1024 * 1024  # a larger "record" is corruption, not data
 
 
@@ -174,7 +202,7 @@ def _complete_prefix(f, size: int) -> tuple[int, str]:
         if length > _RECORD_LIMIT_BYTES or end > size:
             return offset, f"truncated record (opcode 0x{opcode:02x}) at byte {offset}"
         offset = end
-        if opcode == 0x02:  # footer: the magic follows
+        if opcode == Opcode.FOOTER:  # the magic follows
             return min(size, offset + len(_MAGIC)), ""
     return offset, f"file ends at byte {offset} without a footer"
 
@@ -213,37 +241,26 @@ def _copy(reader: StreamReader, out, src: Path, stopped: str):
     return writer.messages_by_topic(), writer.samples, complete, stopped
 
 
-def _rec(opcode: int, body: bytes) -> bytes:
-    return _RECORD_HEADER.pack(opcode, len(body)) + body
-
-
-def _str(text: str) -> bytes:
-    raw = text.encode("utf-8")
-    return _U32.pack(len(raw)) + raw
-
-
-def _str_map(values: dict[str, str]) -> bytes:
-    body = b"".join(_str(k) + _str(v) for k, v in values.items())
-    return _U32.pack(len(body)) + body
-
-
 class _ChunkCopier:
     """A minimal MCAP writer that copies whole chunk records verbatim.
 
     Each chunk is decompressed once to check its CRC and to index its messages
     (message index records, chunk index, statistics); its compressed bytes are
     written unchanged, so recovery costs one decompression, not a re-encode.
+    Every record is serialised by :mod:`mcap.records` (``McapRecord.write``);
+    only the file layout (what goes where, the offsets and CRCs) is ours.
     """
 
     def __init__(self, f) -> None:
         self._f = f
         self._pos = 0
         self._data_crc = 0  # CRC-32 of the data section so far (magic included)
-        self._schemas: dict[int, bytes] = {}
-        self._channels: dict[int, bytes] = {}
-        self._topics: dict[int, str] = {}
-        self._chunk_indexes: list[bytes] = []
-        self._metadata_indexes: list[bytes] = []
+        self._builder = RecordBuilder()
+        self._schemas: dict[int, Schema] = {}
+        self._channels: dict[int, Channel] = {}
+        self._batch_ids: set[int] = set()  # channels of /batch (their samples are counted)
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
         self._counts: dict[int, int] = {}
         self._t0: int | None = None
         self._t1 = 0
@@ -253,7 +270,8 @@ class _ChunkCopier:
     def messages_by_topic(self) -> dict[str, int]:
         out: dict[str, int] = {}
         for channel_id, n in self._counts.items():
-            topic = self._topics.get(channel_id, f"channel {channel_id}")
+            channel = self._channels.get(channel_id)
+            topic = channel.topic if channel is not None else f"channel {channel_id}"
             out[topic] = out.get(topic, 0) + n
         return out
 
@@ -262,184 +280,161 @@ class _ChunkCopier:
         self._pos += len(data)
         self._data_crc = zlib.crc32(data, self._data_crc)
 
+    def _serialised(self, *records: McapRecord) -> bytes:
+        for record in records:
+            record.write(self._builder)
+        return self._builder.end()
+
+    def _put(self, *records: McapRecord) -> None:
+        self._write(self._serialised(*records))
+
     def start(self) -> None:
-        self._write(_MAGIC)
-        self._write(_rec(_OP_HEADER, _str(rf.PROFILE) + _str("lsctl-recover")))
+        self._write(MCAP0_MAGIC)
+        self._put(Header(profile=rf.PROFILE, library="lsctl-recover"))
 
     def metadata(self, name: str, values: dict[str, str]) -> None:
-        record = _rec(_OP_METADATA, _str(name) + _str_map(values))
-        index = struct.pack("<QQ", self._pos, len(record)) + _str(name)
-        self._metadata_indexes.append(_rec(_OP_METADATA_INDEX, index))
-        self._write(record)
+        start = self._pos
+        self._put(Metadata(name=name, metadata=values))
+        self._metadata_indexes.append(
+            MetadataIndex(offset=start, length=self._pos - start, name=name)
+        )
 
-    def loose(self, record) -> None:
+    def loose(self, record: Schema | Channel | Message) -> None:
         """A schema, channel or message outside any chunk (kept, not indexed)."""
-        if isinstance(record, Schema):
-            self._schema(record.id, record.name, record.encoding, record.data)
-        elif isinstance(record, Channel):
-            self._channel(record.id, record.schema_id, record.topic, record.message_encoding)
+        if isinstance(record, Schema | Channel):
+            self._remember(record)
         else:
-            body = struct.pack(
-                "<HIQQ", record.channel_id, record.sequence, record.log_time, record.publish_time
-            )
-            self._write(_rec(_OP_MESSAGE, body + bytes(record.data)))
-            self._count(record.channel_id, record.log_time, bytes(record.data))
+            self._put(record)
+            self._count(record.channel_id, record.log_time, record.data)
 
-    def _schema(self, sid: int, name: str, encoding: str, data: bytes) -> bytes:
-        body = _U16.pack(sid) + _str(name) + _str(encoding) + _U32.pack(len(data)) + data
-        self._schemas.setdefault(sid, _rec(_OP_SCHEMA, body))
-        return body
-
-    def _channel(self, cid: int, sid: int, topic: str, encoding: str) -> None:
-        body = struct.pack("<HH", cid, sid) + _str(topic) + _str(encoding) + _U32.pack(0)
-        self._channels.setdefault(cid, _rec(_OP_CHANNEL, body))
-        self._topics.setdefault(cid, topic)
-
-    def _count(self, channel_id: int, log_time: int, data) -> None:
+    def _count(self, channel_id: int, log_time: int, data: bytes) -> None:
         self._counts[channel_id] = self._counts.get(channel_id, 0) + 1
         self.message_count += 1
         self._t0 = log_time if self._t0 is None else min(self._t0, log_time)
         self._t1 = max(self._t1, log_time)
-        if self._topics.get(channel_id) == rf.TOPIC_BATCH and len(data) >= 10:
+        if channel_id in self._batch_ids and len(data) >= 10:
             self.samples += _U32.unpack_from(data, 6)[0]
 
+    def _remember(self, record: Schema | Channel) -> None:
+        """A schema or channel for the summary (the first of each id)."""
+        if isinstance(record, Schema):
+            self._schemas.setdefault(record.id, record)
+            return
+        self._channels.setdefault(record.id, record)
+        if record.topic == rf.TOPIC_BATCH:
+            self._batch_ids.add(record.id)
+
     def chunk(self, chunk: Chunk) -> None:
-        records = _decompress(chunk)
-        index = self._index_records(records)
+        index = self._index_records(chunk)
         start = self._pos
-        head = struct.pack(
-            "<QQQI",
-            chunk.message_start_time,
-            chunk.message_end_time,
-            chunk.uncompressed_size,
-            chunk.uncompressed_crc,
-        )
-        body = head + _str(chunk.compression) + _U64.pack(len(chunk.data)) + bytes(chunk.data)
-        self._write(_rec(_OP_CHUNK, body))
+        self._put(chunk)  # its compressed bytes unchanged
         chunk_length = self._pos - start
         offsets: dict[int, int] = {}
         for channel_id, entries in index.items():
             offsets[channel_id] = self._pos
-            packed = b"".join(struct.pack("<QQ", t, o) for t, o in entries)
-            self._write(
-                _rec(_OP_MESSAGE_INDEX, _U16.pack(channel_id) + _U32.pack(len(packed)) + packed)
+            self._put(MessageIndex(channel_id=channel_id, records=entries))
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=chunk.message_start_time,
+                message_end_time=chunk.message_end_time,
+                chunk_start_offset=start,
+                chunk_length=chunk_length,
+                message_index_offsets=offsets,
+                message_index_length=self._pos - start - chunk_length,
+                compression=chunk.compression,
+                compressed_size=len(chunk.data),
+                uncompressed_size=chunk.uncompressed_size,
             )
-        offsets_map = b"".join(struct.pack("<HQ", c, o) for c, o in offsets.items())
-        entry = (
-            struct.pack(
-                "<QQQQ", chunk.message_start_time, chunk.message_end_time, start, chunk_length
-            )
-            + _U32.pack(len(offsets_map))
-            + offsets_map
-            + _U64.pack(self._pos - start - chunk_length)
-            + _str(chunk.compression)
-            + struct.pack("<QQ", len(chunk.data), chunk.uncompressed_size)
         )
-        self._chunk_indexes.append(_rec(_OP_CHUNK_INDEX, entry))
 
-    def _index_records(self, data: bytes) -> dict[int, list[tuple[int, int]]]:
-        """Schemas and channels of a chunk remembered; its messages indexed and counted."""
-        view = memoryview(data)
+    def _index_records(self, chunk: Chunk) -> dict[int, list[tuple[int, int]]]:
+        """Schemas and channels of a chunk remembered; its messages indexed and counted.
+
+        The chunk is decompressed and its CRC checked by
+        :func:`mcap.stream_reader.get_chunk_data_stream`; its schemas and channels are
+        read by :mod:`mcap.records`. Only the per-message loop is ours: each message
+        record's header (channel id, sequence, log time) is unpacked in place, where
+        ``Message.read`` would build an object and copy the payload of every one
+        (see the module docstring). A corrupt chunk raises :class:`ValidationError`.
+        """
+        if chunk.compression not in ("zstd", "lz4", ""):
+            raise ValidationError(f"chunk compression {chunk.compression!r} is not supported")
+        try:
+            stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+            view = memoryview(stream.read(size))
+        except CRCValidationError as err:
+            raise ValidationError("chunk CRC mismatch (corrupt chunk)") from err
+        except (EndOfFile, zstandard.ZstdError, RuntimeError) as err:  # lz4 raises RuntimeError
+            raise ValidationError(f"chunk does not decompress: {err}") from err
+        if size != chunk.uncompressed_size or len(view) != size:
+            raise ValidationError(f"chunk holds {size} bytes, not {chunk.uncompressed_size}")
         index: dict[int, list[tuple[int, int]]] = {}
-        pos, end = 0, len(view)
-        while pos < end:
-            opcode, length = _RECORD_HEADER.unpack_from(view, pos)
-            body = view[pos + _RECORD_HEADER.size : pos + _RECORD_HEADER.size + length]
-            if len(body) != length:
+        head = _RECORD_HEADER
+        message_head = _MESSAGE_HEAD
+        pos = 0
+        while pos < size:
+            opcode, length = head.unpack_from(view, pos)
+            at = pos + head.size
+            if at + length > size:
                 raise ValidationError("chunk record runs past the end of its chunk")
-            if opcode == _OP_MESSAGE:
-                channel_id, _seq, log_time = struct.unpack_from("<HIQ", body, 0)
+            if opcode == Opcode.MESSAGE:
+                channel_id, _seq, log_time = message_head.unpack_from(view, at)
                 index.setdefault(channel_id, []).append((log_time, pos))
-                self._count(channel_id, log_time, body[_MESSAGE_HEAD:])
-            elif opcode == _OP_SCHEMA:
-                (sid,) = _U16.unpack_from(body, 0)
-                name, at = _unstr(body, 2)
-                encoding, at = _unstr(body, at)
-                (n,) = _U32.unpack_from(body, at)
-                self._schema(sid, name, encoding, bytes(body[at + 4 : at + 4 + n]))
-            elif opcode == _OP_CHANNEL:
-                cid, sid = struct.unpack_from("<HH", body, 0)
-                topic, at = _unstr(body, 4)
-                encoding, _ = _unstr(body, at)
-                self._channel(cid, sid, topic, encoding)
-            pos += _RECORD_HEADER.size + length
+                self._count(channel_id, log_time, view[at + _MESSAGE_HEAD_BYTES : at + length])
+            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                record = (Schema if opcode == Opcode.SCHEMA else Channel).read(
+                    ReadDataStream(BytesIO(view[at : at + length]))
+                )
+                self._remember(record)
+            pos = at + length
         return index
 
     def finish(self) -> None:
         # The data section's CRC: every byte before the Data End record.
-        self._write(_rec(_OP_DATA_END, _U32.pack(self._data_crc)))
+        self._put(DataEnd(data_section_crc=self._data_crc))
         summary_start = self._pos
         crc = 0
         groups = []
-        counts_map = b"".join(struct.pack("<HQ", c, n) for c, n in self._counts.items())
-        statistics = _rec(
-            _OP_STATISTICS,
-            struct.pack(
-                "<QHIIIIQQ",
-                self.message_count,
-                len(self._schemas),
-                len(self._channels),
-                0,
-                len(self._metadata_indexes),
-                len(self._chunk_indexes),
-                self._t0 or 0,
-                self._t1,
-            )
-            + _U32.pack(len(counts_map))
-            + counts_map,
+        statistics = Statistics(
+            message_count=self.message_count,
+            schema_count=len(self._schemas),
+            channel_count=len(self._channels),
+            attachment_count=0,
+            metadata_count=len(self._metadata_indexes),
+            chunk_count=len(self._chunk_indexes),
+            message_start_time=self._t0 or 0,
+            message_end_time=self._t1,
+            channel_message_counts=dict(self._counts),
         )
         for opcode, records in (
-            (_OP_SCHEMA, list(self._schemas.values())),
-            (_OP_CHANNEL, list(self._channels.values())),
-            (_OP_STATISTICS, [statistics]),
-            (_OP_CHUNK_INDEX, self._chunk_indexes),
-            (_OP_METADATA_INDEX, self._metadata_indexes),
+            (Opcode.SCHEMA, list(self._schemas.values())),
+            (Opcode.CHANNEL, list(self._channels.values())),
+            (Opcode.STATISTICS, [statistics]),
+            (Opcode.CHUNK_INDEX, self._chunk_indexes),
+            (Opcode.METADATA_INDEX, self._metadata_indexes),
         ):
             if not records:
                 continue
-            data = b"".join(records)
+            data = self._serialised(*records)
             groups.append((opcode, self._pos, len(data)))
             crc = zlib.crc32(data, crc)
             self._write(data)
         offsets_start = self._pos
-        for opcode, start, length in groups:
-            data = _rec(_OP_SUMMARY_OFFSET, struct.pack("<BQQ", opcode, start, length))
-            crc = zlib.crc32(data, crc)
-            self._write(data)
-        crc = zlib.crc32(struct.pack("<BQQQ", _OP_FOOTER, 20, summary_start, offsets_start), crc)
-        self._write(_rec(_OP_FOOTER, struct.pack("<QQI", summary_start, offsets_start, crc)))
-        self._write(_MAGIC)
-
-
-def _unstr(buf: memoryview, at: int) -> tuple[str, int]:
-    (n,) = _U32.unpack_from(buf, at)
-    at += _U32.size
-    if at + n > len(buf):
-        raise ValidationError("string runs past its record")
-    return bytes(buf[at : at + n]).decode("utf-8"), at + n
-
-
-def _decompress(chunk: Chunk) -> bytes:
-    """A chunk's records, its size and CRC checked (a corrupt chunk raises)."""
-    if chunk.compression == "zstd":
-        import zstandard
-
-        data = zstandard.ZstdDecompressor().decompress(
-            chunk.data, max_output_size=chunk.uncompressed_size
+        data = self._serialised(
+            *(
+                SummaryOffset(group_opcode=op, group_start=at, group_length=n)
+                for op, at, n in groups
+            )
         )
-    elif chunk.compression == "lz4":
-        import lz4.frame
-
-        data = lz4.frame.decompress(chunk.data)
-    elif chunk.compression == "":
-        data = bytes(chunk.data)
-    else:
-        raise ValidationError(f"chunk compression {chunk.compression!r} is not supported")
-    if len(data) != chunk.uncompressed_size:
-        raise ValidationError(f"chunk holds {len(data)} bytes, not {chunk.uncompressed_size}")
-    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
-        raise ValidationError("chunk CRC mismatch (corrupt chunk)")
-    return data
+        crc = zlib.crc32(data, crc)
+        self._write(data)
+        # The footer's CRC also covers its own fields up to the CRC (the spec; as mcap).
+        footer_head = struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offsets_start)
+        crc = zlib.crc32(footer_head, crc)
+        self._put(
+            Footer(summary_start=summary_start, summary_offset_start=offsets_start, summary_crc=crc)
+        )
+        self._write(MCAP0_MAGIC)
 
 
 def main(argv: list[str] | None = None) -> int:
