@@ -1,10 +1,12 @@
 """The command plane of a real target over Zenoh: concrete keys only, one reply per
 queryable, every query finalised at once, encodings labelled (docs/wire.md).
 
-Each test starts ``python -m target`` (sim stage, virtual clock, ``LSCTL_SIM_FAULTS=1``
-so the sim-fault queryable is declared too) and talks to it from a plain Zenoh peer
-session in the pytest process (multicast scouting off). Replies are checked against
-the checked-in JSON schemas of docs/schemas/ (``jsonschema``).
+The tests talk to ``python -m target`` (sim stage, virtual clock, ``LSCTL_SIM_FAULTS=1``
+so the sim-fault queryable is declared too) from a plain Zenoh peer session in the
+pytest process (multicast scouting off): the wildcard probe, which compares the event
+list and runs with the target's start, on a target of its own; the others on one target
+of the module, put back to its start-up deployment, ACTIVE and idle, before each.
+Replies are checked against the checked-in JSON schemas of docs/schemas/ (``jsonschema``).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import jsonschema
 import pytest
 
 from common.wire import CMD_VERBS, ENCODING_BATCH, ENCODING_JSON, decode_json, encode_json
-from tests.target.conftest import example_docs
+from tests.target.conftest import example_docs, reset_target, target_pool
 
 STAGE = "t1"
 SCHEMAS = Path(__file__).resolve().parents[2] / "docs" / "schemas"
@@ -107,6 +109,26 @@ def sim_target(target_factory, monkeypatch):
     return target_factory(name=STAGE)
 
 
+@pytest.fixture(scope="module")
+def module_sim_target(tmp_path_factory):
+    """One target (as ``sim_target``) for the tests that read no event list or run from
+    its start; ``shared_sim_target`` resets it before each."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("LSCTL_SIM_FAULTS", "1")
+        with target_pool(tmp_path_factory.mktemp("cmd")) as factory:
+            tp, client = factory(name=STAGE)
+            yield tp, client, client.status()["active"]
+
+
+@pytest.fixture
+def shared_sim_target(module_sim_target):
+    """The module's target, idle, ACTIVE and back at its start-up deployment."""
+    tp, client, startup_active = module_sim_target
+    reset_target(client, startup_active)
+    yield tp, client
+    client.close()
+
+
 def _snapshot(client) -> dict:
     st = client.status()
     return {
@@ -169,8 +191,8 @@ def test_wildcard_probe_runs_nothing_and_gets_one_error_per_queryable(sim_target
     assert _snapshot(client) == before  # no estop, reset, deploy, move, fault or ack
 
 
-def test_unknown_verbs_get_one_error_reply_on_their_own_key(sim_target):
-    _tp, client = sim_target
+def test_unknown_verbs_get_one_error_reply_on_their_own_key(shared_sim_target):
+    _tp, client = shared_sim_target
     for key in (
         f"lsctl/{STAGE}/cmd/no-such-verb",
         f"lsctl/{STAGE}/cmd/status/extra",
@@ -197,11 +219,11 @@ def _command(session, verb: str, payload) -> tuple[dict, float, float]:
     return decode_json(raw), total_s, tail_s
 
 
-def test_every_verb_and_every_refusal_is_finalised_at_once(sim_target):
+def test_every_verb_and_every_refusal_is_finalised_at_once(shared_sim_target):
     """Refusals (each verb's) and successes: one reply, the query's end within 50 ms of
     it, the whole query under 0.5 s with a caller timeout of 10 s (before issue 16 a
     refused reset took the full timeout)."""
-    _tp, client = sim_target
+    _tp, client = shared_sim_target
     s = client.session
     run_docs = example_docs("pickplace.yaml")
     steps = [
@@ -251,8 +273,8 @@ def test_every_verb_and_every_refusal_is_finalised_at_once(sim_target):
     assert total_s < COMPLETE_S and tail_s < FINALISE_S
 
 
-def test_replies_and_publications_are_labelled_and_match_their_schemas(sim_target):
-    _tp, client = sim_target
+def test_replies_and_publications_are_labelled_and_match_their_schemas(shared_sim_target):
+    _tp, client = shared_sim_target
     s = client.session
     got: dict[str, list] = {"status": [], "telemetry": []}
     subs = [
