@@ -2,8 +2,9 @@
 
 A real ``python -m target`` on its real-time clock, started with
 ``LSCTL_SIM_FAULTS=1`` so it serves ``lsctl/<id>/sim/fault`` (``common.wire.
-sim_fault_key``; the sim driver's ``inject_fault`` run between two ticks). During
-a move:
+sim_fault_key``; the sim driver's ``inject_fault`` run between two ticks), one for the
+module: before each test the sensor is mended, the fault reset, the start-up files
+redeployed and the stage moved back to where it started. During a move:
 
 - ``nan`` (encoder reads NaN) trips ``sensor_nan``; ``encoder-glitch`` of 2000
   counts (a 2 mm jump in one 1 ms tick: 2 m/s measured, above the encoder card's
@@ -31,7 +32,7 @@ import numpy as np
 import pytest
 
 from common.wire import FLAG_BITS, decode_json, encode_json, sim_fault_key
-from tests.target.conftest import fetch_run, read_run
+from tests.target.conftest import fetch_run, read_run, reset_target, target_pool
 
 pytestmark = pytest.mark.slow
 
@@ -48,10 +49,26 @@ def inject(client, kind: str, counts: int = 1000) -> dict:
     return reply["result"]
 
 
+@pytest.fixture(scope="module")
+def module_sim_target(tmp_path_factory):
+    """One real-time target with the sim-fault queryable for the module's tests."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("LSCTL_SIM_FAULTS", "1")
+        with target_pool(tmp_path_factory.mktemp("sensor")) as factory:
+            tp, client = factory(virtual=False)
+            st = client.status()
+            yield tp, client, st["active"], st["hold_m"]
+
+
 @pytest.fixture
-def sim_target(target_factory, monkeypatch):
-    monkeypatch.setenv("LSCTL_SIM_FAULTS", "1")
-    return target_factory(virtual=False)
+def sim_target(module_sim_target):
+    """The module's target as a new one would be: sensors mended, ACTIVE, idle, the
+    start-up deployment, the stage back at its start-up position."""
+    tp, client, startup_active, home_m = module_sim_target
+    inject(client, "clear")
+    reset_target(client, startup_active, home_m=home_m)
+    yield tp, client
+    client.close()
 
 
 def _move_then_inject(client, kind: str, counts: int, move_id: str) -> tuple[dict, float]:

@@ -269,9 +269,11 @@ def module_target(tmp_path_factory) -> Iterator:
         yield tp, client, client.status()["active"]
 
 
-def reset_target(client: TargetClient, startup_active: dict) -> None:
+def reset_target(client: TargetClient, startup_active: dict, home_m: float | None = None) -> None:
     """Stop a move, clear a fault and redeploy the start-up files (seed PD, default
-    limits, no shaper); fail unless the target reports that deployment again."""
+    limits, no shaper); fail unless the target reports that deployment again. With
+    ``home_m`` [m], then move the stage there (1 m/s, no dwell), so a test's move starts
+    where it would on a new target."""
     from target.deployment import DEFAULT_CONTROLLER, DEFAULT_LIMITS
 
     st = client.status()
@@ -290,6 +292,11 @@ def reset_target(client: TargetClient, startup_active: dict) -> None:
     )
     st = client.status()
     assert st["state"] == "ACTIVE" and st["active"] == startup_active, st
+    if home_m is not None and st["hold_m"] != home_m:
+        move_id = f"home{time.monotonic_ns()}"
+        client.call("move", {"move_id": move_id, "position_m": home_m, "dwell_s": 0.0})
+        assert client.wait_move(move_id)["state"] == "done"
+        assert client.status()["hold_m"] == home_m
 
 
 @pytest.fixture
