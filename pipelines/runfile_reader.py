@@ -1,12 +1,31 @@
 """Fast reading of lsctl MCAP run files: summary, metadata and the ``/batch`` samples.
 
-The MCAP reader of the ``mcap`` package parses every record in Python, which for
-a one-hour run (~8,500 chunk indexes, 72,000 batch messages) costs seconds. This
-module reads the same records (MCAP spec, mcap.dev/spec) with ``struct`` over
-whole buffers: the footer, the summary section (schemas, channels, chunk indexes,
-metadata indexes), the metadata records, and only the chunks that hold ``/batch``
-or ``/events``. Any malformed input raises :class:`common.errors.ValidationError`
-(or a ``struct`` / ``zstd`` error, which the loader wraps).
+The footer, the summary section (schemas, channels, chunk indexes, metadata
+indexes), the metadata records, and only the chunks that hold ``/batch`` or
+``/events`` are read (MCAP spec, mcap.dev/spec). Any malformed input raises
+:class:`common.errors.ValidationError` (or a ``struct`` / ``zstd`` / ``mcap``
+error, which the loader wraps).
+
+What the ``mcap`` package does here, and what is ours (CPU-time medians of a
+20-minute 1 kHz run, 131 MB, 1.2 M samples, 2,825 chunks, on this machine):
+schemas, channels, metadata indexes, metadata and chunk records are read by
+``mcap.records`` (``Schema.read`` ... ``Chunk.read``), at 0.8-0.9x the time of
+the former struct code. Three things stay ours:
+
+- The chunk indexes (thousands in a long run) are unpacked in place, only the
+  fields used: ``McapReader.get_summary``, which builds every record through a
+  stream, takes 2.2x as long (7.4 against 16.2 ms).
+- The walk over a decompressed chunk's records, which picks out ``/batch`` and
+  ``/events`` by channel id without building the others: ``iter_messages``
+  builds a ``Message`` for each record, the per-tick ``/samples`` ones too, and
+  takes 1.4x as long (CPU 402 against 569 ms; wall 0.92 against 1.29 s). The
+  threshold for keeping hand code was 1.5x, but this is the whole of a run's load,
+  whose target (bench mcap_load, one hour in <= 2 s) and benchmark results are
+  to stay as they are.
+- Decompression and the CRC check, the same zstandard/lz4/crc32 calls as
+  ``stream_reader.get_chunk_data_stream``, written out: that function returns a
+  stream whose bytes cost one more copy to take back out (1.25x the CPU time of a
+  load).
 """
 
 from __future__ import annotations
@@ -16,9 +35,16 @@ import os
 import struct
 import zlib
 from dataclasses import dataclass, field
+from io import BytesIO
 
 import numpy as np
 import pandas as pd
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Metadata, MetadataIndex, Schema
+from mcap.writer import MCAP0_MAGIC
 
 from common import runformat as rf
 from common.errors import ValidationError
@@ -26,19 +52,18 @@ from common.wire import BATCH_MAGIC, SAMPLE_DTYPE, SAMPLE_FIELDS, WIRE_VERSION
 
 __all__ = ["Summary", "read_batches", "read_metadata", "read_summary"]
 
-_MAGIC = b"\x89MCAP0\r\n"
+_MAGIC = MCAP0_MAGIC
 _RECORD = struct.Struct("<BQ")
 _FOOTER = struct.Struct("<QQI")  # summary start, summary offset start, summary crc
-_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, len(compression)
 _CHUNK_INDEX_HEAD = struct.Struct("<QQQQI")  # start, end, offset, length, len(offsets map)
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
-_U64 = struct.Struct("<Q")
 _MESSAGE_HEAD = 2 + 4 + 8 + 8  # channel id, sequence, log time, publish time
 _GROUP = 16  # chunks read and decompressed per pool task (~1.3 MB of /batch samples)
-_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL = 0x02, 0x03, 0x04
-_OP_MESSAGE, _OP_CHUNK, _OP_CHUNK_INDEX = 0x05, 0x06, 0x08
-_OP_METADATA, _OP_METADATA_INDEX = 0x0C, 0x0D
+# mcap's opcodes, as plain ints for the per-record loops
+_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL = int(Opcode.FOOTER), int(Opcode.SCHEMA), int(Opcode.CHANNEL)
+_OP_MESSAGE, _OP_CHUNK_INDEX = int(Opcode.MESSAGE), int(Opcode.CHUNK_INDEX)
+_OP_METADATA, _OP_METADATA_INDEX = int(Opcode.METADATA), int(Opcode.METADATA_INDEX)
 _BATCH_HEADER = struct.Struct("<4sHI")  # as common.wire.encode_batch
 
 
@@ -111,28 +136,26 @@ def read_summary(f) -> Summary:
             raise ValidationError("summary record runs past the footer")
         pos += length
         if opcode == _OP_SCHEMA:
-            (sid,) = _U16.unpack_from(body, 0)
-            name, at = _string(body, 2)
-            encoding, at = _string(body, at)
-            blob, _ = _bytes(body, at)
-            out.schemas[sid] = SchemaRef(sid, name, encoding, blob)
+            schema = Schema.read(_stream(body))
+            out.schemas[schema.id] = SchemaRef(
+                schema.id, schema.name, schema.encoding, bytes(schema.data)
+            )
         elif opcode == _OP_CHANNEL:
-            cid, sid = struct.unpack_from("<HH", body, 0)
-            topic, at = _string(body, 4)
-            encoding, _ = _string(body, at)
-            out.channels[cid] = ChannelRef(cid, sid, topic, encoding)
+            ch = Channel.read(_stream(body))
+            out.channels[ch.id] = ChannelRef(ch.id, ch.schema_id, ch.topic, ch.message_encoding)
         elif opcode == _OP_CHUNK_INDEX:
+            # Thousands of these in a long run: the fields used, unpacked in place
+            # (ChunkIndex.read builds each field through a stream; module docstring).
             t0, _t1, offset, chunk_len, map_len = _CHUNK_INDEX_HEAD.unpack_from(body, 0)
             at = _CHUNK_INDEX_HEAD.size
             offsets = {cid: off for cid, off in struct.iter_unpack("<HQ", body[at : at + map_len])}
             at += map_len + 8  # message index length
-            _compression, at = _string(body, at)
-            _compressed, uncompressed = struct.unpack_from("<QQ", body, at)
+            (compression_len,) = _U32.unpack_from(body, at)
+            _compressed, uncompressed = struct.unpack_from("<QQ", body, at + 4 + compression_len)
             out.chunk_indexes.append(ChunkRef(offset, chunk_len, t0, offsets, uncompressed))
         elif opcode == _OP_METADATA_INDEX:
-            offset, rec_len = struct.unpack_from("<QQ", body, 0)
-            name, _ = _string(body, 16)
-            out.metadata_indexes.append((offset, rec_len, name))
+            index = MetadataIndex.read(_stream(body))
+            out.metadata_indexes.append((index.offset, index.length, index.name))
     return out
 
 
@@ -144,30 +167,14 @@ def read_metadata(f, summary: Summary) -> dict[str, dict[str, str]]:
         raw = memoryview(os.pread(fd, length, offset))
         if len(raw) != length or raw[0] != _OP_METADATA:
             raise ValidationError(f"no metadata record {name!r} at byte {offset}")
-        body = raw[_RECORD.size :]
-        record_name, at = _string(body, 0)
-        (map_len,) = _U32.unpack_from(body, at)
-        at += _U32.size
-        stop = at + map_len
-        values: dict[str, str] = {}
-        while at < stop:
-            key, at = _string(body, at)
-            values[key], at = _string(body, at)
-        out[record_name] = values
+        record = Metadata.read(_stream(raw[_RECORD.size :]))
+        out[record.name] = dict(record.metadata)
     return out
 
 
-def _bytes(buf: memoryview, at: int) -> tuple[bytes, int]:
-    (n,) = _U32.unpack_from(buf, at)
-    at += _U32.size
-    if at + n > len(buf):
-        raise ValidationError("string runs past its record")
-    return bytes(buf[at : at + n]), at + n
-
-
-def _string(buf: memoryview, at: int) -> tuple[str, int]:
-    raw, at = _bytes(buf, at)
-    return raw.decode("utf-8"), at
+def _stream(body: memoryview) -> ReadDataStream:
+    """A record's body as mcap's readers take it."""
+    return ReadDataStream(BytesIO(body))
 
 
 def read_batches(f, summary: Summary) -> tuple[pd.DataFrame, list[dict]]:
@@ -265,30 +272,32 @@ def _read_group(fd: int, group) -> list[memoryview]:
 
 
 def _decompress(item: tuple[int, bytes]) -> memoryview:
-    """The decompressed records of one chunk record, its size and CRC checked."""
-    offset, raw = item
-    opcode, _length = _RECORD.unpack_from(raw, 0)
-    if opcode != _OP_CHUNK:
-        raise ValidationError(f"no chunk record at byte {offset}")
-    _t0, _t1, size, crc, name_len = _CHUNK_HEAD.unpack_from(raw, _RECORD.size)
-    pos = _RECORD.size + _CHUNK_HEAD.size
-    compression = raw[pos : pos + name_len].decode()
-    pos += name_len
-    (records_len,) = _U64.unpack_from(raw, pos)
-    pos += _U64.size
-    body = memoryview(raw)[pos : pos + records_len]
-    if compression == "zstd":
-        import zstandard
+    """The decompressed records of one chunk record, its size and CRC checked.
 
+    The chunk record is parsed by ``mcap.records.Chunk.read``; decompression and the
+    CRC check are ``get_chunk_data_stream``'s, written out (module docstring). zstd
+    and crc32 release the GIL, so the pool's two threads decompress side by side.
+    """
+    offset, raw = item
+    opcode, length = _RECORD.unpack_from(raw, 0)
+    if opcode != Opcode.CHUNK or _RECORD.size + length > len(raw):
+        raise ValidationError(f"no chunk record at byte {offset}")
+    try:
+        chunk = Chunk.read(ReadDataStream(BytesIO(memoryview(raw)[_RECORD.size :])))
+    except EndOfFile as err:
+        raise ValidationError(f"chunk record at byte {offset} is cut short") from err
+    size, body = chunk.uncompressed_size, chunk.data
+    if chunk.compression == "zstd":
         data = zstandard.ZstdDecompressor().decompress(body, max_output_size=size)
-    elif compression == "lz4":
+    elif chunk.compression == "lz4":
         import lz4.frame
 
         data = lz4.frame.decompress(body)
-    elif compression == "":
-        data = bytes(body)
+    elif chunk.compression == "":
+        data = body
     else:
-        raise ValidationError(f"chunk compression {compression!r} is not supported")
+        raise ValidationError(f"chunk compression {chunk.compression!r} is not supported")
+    crc = chunk.uncompressed_crc
     if len(data) != size or (crc != 0 and zlib.crc32(data) != crc):
         raise ValidationError(f"chunk at byte {offset} fails its CRC / size check (corrupt)")
     return memoryview(data)
