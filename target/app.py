@@ -122,6 +122,9 @@ def run(cfg: TargetConfig, stop: threading.Event | None = None) -> int:
     int
         Process exit code: 0 after a clean shutdown.
     """
+    stop = stop or threading.Event()
+    if cfg.loop_process:
+        return _run_split(cfg, stop)
     from target.clock import RealTimeClock, VirtualClock, apply_rt_policy, freeze_gc
     from target.deployment import default_active
     from target.drivers import get_driver
@@ -129,9 +132,6 @@ def run(cfg: TargetConfig, stop: threading.Event | None = None) -> int:
     from target.sdnotify import Watchdog, notify
     from target.service import TargetService
 
-    stop = stop or threading.Event()
-    if cfg.loop_process:
-        return _run_split(cfg, stop)
     plant = _load_plant(cfg.plant)
     kwargs = dict(cfg.driver_options)
     if cfg.driver == "sim" and plant is not None:
@@ -198,22 +198,45 @@ def _run_split(cfg: TargetConfig, stop: threading.Event) -> int:
     service), else starts one. SIGINT/SIGTERM end both; if this process is killed,
     the loop process holds the stage (and stops a move after ``host_lost_s``).
     """
-    from target.clock import apply_rt_policy, freeze_gc
-    from target.sdnotify import Watchdog, notify
-    from target.service import TargetService
     from target.shm_client import LoopClient
+
+    serving = False
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop.set()
+        if not serving:  # still starting: unwind, and end the loop process started
+            raise SystemExit(128 + signum)
+
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, on_signal)
+    # The loop process starts first (imports, opens the driver, closes the loop) while
+    # this process imports the rest of what it needs (Zenoh, the service, the models
+    # its mirror of the deployment is validated with), the recorder waits for a killed
+    # service's recorder to close its run and this process recovers what was left:
+    # start-up is CPU-bound, and on a loaded machine two processes doing it at once get
+    # twice the CPU time one gets.
+    launched = LoopClient.launch(cfg)
+    try:
+        import common.models  # noqa: F401 - used by LoopClient's _rebuild_active: now
+        from target.clock import apply_rt_policy, freeze_gc
+        from target.sdnotify import Watchdog, notify
+        from target.service import TargetService
+    except BaseException:
+        _end_unattached(launched)
+        raise
 
     run_dir = Path(cfg.data_dir) / "runs"
     run_dir.mkdir(parents=True, exist_ok=True)
     fsync = cfg.record_fsync if cfg.record_fsync is not None else not cfg.virtual_clock
-    # The loop process starts (imports, opens the driver) while the recorder waits for a
-    # killed service's recorder to close its run and this process recovers what was left.
-    launched = LoopClient.launch(cfg)
-    recorder, index, recovered = _recording(run_dir, fsync, cfg.recorder_process, cfg.virtual_clock)
+    recorder = None
     loop = None
     service = None
     watchdog = None
     try:
+        recorder, index, recovered = _recording(
+            run_dir, fsync, cfg.recorder_process, cfg.virtual_clock
+        )
         loop = LoopClient.connect(launched)
         info = {"recovered_runs": recovered, "driver": cfg.driver, "rt": loop.snap.get("rt")}
         service = TargetService(loop, cfg, recorder, index, info)
@@ -228,9 +251,7 @@ def _run_split(cfg: TargetConfig, stop: threading.Event) -> int:
             service.info["service_rt"] = apply_rt_policy(
                 cfg.rt_helper_priority, None, cfg.rt_helper_priority
             )
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: stop.set())
+        serving = True
         freeze_gc()
         ready = {
             "stage_id": cfg.stage_id,
@@ -248,6 +269,8 @@ def _run_split(cfg: TargetConfig, stop: threading.Event) -> int:
             watchdog.stop()
         if loop is not None:
             loop.shutdown()
+        else:
+            _end_unattached(launched)
         if service is not None:
             service.close()
         if recorder is not None:
@@ -255,6 +278,14 @@ def _run_split(cfg: TargetConfig, stop: threading.Event) -> int:
         if loop is not None:
             loop.close()
     return 0
+
+
+def _end_unattached(launched: tuple) -> None:
+    """A loop process this service started and never attached to must not linger."""
+    proc = launched[3]
+    if proc is not None and proc.poll() is None:
+        proc.kill()
+        proc.wait()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -324,9 +324,15 @@ class LoopClient:
         """Nothing: the loop process closed the loop."""
 
     def run(self, stop: Any) -> None:
-        """Wait for ``stop`` (the main thread of the service process)."""
-        while not stop.wait(0.1):
-            pass
+        """Wait for ``stop`` (the main thread of the service process).
+
+        Polled with ``is_set`` and a sleep, not ``stop.wait``: the SIGINT/SIGTERM handler
+        sets ``stop`` on this same thread, and a signal arriving while ``wait`` holds the
+        event's lock (re-acquiring it after a timeout) deadlocked the handler's ``set``
+        on it: the service never exited.
+        """
+        while not stop.is_set():
+            time.sleep(0.05)
 
     # ------------------------------------------------------------------ commands
 
