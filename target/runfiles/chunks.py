@@ -1,13 +1,22 @@
 """Many MCAP messages of one channel added to an open ``mcap.writer.Writer`` at once.
 
-``Writer.add_message`` builds each Message record field by field in Python
-(~20 us a message on this machine); a run's ``/samples`` channel adds 1000 of
-them per simulated second. :func:`add_messages` builds the records of a whole
-batch with numpy (MCAP record: opcode u8, length u64; Message: channel_id u16,
-sequence u32, log_time u64, publish_time u64, data) and appends them to the
-writer's chunk in one write, updating the chunk's message index and the file's
-statistics exactly as ``add_message`` does, so the file written is byte for
-byte the one the per-message path writes (tested).
+``Writer.add_message`` builds each Message record field by field in Python; a
+run's ``/samples`` channel adds 1000 of them per simulated second.
+:func:`add_messages` builds the records of a whole batch with numpy (MCAP record:
+opcode u8, length u64; Message: channel_id u16, sequence u32, log_time u64,
+publish_time u64, data) and appends them to the writer's chunk in one write,
+updating the chunk's message index and the file's statistics exactly as
+``add_message`` does, so the file written is byte for byte the one the
+per-message path writes (tested).
+
+Why this stays by hand: the ``mcap`` package has no call that adds many messages
+at once. Adding a recorder's batches of 50 ``/samples`` messages one
+``add_message`` at a time (:func:`add_messages_each`, the same payloads) took
+1.9x the CPU time of :func:`add_messages` (66 against 34 ms for 10,000 messages
+into a zstd writer, medians of 7, interleaved) and 2.1-3.6x the wall time on
+this machine. Everything else is the package's: the writer, its chunks,
+compression, summary and footer, the opcodes, and the message index records'
+framing (``RecordBuilder``).
 
 The writer's chunk state is private to ``mcap`` (checked for ``mcap`` 1.x); if
 it is not found, :func:`add_messages` falls back to ``add_message`` per message.
@@ -15,7 +24,6 @@ it is not found, :func:`add_messages` falls back to ``add_message`` per message.
 
 from __future__ import annotations
 
-import struct
 from collections.abc import Sequence
 
 import numpy as np
@@ -192,12 +200,12 @@ class _PackedMessageIndex(MessageIndex):
         if len(parts) > 1:
             entries = entries[np.argsort(entries[:, 1], kind="stable")]
         body = entries.astype("<u8").tobytes()
-        stream.write(
-            struct.pack(
-                "<BQHI", int(Opcode.MESSAGE_INDEX), 2 + 4 + len(body), self.channel_id, len(body)
-            )
-        )
+        # MessageIndex.write's framing, with the entries written in one piece
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write2(self.channel_id)
+        stream.write4(len(body))
         stream.write(body)
+        stream.finish_record()
 
 
 def _note_messages(builder, stats, channel_id: int, times: np.ndarray, offsets: np.ndarray) -> None:
