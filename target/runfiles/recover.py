@@ -21,7 +21,10 @@ compressed: recovering through it (every message re-added and recompressed)
 costs 3.4x. Also ours: the loop over the message records of a decompressed
 chunk, which unpacks each header in place; reading them with ``Message.read``
 (an object and a payload copy each, as ``breakup_chunk`` does) costs 2.4x on
-that loop and 1.6x on the whole recovery.
+that loop and 1.6x on the whole recovery. And ours: the walk over the top-level
+record headers that finds the prefix of whole records (a few per chunk, so its
+cost does not show): ``StreamReader`` stops with ``EndOfFile`` only when a read
+returns nothing, so a record cut short by a crash would reach its parser.
 
 Usage::
 
