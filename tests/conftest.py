@@ -12,7 +12,8 @@ reproduced alone.
 
 On an xdist worker every test gets an ``xdist_group``: a test is grouped with its
 module, so a module-scoped fixture (a target + host stack, a recorded run, a dask
-cluster) is built once, on one worker.
+cluster) is built once, on one worker; the modules that share the session-scoped
+stack of tests/host/conftest.py form one group (``SESSION_STACK``) for the same reason.
 
 The serial pass re-runs a failed real-time test up to twice (pytest-rerunfailures): this VM
 skips ticks now and then whatever the target does (the floor in docs/target.md), and a
@@ -65,9 +66,23 @@ SLOW_FIRST = (
 )
 
 
+#: Modules of the parallel pass that use tests/host/conftest.py's session-scoped ``stack``
+#: (a real-time target and a host): one group, so one worker starts it, not each worker
+#: (a start is four Python processes; the idle real-time loop spins ~20 % of a core).
+SESSION_STACK = (
+    "tests/host/test_api_errors.py",
+    "tests/host/test_console_api.py",
+    "tests/host/test_design_api.py",
+    "tests/host/test_live_page.py",
+    "tests/host/test_ops_cmd.py",
+)
+
+
 def _group(nodeid: str) -> str:
     if nodeid.startswith(REALTIME):
         return "realtime"
+    if nodeid.startswith(SESSION_STACK):
+        return "session-stack"
     return nodeid.split("::", 1)[0]
 
 
