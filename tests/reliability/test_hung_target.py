@@ -2,19 +2,23 @@
 test_hung_target_goes_offline_within_two_seconds (idle target: offline ≤ 2 s, back
 after SIGCONT) with what the issue also asks: moves to the hung target are refused,
 calls to it do not hang the host, and a target hung *during* a move (the process,
-loop and simulated stage all frozen) comes back and finishes or holds the move.
+loop and simulated stage all frozen) comes back and finishes or holds the move. Both
+tests run on one real-time target + host of the module, online, idle and ACTIVE before
+each (a SIGSTOP ends with a SIGCONT; no process is killed).
 """
 
 from __future__ import annotations
 
 import signal
 import time
+from collections.abc import Iterator
 
 import httpx
 import pytest
 
 from host.http_client import HostClient
-from tests.host.conftest import TOKEN
+from host.stack import LocalStack
+from tests.host.conftest import TOKEN, kill_stack, start_stack
 from tests.reliability.conftest import SLOW_MOVE, move_ended, run_entry, wait_for
 
 pytestmark = pytest.mark.slow
@@ -24,6 +28,27 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 def _online(c: HostClient) -> bool:
     return c.targets()[0]["online"]
+
+
+@pytest.fixture(scope="module")
+def module_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LocalStack]:
+    """One real-time target + host for the module (neither test kills a process)."""
+    s = start_stack(tmp_path_factory.mktemp("hung"))
+    yield s
+    kill_stack(s)
+
+
+@pytest.fixture
+def rstack(module_stack: LocalStack) -> LocalStack:
+    """The module's stack as a new one: online, no move, ACTIVE (a move the test
+    before failed may have left the host watchdog's fault)."""
+    with HostClient(module_stack.base_url, TOKEN) as c:
+        wait_for(lambda: _online(c), 30.0, 0.1)
+        wait_for(lambda: c.status().get("move") is None, 30.0, 0.1)
+        if c.status()["state"] == "FAULT":
+            c.reset()
+        assert c.status()["state"] == "ACTIVE"
+    return module_stack
 
 
 def test_hung_target_is_refused_moves_and_does_not_hang_the_host(rstack):
