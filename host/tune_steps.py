@@ -546,12 +546,15 @@ def identify(
     if truth:
         out["truth"] = truth
     s.say("  " + ", ".join(_param_text(k, v, truth.get(k)) for k, v in params.items()))
-    at_bounds = (out.get("fit") or {}).get("at_bounds") or []
+    fit = out.get("fit") or {}
+    at_bounds = fit.get("at_bounds") or []
+    blocking = _blocking_bounds(fit)
     if at_bounds:
-        s.say(f"  at a bound: {', '.join(map(str, at_bounds))}")
-    nrmse = (out.get("fit") or {}).get("nrmse")
+        absent = "" if blocking else " (a friction term the stage does not have: the fit is used)"
+        s.say(f"  at a bound: {', '.join(map(str, at_bounds))}{absent}")
+    nrmse = fit.get("nrmse")
     usable = (
-        not at_bounds
+        not blocking
         and nrmse is not None
         and nrmse < _FIT_NRMSE_MAX
         and all(k in params for k in ("m_b", "b_b", "k_t", "k_m"))
@@ -567,6 +570,26 @@ def identify(
         fitted = StageModel.from_flexible(params, source=f"the identified {model} model")
         guard.models = [*guard.models, fitted]
     return out
+
+
+#: flexible-nl terms a stage may not have at all: ending at their lower bound 0 is
+#: the term absent, not a failed fit (family stage 7: Coulomb 0.03 N, stiction
+#: 0.04 N in truth, both fitted at 0, k_t +0.3 %).
+_ABSENT_TERMS = ("coulomb_n", "stiction_n", "viscous_quadratic_n_s2_m2")
+
+
+def _blocking_bounds(fit: dict[str, Any]) -> list[str]:
+    """Parameters at a bound that make the fit not credible (fit's ``bounds_hit``):
+    every one but a friction term at its lower bound 0."""
+    hits = fit.get("bounds_hit")
+    if hits is None:  # a result without the map: every listed bound counts
+        return list(fit.get("at_bounds") or [])
+    bounds = fit.get("bounds") or {}
+    return [
+        name
+        for name, side in hits.items()
+        if not (name in _ABSENT_TERMS and side == "lower" and (bounds.get(name) or [None])[0] == 0)
+    ]
 
 
 def _mode_text(row: dict[str, Any]) -> str:

@@ -41,6 +41,7 @@ __all__ = [
     "load_table",
     "parse_fix",
     "parse_tip_masses",
+    "spring_decay",
 ]
 
 ModelName = Literal["flexible", "mass-damper", "flexible-nl"]
@@ -290,6 +291,31 @@ def _tip_mass(path: Path, meta: Mapping[str, str], given: Mapping[str, float] | 
     return kg
 
 
+def _regime_zeta(regime: Mapping | None) -> float | None:
+    """A decay regime's ζ: its damped-sinusoid fit's, else its decrement's."""
+    if not regime:
+        return None
+    fit = regime.get("fit") or {}
+    zeta = fit.get("zeta") if fit.get("zeta") is not None else regime.get("zeta")
+    return float(zeta) if zeta is not None else None
+
+
+def spring_decay(row: Mapping) -> bool:
+    """Whether a free response's chosen decay (a :func:`b_t_from_free_runs` row) can be
+    the spring's own, with the base held: a ``base_stopped`` regime damped less than the
+    base-moving one before it. Track friction holding the base takes the loop's share
+    of the damping away (the demo's stage: ζ 0.056 -> 0.005; family stages 3 and 10,
+    whose tips are damped ζ 0.033 on their own: 0.040 -> 0.033, 0.055 -> 0.033).
+    Without friction the base never stops: one regime, or a split where the base's
+    share of the one closed-loop mode fades, at the same damping (family stage 7,
+    Coulomb 0.03 N: 0.075 -> 0.080). A necessary condition, not a proof: a frictionless
+    split whose noise lowers ζ passes it."""
+    if row.get("regime") != "base_stopped":
+        return False
+    moving = row.get("base_moving_zeta")
+    return moving is None or float(row["zeta"]) < float(moving)
+
+
 def b_t_from_free_runs(
     paths: Sequence[str | Path], tip_mass_kg: Mapping[str, float] | None = None
 ) -> tuple[float, list[dict]]:
@@ -328,6 +354,7 @@ def b_t_from_free_runs(
                 field="free",
             )
         b_t = b_t_from_free_response(float(fd), float(zeta), m_t)
+        moving = next((r for r in regimes if r.get("name") == "base_moving"), None)
         rows.append(
             {
                 "run_id": path.stem,
@@ -336,6 +363,7 @@ def b_t_from_free_runs(
                 "damped_freq_hz": float(fd),
                 "zeta": float(zeta),
                 "b_t": b_t,
+                "base_moving_zeta": _regime_zeta(moving),
             }
         )
     if not rows:
@@ -452,9 +480,15 @@ def identify_runs(
     fix = dict(fix or {})
     sources: dict[str, str] = {}
     free_rows: list[dict] = []
+    held = True
     if free:
         b_t, free_rows = b_t_from_free_runs(free, tip_mass_kg)
-        if "b_t" not in fix:
+        # only a decay with the base held is the spring's own (spring_decay): on a
+        # stage without track friction the base never stops and the decay is the
+        # closed-loop mode's (family stage 7, Coulomb 0.03 N: b_t 8.5 and 17.5 N·s/m
+        # from its two plucks against the truth's 2.84), so b_t is then fitted
+        held = all(spring_decay(r) for r in free_rows)
+        if "b_t" not in fix and held:
             fix["b_t"] = b_t
             sources["b_t"] = "free response"
     runs, infos = [], []
@@ -475,10 +509,17 @@ def identify_runs(
         for i in infos
         if i["filled_ticks"]
     )
-    if free_rows:
+    if free_rows and held:
         result.notes.append(
             "b_t from the free responses' base-stopped decay: "
             + ", ".join(f"{r['run_id']} {r['b_t']:.4g} N·s/m" for r in free_rows)
+        )
+    elif free_rows:
+        result.notes.append(
+            "b_t fitted from the ramps: the base did not stop in free response(s) "
+            + ", ".join(r["run_id"] for r in free_rows if not spring_decay(r))
+            + " (its decay is the closed-loop mode's, damped as much as while the base "
+            "moved, not the spring's)"
         )
     sources_ctrl = sorted({i["controller_source"] for i in infos})
     return result, {

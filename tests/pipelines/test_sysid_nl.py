@@ -27,7 +27,7 @@ from common.errors import ValidationError
 from common.lab_defaults import SEED_PD_DEN, SEED_PD_NUM, VERIFY_LOADS_KG
 from pipelines.sysid.linear import identify_flexible
 from pipelines.sysid.nonlinear import NL_KEYS
-from pipelines.sysid.runs import identify_runs, parse_tip_masses
+from pipelines.sysid.runs import identify_runs, parse_tip_masses, spring_decay
 from target.sim_plant import default_plant
 from tests.pipelines._sysid_runs import (
     feasible_ramp,
@@ -122,6 +122,7 @@ def test_free_responses_give_b_t_and_say_so(stage_runs):
     assert d["fit"]["sources"]["b_t"] == "free response"
     assert d["fit"]["sources"]["k_t"] == "ramps"
     assert [r["regime"] for r in info["free"]] == ["base_stopped", "base_stopped"]
+    assert all(spring_decay(r) for r in info["free"])  # ζ ~10 x below the base-moving one
     # b_t = 2 ζ ω_n m_t of the base-stopped decay: the spring's own damping, 0.83 N·s/m
     assert d["params"]["b_t"] == pytest.approx(true["b_t"], rel=0.05)
     for k, tol in TOL.items():
@@ -394,3 +395,43 @@ def test_rest_sysid_on_a_run_the_host_stored(tmp_path):
         assert httpx.post(f"{stack.base_url}/sysid", json=body, timeout=60.0).status_code == 401
     finally:
         stack.stop()
+
+
+def test_a_free_response_whose_base_never_stops_does_not_fix_b_t(tmp_path):
+    """Regression: family stage 7 (host.stage_family.draw_stage(7)) has almost no track
+    friction (Coulomb 0.03 N), so a free response's base never stops: its decay has one
+    regime, the closed-loop mode's, and b_t = 2 ζ ω_n m_t from it is the loop's damping,
+    not the spring's (tune's plucks gave 8.5 and 17.5 N·s/m against the truth's 2.84).
+    b_t is then fitted from the ramps, and the note says why. The other parameters are
+    held at the truth so that only b_t (and each run's initial tip state) is fitted:
+    the plucks' values are 3-6 x the truth, so 25 % separates the two sources clearly
+    (tune's full fit on this stage: b_t +1.4 %)."""
+    from host.stage_family import draw_stage
+
+    stage = draw_stage(7)
+    plant = stage.plant_file()
+    true = truth(plant)
+    assert true["coulomb_n"] < 0.1
+    ends = [(0.2, 1.2), (1.2, 0.2), (0.2, 1.2)]
+    paths = [
+        record(tmp_path, f"tune-{i}", _tune_like_run(plant, m, a, b, 0.935), tip_mass_kg=m,
+               plant_file=plant)
+        for i, (m, (a, b)) in enumerate(zip(stage.verify_loads_kg, ends, strict=True))
+    ]  # fmt: skip
+    hold = '{"position_m": 0.2, "profile": "hold"}'
+    frees = [
+        record(tmp_path, f"pluck-{i}", free_response(plant, m, duration_s=8.0),
+               tip_mass_kg=m, plant_file=plant, move=hold)
+        for i, m in enumerate(stage.mode_loads_kg)
+    ]  # fmt: skip
+    held = {k: true[k] for k in ("m_b", "b_b", "k_t", "k_m", "viscous_quadratic_n_s2_m2",
+                                  "no_load_speed_m_s")}  # fmt: skip
+    res, info = identify_runs(paths, "flexible-nl", free=frees, fix=held)
+    # the lighter tip's decay splits where the base's share of the mode fades, at the
+    # same damping (ζ 0.075 -> 0.080); the heavier one's has one regime
+    assert [r["regime"] for r in info["free"]] == ["base_stopped", "single"]
+    assert not any(spring_decay(r) for r in info["free"])
+    assert all(r["b_t"] > 2.5 * true["b_t"] for r in info["free"])
+    assert res.fit["sources"]["b_t"] == "ramps"
+    assert any("the base did not stop" in note for note in res.notes)
+    assert abs(_rel(res.params["b_t"], true["b_t"])) < 0.25, (res.params["b_t"], true["b_t"])
