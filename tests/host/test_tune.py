@@ -302,3 +302,25 @@ def test_the_table_points_at_what_was_written(tmp_path, capsys):
     _print_table({**table, "elapsed_s": 6.1})
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert last == f"report: {tmp_path / 'index.html'}  (6.1 s)"
+
+
+def test_a_friction_term_at_zero_does_not_make_the_fit_unusable():
+    # family stage 7 has Coulomb 0.03 N in truth: the fit puts Coulomb and stiction at
+    # their lower bound 0, the term absent, not a fit that failed (host.tune_steps)
+    from host.tune_steps import _blocking_bounds
+
+    bounds = {"coulomb_n": [0.0, 100.0], "stiction_n": [0.0, 100.0], "b_b": [0.0, 2000.0],
+              "k_t": [7.2, 72000.0]}  # fmt: skip
+    hits = {"coulomb_n": "lower", "stiction_n": "lower"}
+    assert _blocking_bounds({"bounds_hit": hits, "bounds": bounds}) == []
+    # any other parameter at a bound, or a friction term at a bound above 0, still counts
+    hits = {**hits, "k_t": "upper", "b_b": "lower"}
+    assert _blocking_bounds({"bounds_hit": hits, "bounds": bounds}) == ["k_t", "b_b"]
+    raised = {**bounds, "coulomb_n": [1.0, 100.0]}
+    assert _blocking_bounds({"bounds_hit": {"coulomb_n": "lower"}, "bounds": raised}) == [
+        "coulomb_n"
+    ]
+    # a result without the map: every listed bound counts
+    assert _blocking_bounds({"at_bounds": ["m_b at its upper bound 406"]}) == [
+        "m_b at its upper bound 406"
+    ]
