@@ -251,6 +251,8 @@ class ProcLoop(Loop):
         self.orphan_ns = int(orphan_s * 1e9)
         self._born_ns = time.monotonic_ns()
         self._service_lost = False
+        self._watched_ns = self._born_ns  # the last look at the service's heartbeat
+        self._resumed_ns = 0  # when this process last came back from a stall of its own
         self.stop_requested = False
         #: The compiled batch of ordinary ticks (target.loop_fast.batch), or None.
         self.fast_batch: Any = None
@@ -353,6 +355,13 @@ class ProcLoop(Loop):
         """Stop a move whose service went quiet for ``host_lost_s``; then it faults host_lost."""
         hb = self._hdr[H_SERVICE_HB_NS]
         now = time.monotonic_ns()
+        if now - self._watched_ns > self.host_lost_ns // 2:
+            # This process itself did not run for a while (the whole target frozen:
+            # SIGSTOP, a paused VM): the service's heartbeat is as old, and it is not
+            # the service's fault; it gets host_lost_s from now to show it is there.
+            self._resumed_ns = now
+        self._watched_ns = now
+        hb = max(hb, self._resumed_ns) if hb else 0
         if now - (hb or self._born_ns) > self.orphan_ns:
             self.stop_requested = True  # nobody serves this stage any more: shut down
             return

@@ -181,6 +181,8 @@ class LoopClient:
         self.active: Any = None
         self.dead: str = ""  # why the loop process is taken as gone
         self._loop_lost_ns = int(loop_lost_s * 1e9)
+        self._watched_ns = time.monotonic_ns()  # the last look at the loop's heartbeat
+        self._resumed_ns = 0  # when this process last came back from a stall of its own
         self._ids = itertools.count(1)
         self._waiting: dict[int, list] = {}
         self._meta: dict[str, dict] = {}
@@ -479,8 +481,17 @@ class LoopClient:
         elif not _alive(self.pid):
             why = f"loop process {self.pid} is gone"
         if not why:
+            now = time.monotonic_ns()
+            if now - self._watched_ns > self._loop_lost_ns // 2:
+                # This process did not run for a while (the whole target frozen): the
+                # loop's heartbeat is as old; it gets loop_lost_s from now.
+                self._resumed_ns = now
+            self._watched_ns = now
             b = self.segment.status.read()
-            if b is not None and time.monotonic_ns() - b["heartbeat_ns"] > self._loop_lost_ns:
+            if (
+                b is not None
+                and now - max(b["heartbeat_ns"], self._resumed_ns) > self._loop_lost_ns
+            ):
                 why = f"loop process {self.pid} stopped ticking"
         if why:
             self._lose(why)

@@ -17,7 +17,7 @@ import signal
 import time
 from pathlib import Path
 
-__all__ = ["kill_loop_processes", "loop_processes"]
+__all__ = ["LAYOUT_ARGS", "kill_loop_processes", "loop_processes"]
 
 
 def loop_processes(data_dir: Path) -> dict[int, str]:
@@ -68,3 +68,8 @@ def _running(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
     except OSError:
         return False
+
+
+#: ``python -m target`` flags of the two layouts (tests whose expectations differ
+#: between them are parameterised by these).
+LAYOUT_ARGS = {"single": ["--no-loop-process"], "split": ["--loop-process"]}

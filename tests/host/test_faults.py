@@ -9,7 +9,8 @@ import httpx
 import pytest
 
 from host.http_client import HostClient
-from tests.host.conftest import EXAMPLES, SHORT_MOVE, TOKEN
+from tests._loop_procs import LAYOUT_ARGS
+from tests.host.conftest import EXAMPLES, SHORT_MOVE, TOKEN, kill_stack, start_stack
 
 pytestmark = pytest.mark.slow
 
@@ -28,7 +29,19 @@ def _wait(pred, timeout_s: float, poll_s: float = 0.02) -> float:
     return time.monotonic() - t0
 
 
-def test_target_killed_during_a_move_then_restarted(fresh_stack):
+@pytest.mark.parametrize("layout", ["single", "split"])
+def test_target_killed_during_a_move_then_restarted(tmp_path, layout):
+    """With ``--loop-process`` the loop process outlives the killed service: it holds
+    the stage and faults ``host_lost`` (docs/target.md), and the restarted service
+    attaches to it, so the stage is reset before the next move."""
+    fresh_stack = start_stack(tmp_path / "stack", target_args=LAYOUT_ARGS[layout])
+    try:
+        _killed_during_a_move_then_restarted(fresh_stack, layout)
+    finally:
+        kill_stack(fresh_stack)
+
+
+def _killed_during_a_move_then_restarted(fresh_stack, layout: str) -> None:
     with HostClient(fresh_stack.base_url, TOKEN) as c:
         start = c.status()["position_m"]
         # 0.5 m at 0.1 m/s: five seconds of motion, plenty to kill it in the middle.
@@ -57,6 +70,10 @@ def test_target_killed_during_a_move_then_restarted(fresh_stack):
         # The target recovers the run the kill truncated; the host pulls it once it is back.
         _wait(lambda: move["run_id"] in [r["run_id"] for r in c.runs_list()], 15.0, 0.2)
         assert c.get_move(move["id"])["run_stored"]
+        if layout == "split":
+            st = c.status()
+            assert st["state"] == "FAULT" and st["fault"]["code"] == "host_lost", st
+            c.reset()
         pos = c.status()["position_m"]
         done = c.move(pos + 0.1, **SHORT_MOVE)
         assert done["state"] == "done" and done["run_stored"], done

@@ -4,11 +4,14 @@ after SIGCONT) with what the issue also asks: moves to the hung target are refus
 calls to it do not hang the host, and a target hung *during* a move (the process,
 loop and simulated stage all frozen) comes back and finishes or holds the move. Both
 tests run on one real-time target + host of the module, online, idle and ACTIVE before
-each (a SIGSTOP ends with a SIGCONT; no process is killed).
+each (a SIGSTOP ends with a SIGCONT; no process is killed), once per target layout:
+with ``--loop-process`` the hung target is both of its processes, the service and the
+loop process, frozen and resumed together.
 """
 
 from __future__ import annotations
 
+import os
 import signal
 import time
 from collections.abc import Iterator
@@ -18,6 +21,7 @@ import pytest
 
 from host.http_client import HostClient
 from host.stack import LocalStack
+from tests._loop_procs import LAYOUT_ARGS
 from tests.host.conftest import TOKEN, kill_stack, start_stack
 from tests.reliability.conftest import SLOW_MOVE, move_ended, run_entry, wait_for
 
@@ -30,12 +34,23 @@ def _online(c: HostClient) -> bool:
     return c.targets()[0]["online"]
 
 
-@pytest.fixture(scope="module")
-def module_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LocalStack]:
-    """One real-time target + host for the module (neither test kills a process)."""
-    s = start_stack(tmp_path_factory.mktemp("hung"))
+@pytest.fixture(scope="module", params=["single", "split"])
+def module_stack(request, tmp_path_factory: pytest.TempPathFactory) -> Iterator[LocalStack]:
+    """One real-time target + host per layout (neither test kills a process)."""
+    s = start_stack(tmp_path_factory.mktemp("hung"), target_args=LAYOUT_ARGS[request.param])
     yield s
     kill_stack(s)
+
+
+def _target_pids(stack: LocalStack, status: dict) -> list[int]:
+    """The target's processes: the service, and its loop process if it has one."""
+    loop = status.get("loop_process") or {}
+    return [stack._procs["target"].pid] + ([loop["pid"]] if loop.get("pid") else [])
+
+
+def _signal_all(pids: list[int], sig: int) -> None:
+    for pid in pids:
+        os.kill(pid, sig)
 
 
 @pytest.fixture
@@ -82,7 +97,6 @@ def test_target_hung_during_a_move_resumes_without_a_burst(rstack):
     and the host pulls it when the target is back online."""
     from tests.reliability.conftest import close_observer, observe
 
-    proc = rstack._procs["target"]
     obs = observe(rstack)
     try:
         with HostClient(rstack.base_url, TOKEN) as c:
@@ -90,10 +104,14 @@ def test_target_hung_during_a_move_resumes_without_a_burst(rstack):
             mv = c.start_move(start + 0.5, **SLOW_MOVE)
             wait_for(lambda: obs.status().get("move") is not None, 5.0)
             time.sleep(0.5)
-            before = obs.status()["timing"]
-            proc.send_signal(signal.SIGSTOP)
-            time.sleep(3.0)
-            proc.send_signal(signal.SIGCONT)
+            st = obs.status()
+            before = st["timing"]
+            pids = _target_pids(rstack, st)
+            try:
+                _signal_all(pids, signal.SIGSTOP)
+                time.sleep(3.0)
+            finally:
+                _signal_all(pids, signal.SIGCONT)
             time.sleep(0.3)
             after = obs.status()["timing"]
             # The missed ticks are skipped and counted as overruns, not replayed: a

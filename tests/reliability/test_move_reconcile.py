@@ -5,7 +5,10 @@ tell a cut from a crash), with ``outcome_pending``. When the target is back, the
 move takes the target's outcome: ``done`` with its run's metrics after a network
 cut (``test_process_faults.py::test_network_cut_for_five_seconds_during_a_move``),
 also when the host itself was restarted meanwhile (the pending record is on disk);
-``failed`` for good when the target was killed and restarted (it has no record).
+``failed`` for good when a single-process target was killed and restarted (it has no
+record); with the loop in a process of its own (``--loop-process``) the loop held the
+stage, stopped the move after ``host_lost_s`` without its service (``aborted``, FAULT
+``host_lost``), and the restarted service attached to it has that record.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import pytest
 
 from common.schemas import LimitsFile, WatchdogParams
 from host.http_client import HostClient
+from tests._loop_procs import LAYOUT_ARGS
 from tests._relay import Relay
 from tests.host.conftest import TOKEN, kill_stack, start_stack
 from tests.reliability.conftest import SLOW_MOVE, close_observer, observe, wait_for
@@ -83,20 +87,35 @@ def test_host_restarted_during_a_cut_reconciles_the_persisted_move(tmp_path):
         relay.close()
 
 
-def test_target_killed_and_restarted_leaves_the_move_failed(rstack):
-    with HostClient(rstack.base_url, TOKEN) as c:
-        start = c.status()["position_m"]
-        mv = c.start_move(start + 0.5, **SLOW_MOVE)
-        wait_for(lambda: c.status().get("move") is not None, 5.0)
-        time.sleep(0.3)
-        rstack.kill("target", signal.SIGKILL)
-        wait_for(lambda: c.get_move(mv["id"])["state"] == "failed", 5.0, 0.05)
-        assert c.get_move(mv["id"])["outcome_pending"]
-        rstack.start_target()
-        assert c.wait_online("sim1", timeout_s=30.0) == "sim1"
-        wait_for(lambda: not c.get_move(mv["id"])["outcome_pending"], 30.0, 0.1)
-        rec = c.get_move(mv["id"])
-        # The restarted target has no record of how the move ended: it stays failed.
-        assert rec["state"] == "failed" and "offline" in rec["reason"], rec
-        assert "no record of the move" in rec["outage"], rec
-        assert rec["metrics"] is None
+@pytest.mark.parametrize("layout", ["single", "split"])
+def test_target_killed_and_restarted_leaves_the_move_failed(tmp_path, layout):
+    stack = start_stack(tmp_path / "stack", target_args=LAYOUT_ARGS[layout])
+    try:
+        with HostClient(stack.base_url, TOKEN) as c:
+            start = c.status()["position_m"]
+            mv = c.start_move(start + 0.5, **SLOW_MOVE)
+            wait_for(lambda: c.status().get("move") is not None, 5.0)
+            time.sleep(0.3)
+            stack.kill("target", signal.SIGKILL)
+            wait_for(lambda: c.get_move(mv["id"])["state"] == "failed", 5.0, 0.05)
+            assert c.get_move(mv["id"])["outcome_pending"]
+            stack.start_target()
+            assert c.wait_online("sim1", timeout_s=30.0) == "sim1"
+            wait_for(lambda: not c.get_move(mv["id"])["outcome_pending"], 30.0, 0.1)
+            rec = c.get_move(mv["id"])
+            if layout == "single":
+                # The restarted target has no record of how the move ended: it stays failed.
+                assert rec["state"] == "failed" and "offline" in rec["reason"], rec
+                assert "no record of the move" in rec["outage"], rec
+                assert rec["metrics"] is None
+            else:
+                # The loop process held the stage and stopped the move once its service
+                # was lost for host_lost_s; the restarted service attached to it and
+                # answers with that record.
+                assert rec["state"] == "aborted", rec
+                assert "outcome from the target's record" in rec["outage"], rec
+                st = c.status()
+                assert st["state"] == "FAULT" and st["fault"]["code"] == "host_lost", st
+                assert st["last_move"]["run_id"] == mv["run_id"]
+    finally:
+        kill_stack(stack)
