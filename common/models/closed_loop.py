@@ -12,7 +12,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import lfilter
 
 from common.controllers import DiscreteTF
 from common.errors import ValidationError
@@ -198,6 +197,8 @@ def simulate_closed_loop(
     ref = np.asarray(ref_m, dtype=float).ravel()
     cl = closed_loop(plant_discrete(params, rate), controller)
     n_plant_outputs = cl.C.shape[0] - 1
+    from scipy.signal import lfilter  # here: the loop process never simulates (~1 s CPU)
+
     ys = [lfilter(num, den, ref) for num, den in closed_loop_tfs(cl, n_plant_outputs)]
     base = ys[0]
     tip = ys[1] if n_plant_outputs > 1 else base

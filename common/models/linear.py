@@ -6,7 +6,6 @@ import math
 from dataclasses import astuple, dataclass
 
 import numpy as np
-from scipy.signal import cont2discrete
 
 from common.errors import ValidationError
 from common.models.params import FlexibleParams, MassDamperParams, PlantParams
@@ -150,7 +149,8 @@ def discretize(model: StateSpaceModel, dt_s: float) -> StateSpaceModel:
     if not (math.isfinite(dt_s) and dt_s > 0):
         raise ValidationError(f"dt_s {dt_s} must be finite and > 0", field="dt_s")
     rate = 1.0 / float(dt_s)
-    Ad, Bd, Cd, Dd, _ = cont2discrete((model.A, model.B, model.C, model.D), 1.0 / rate, "zoh")
+    Ad, Bd = _zoh(np.asarray(model.A), np.asarray(model.B), 1.0 / rate)
+    Cd, Dd = model.C, model.D
     return StateSpaceModel(
         np.asarray(Ad),
         np.asarray(Bd),
@@ -166,3 +166,18 @@ def discretize(model: StateSpaceModel, dt_s: float) -> StateSpaceModel:
 def plant_discrete(params: PlantParams, sample_rate_hz: float) -> StateSpaceModel:
     """The plant of ``params`` ZOH-discretised at ``sample_rate_hz`` [Hz]."""
     return discretize(continuous_ss(params), 1.0 / _check_rate(sample_rate_hz))
+
+
+def _zoh(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order hold: ``scipy.signal.cont2discrete(..., "zoh")``'s A and B, step for step.
+
+    The same ``expm`` of the same block matrix ``[[A, B], [0, 0]] dt``, so the same
+    bits, without importing ``scipy.signal`` (about 1 s of CPU: the loop process
+    checks the start-up deployment's stability with this and needs nothing else of it).
+    """
+    from scipy import linalg
+
+    em_upper = np.hstack((a, b))
+    em_lower = np.hstack((np.zeros((b.shape[1], a.shape[0])), np.zeros((b.shape[1], b.shape[1]))))
+    ms = linalg.expm(dt_s * np.vstack((em_upper, em_lower)))[: a.shape[0], :]
+    return ms[:, 0 : a.shape[1]], ms[:, a.shape[1] :]
