@@ -123,7 +123,7 @@ def run(cfg: TargetConfig, stop: threading.Event | None = None) -> int:
         Process exit code: 0 after a clean shutdown.
     """
     stop = stop or threading.Event()
-    if cfg.loop_process:
+    if cfg.loop_process and _split_possible(cfg):
         return _run_split(cfg, stop)
     from target.clock import RealTimeClock, VirtualClock, apply_rt_policy, freeze_gc
     from target.deployment import default_active
@@ -278,6 +278,20 @@ def _run_split(cfg: TargetConfig, stop: threading.Event) -> int:
         if loop is not None:
             loop.close()
     return 0
+
+
+def _split_possible(cfg: TargetConfig) -> bool:
+    """``loop_process`` asked for (or the default) and this CPU can run it.
+
+    The default on a CPU without x86-64 store order falls back to one process; asked
+    for explicitly (config, flag, ``LSCTL_LOOP_PROCESS=1``) the loop process refuses
+    to start there, naming the option.
+    """
+    import platform
+
+    if "loop_process" in cfg.model_fields_set:
+        return True
+    return platform.machine().lower() in ("x86_64", "amd64")
 
 
 def _end_unattached(launched: tuple) -> None:

@@ -82,8 +82,10 @@ class TargetConfig(BaseModel):
     zenoh_config: Path | None = None
     # Run the loop in a process of its own (target.loop_proc), meeting this service
     # process in shared memory (target.shm): no other Python thread shares its GIL.
-    # false: the loop is the main thread of this process, as before.
-    loop_process: bool = False
+    # The default; false (the fallback): the loop is the main thread of this process.
+    # Left unset on a CPU other than x86-64 (the shared memory relies on its store
+    # order) the target runs as one process.
+    loop_process: bool = True
     # The CPU the loop process pins itself to (default: ``cpus``, else unpinned).
     loop_cpu: Annotated[int, Field(ge=0)] | None = None
     # Loop process: how long without the service's heartbeat before a move in
