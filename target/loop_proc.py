@@ -485,6 +485,13 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service decides when this ends
     require_tso()
 
+    # Imported now, not between two ticks: a deploy's taps and a move's plan are
+    # unpickled, and new steppers built, in the tick's thread; importing these there
+    # (~1 s of CPU, scipy.optimize behind common.shapers) stalled the loop for seconds
+    # on a loaded machine, past the service's loop_lost_s (FAULT internal at a deploy).
+    import common.controllers
+    import common.profiles
+    import common.shapers  # noqa: F401
     from target.app import _load_plant
     from target.clock import RealTimeClock, VirtualClock, apply_rt_policy, freeze_gc
     from target.deployment import default_active
