@@ -30,6 +30,9 @@ Real time: SCHED_FIFO at ``rt_priority``, pinned to ``loop_cpu`` (or ``cpus``),
 ``mlockall`` when permitted (``CAP_IPC_LOCK`` or an unlimited
 ``RLIMIT_MEMLOCK``); what was granted, or why not, goes to status ``rt``. The
 virtual clock runs the same ticks without waiting, publishing every batch.
+Events are posted before the ring's ``written`` that covers them is published, so
+a reader that reads ``written`` and then the event channel has every event of the
+samples it reads (:attr:`target.shm_client.LoopClient.written`).
 """
 
 from __future__ import annotations
@@ -406,12 +409,12 @@ class ProcLoop(Loop):
                 stats.add_overruns(skipped)
                 self._overrun_flag = _F_OVERRUN
             tick(late_s)
+            if self.snap_due:  # events before the samples they precede are published
+                self._post_snapshot()
             publish()
             k += 1
             if not k & _WATCH_MASK:
                 self.watch_service()
-            if self.snap_due:
-                self._post_snapshot()
 
     def _run_virtual_segment(self) -> None:
         clock = self.clock
@@ -424,8 +427,8 @@ class ProcLoop(Loop):
             if not self.busy():
                 if not mb.empty():
                     self._drain_mailbox()
-                    self.publish()
                     self._post_snapshot()
+                    self.publish()
                     continue
                 self.publish()  # heartbeat while idle
                 idle_k += 1
@@ -461,13 +464,15 @@ class ProcLoop(Loop):
                     break
                 now_ns = time.monotonic_ns()
                 if now_ns - published_ns > _VIRTUAL_PUBLISH_NS:
+                    if self.snap_due:
+                        self.flush()
                     self.publish()
                     self.watch_service()
                     published_ns = now_ns
-            self.publish()
-            self.watch_service()
             if self.snap_due:
                 self._post_snapshot()
+            self.publish()
+            self.watch_service()
 
 
 def _layout_bins() -> int:
@@ -547,8 +552,8 @@ def main(argv: list[str] | None = None) -> int:
         loop.run_segment()
     finally:
         loop.shutdown()
-        loop.publish()
         loop.flush()
+        loop.publish()
         seg.header[H_LOOP_READY] = 2
         seg.unlink()
         seg.close()

@@ -187,6 +187,7 @@ class LoopClient:
         self._waiting: dict[int, list] = {}
         self._meta: dict[str, dict] = {}
         self._send_lock = threading.Lock()
+        self._drain_lock = threading.RLock()  # the event channel has one reader at a time
         self._stop = threading.Event()
         self._block: dict = {}
         self._shutting_down = False
@@ -434,6 +435,10 @@ class LoopClient:
                 self._watch_loop()
 
     def _drain_events(self) -> bool:
+        with self._drain_lock:
+            return self._drain_events_locked()
+
+    def _drain_events_locked(self) -> bool:
         ch = self.segment.events
         got = False
         while (raw := ch.get()) is not None:
@@ -558,7 +563,15 @@ class LoopClient:
 
     @property
     def written(self) -> int:
-        return int(self.segment.ring.written)
+        """Samples the loop has written; every event of those samples is in :attr:`events`
+        by the time this returns (the loop posts events before it publishes ``written``,
+        and the channel is read here after ``written``): a reader that takes ``written``
+        and then drains ``events``, as the publisher does, never reads a sample before
+        the event that precedes it (the run_start of the run it belongs to)."""
+        w = int(self.segment.ring.written)
+        if not self.dead:
+            self._drain_events()
+        return w
 
     @property
     def consumed(self) -> int:

@@ -74,6 +74,16 @@ def _move(c: LoopClient, move_id: str, position_m: float, velocity_m_s: float, *
     return c.start_move(ms)
 
 
+def _run_ended(events: list) -> bool:
+    """A run started among ``events`` has ended (a run_end of an earlier run, e.g. the
+    one a killed service left open, that comes first does not count)."""
+    kinds = [e[1] for e in events]
+    if "run_start" not in kinds:
+        return "run_end" in kinds
+    last_start = len(kinds) - 1 - kinds[::-1].index("run_start")
+    return "run_end" in kinds[last_start:]
+
+
 def _collect(c: LoopClient, until_run_end: bool = True, timeout_s: float = 60.0):
     """Read samples and events as the service does until the run's end."""
     r = c.consumed
@@ -87,7 +97,7 @@ def _collect(c: LoopClient, until_run_end: bool = True, timeout_s: float = 60.0)
             c.consumed = r
         while not c.events.empty():
             events.append(c.events.get())
-        if until_run_end and any(e[1] == "run_end" for e in events) and c.written == r:
+        if until_run_end and _run_ended(events) and c.written == r:
             break
         time.sleep(0.001)
     return (np.concatenate(chunks) if chunks else np.zeros(0)), events
