@@ -4,7 +4,7 @@
 pair as ``freq_hz`` + ``zeta`` or as explicit ``poles``) and a plant file, places
 the poles (:mod:`common.design.placement`) on the ZOH-discretised plant, checks
 the closed loop is stable, and reports its poles and modes, the loop's margins
-(:mod:`common.design.margins`) and the peak voltage of a move simulated on the
+(:mod:`common.design.stability_margins`) and the peak voltage of a move simulated on the
 linear closed loop, against the amplifier's saturation. The CLI
 (``lsctl design controller``) and the REST API (``POST /controllers/design``)
 both call it; :meth:`DesignReport.summary` is their JSON.
@@ -14,13 +14,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from common.controllers import DiscreteTF
-from common.design.margins import Margins, margins
 from common.design.placement import (
     Placement,
     controller_params,
@@ -29,6 +26,8 @@ from common.design.placement import (
     wn_zeta_to_z,
     z_to_s,
 )
+from common.design.request import DesignRequest, PoleSpec
+from common.design.stability_margins import Margins, margins
 from common.errors import UnstableError, ValidationError
 from common.models import (
     ModalAnalysis,
@@ -40,7 +39,7 @@ from common.models import (
 )
 from common.models.stability import format_poles
 from common.profiles import make_profile
-from common.schemas import ControllerFile, LimitsFile, MoveRequest, Name, PlantFile
+from common.schemas import ControllerFile, LimitsFile, MoveRequest, PlantFile
 
 __all__ = [
     "DesignReport",
@@ -51,50 +50,12 @@ __all__ = [
     "predict_move",
 ]
 
-PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-PoleSpec = str | float | tuple[float, float]
-
 #: A real closed-loop pole this many times faster than the pair's ζω_n (PID default).
 PID_REAL_POLE_RATIO = 5.0
 #: The lead's own pole this many times above the pair's f_n (lead default).
 LEAD_POLE_RATIO = 10.0
 #: Time the move's end position is held in the peak-voltage simulation [s].
 SETTLE_S = 2.0
-
-
-class DesignRequest(BaseModel):
-    """What to design (CLI options and the ``POST /controllers/design`` body).
-
-    Exactly one of ``poles`` and (``freq_hz`` with ``zeta``). ``poles`` lists
-    complex poles (a pair by one member) as strings (``"0.9945+0.0172j"``),
-    numbers, or ``[re, im]``, in the ``plane`` given: ``z`` (default) or ``s``
-    [1/s].
-    """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    form: Literal["pd", "lead", "pid"] = "pd"
-    poles: list[PoleSpec] | None = Field(None, min_length=1, max_length=4)
-    plane: Literal["z", "s"] = "z"
-    freq_hz: PositiveFloat | None = None
-    zeta: Annotated[float, Field(gt=0, lt=1, allow_inf_nan=False)] | None = None
-    sample_rate_hz: PositiveFloat = 1000.0
-    lead_pole_hz: PositiveFloat | None = None
-    real_pole_hz: PositiveFloat | None = None
-    move_m: Annotated[float, Field(allow_inf_nan=False)] = 1.0
-    velocity_m_s: PositiveFloat = 1.0
-    profile: Literal["ramp", "trapezoid", "scurve"] = "ramp"
-    output_limit_v: PositiveFloat = 10.0
-    name: Name | None = None
-
-    @model_validator(mode="after")
-    def _one_spec(self) -> DesignRequest:
-        by_wn = self.freq_hz is not None or self.zeta is not None
-        if (self.poles is None) == (not by_wn):
-            raise ValueError("give exactly one of 'poles' and ('freq_hz' with 'zeta')")
-        if by_wn and (self.freq_hz is None or self.zeta is None):
-            raise ValueError("'freq_hz' and 'zeta' go together")
-        return self
 
 
 def parse_pole(spec: PoleSpec, field: str = "poles") -> complex:

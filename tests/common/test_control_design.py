@@ -350,3 +350,23 @@ def test_designed_controller_round_trips_through_python_control():
         [complex(control.evalfr(ss, x)) for x in z], [complex(tf(x)) for x in z], rtol=1e-9
     )
     assert back_ss.dt_s == T
+
+
+def test_the_package_loads_its_parts_on_first_use():
+    """``common.design`` re-exports every public name lazily (PEP 562): each name of
+    ``__all__`` resolves to the object of its submodule, and the request model alone
+    (what the host declares its route with) does not import scipy."""
+    import subprocess
+    import sys
+
+    import common.design as design
+    from common.design import design as design_mod
+    from common.design import placement
+
+    assert set(design.__all__) == set(design._HOME)
+    assert design.design_controller is design_mod.design_controller
+    assert design.FORMS is placement.FORMS
+    assert all(getattr(design, name) is not None for name in design.__all__)
+    code = "import sys, common.design.request; print(any(m.startswith('scipy') for m in sys.modules))"  # noqa: E501
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

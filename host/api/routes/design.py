@@ -16,7 +16,7 @@ import yaml
 from fastapi import APIRouter
 from pydantic import BaseModel, Field
 
-from common.design import DesignRequest, design_controller
+from common.design.request import DesignRequest
 from common.errors import ValidationError
 from common.schemas import Name, PlantFile, dump_yaml, parse_document
 from host.api.deps import AuthDep, RegistryDep
@@ -71,6 +71,8 @@ def _plant(spec: str | dict[str, Any], registry) -> PlantFile:
 async def design(body: DesignIn, _auth: AuthDep, registry: RegistryDep) -> DesignOut:
     plant = _plant(body.plant, registry)
     request = DesignRequest(**body.model_dump(exclude={"plant", "save"}, exclude_unset=True))
+    from common.design import design_controller  # scipy: loaded at the first design
+
     report = await asyncio.to_thread(design_controller, request, plant)
     doc = report.controller_file
     created = registry.put(doc) if body.save else None
