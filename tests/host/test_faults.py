@@ -65,6 +65,8 @@ def _killed_during_a_move_then_restarted(fresh_stack, layout: str) -> None:
         )
         assert r.status_code == 409 and "offline" in r.json()["detail"]["message"]
 
+        if layout == "split":
+            time.sleep(2.0)  # past host_lost_s (1 s): the loop has stopped the move
         fresh_stack.start_target()
         assert c.wait_online("sim1", timeout_s=30.0) == "sim1"
         # The target recovers the run the kill truncated; the host pulls it once it is back.

@@ -99,6 +99,10 @@ def test_target_killed_and_restarted_leaves_the_move_failed(tmp_path, layout):
             stack.kill("target", signal.SIGKILL)
             wait_for(lambda: c.get_move(mv["id"])["state"] == "failed", 5.0, 0.05)
             assert c.get_move(mv["id"])["outcome_pending"]
+            if layout == "split":
+                # A service back within host_lost_s (1 s) finds the move going on and it
+                # ends done; restarted later, as here, it finds it stopped.
+                time.sleep(2.0)
             stack.start_target()
             assert c.wait_online("sim1", timeout_s=30.0) == "sim1"
             wait_for(lambda: not c.get_move(mv["id"])["outcome_pending"], 30.0, 0.1)
