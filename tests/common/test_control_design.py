@@ -368,8 +368,7 @@ def test_the_package_loads_its_parts_on_first_use():
     assert design.FORMS is placement.FORMS
     assert all(getattr(design, name) is not None for name in design.__all__)
     code = (
-        "import sys, common.design.request; "
-        "print(any(m.startswith('scipy') for m in sys.modules))"
+        "import sys, common.design.request; print(any(m.startswith('scipy') for m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
