@@ -17,9 +17,15 @@ from __future__ import annotations
 
 import math
 
+# Imported here, with the module, not at the first deploy: common.shapers brings
+# scipy.optimize (~0.6-1 s of CPU), which made the first deploy after start-up answer
+# in 0.8 s on a loaded machine (test_command_plane's 0.5 s bound on every reply).
+from common.controllers import ControllerStepper
 from common.errors import ValidationError
 from common.lab_defaults import default_limits_file, seed_controller_file, table2_plant_file
+from common.models import check_stability
 from common.schemas import DeployCommand, PlantFile, ShaperFile
+from common.shapers import ShaperStepper, discretize_shaper, validate_shaper
 from target.loop import Active
 
 __all__ = [
@@ -46,8 +52,6 @@ def _shaper_stepper(shaper: ShaperFile, rate_hz: float):
     (``exact``); ``floor`` rounds each mode's own sequence as the seed's appendix
     does, so it discretises the file mode by mode.
     """
-    from common.shapers import ShaperStepper, discretize_shaper, validate_shaper
-
     try:
         seq = validate_shaper(shaper, rate_hz)
     except ValidationError as err:
@@ -88,9 +92,6 @@ def build_active(
         or above the loop's Nyquist frequency (``shaper.modes.<i>.freq_hz``), or a
         shaper given together with ``clear_shaper``.
     """
-    from common.controllers import ControllerStepper
-    from common.models import check_stability
-
     controller = cmd.controller or (current.controller_file if current else DEFAULT_CONTROLLER)
     plant = cmd.plant or (current.plant_file if current else DEFAULT_PLANT)
     limits = cmd.limits or (current.limits_file if current else DEFAULT_LIMITS)
