@@ -371,6 +371,12 @@ def test_recorder_process_round_trip_and_backlog(tmp_path, report_thread):
         status = rp.status()
         assert status["ok"] and status["queue_depth"] == 0, status
         assert status["samples_written"] == len(samples)
+        # The report thread updates the status before it calls the hook: the status
+        # can show the run written while the hook is still to come.
+        deadline = time.monotonic() + 5.0
+        while not ended and time.monotonic() < deadline:
+            rp.poll()
+            time.sleep(0.01)
         rp.poll()
         assert ended == [False]
     run = load_mcap(tmp_path / "r-child.mcap")
