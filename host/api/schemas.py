@@ -33,6 +33,7 @@ __all__ = [
     "TargetOut",
     "TargetsOut",
     "UploadOut",
+    "error_responses",
 ]
 
 
@@ -56,6 +57,22 @@ class ErrorOut(BaseModel):
     """Body of every 4xx/5xx reply."""
 
     detail: ErrorDetail
+
+
+def error_responses(*status_codes: int) -> dict[int | str, dict[str, Any]]:
+    """The ``responses=`` of a route: each of ``status_codes`` answers an ``ErrorOut``.
+
+    Parameters
+    ----------
+    *status_codes : int
+        HTTP status codes the route may reply with, in the order the docs list them.
+
+    Returns
+    -------
+    dict
+        ``{code: {"model": ErrorOut}}`` for FastAPI's OpenAPI document.
+    """
+    return {code: {"model": ErrorOut} for code in status_codes}
 
 
 class HealthOut(BaseModel):

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Request, status
 
 from common.schemas import FileModel, dump_yaml
 from host.api.deps import AuthDep, RegistryDep
-from host.api.schemas import ErrorOut, RegistryDocOut, RegistryListOut, UploadOut
+from host.api.schemas import RegistryDocOut, RegistryListOut, UploadOut, error_responses
 from host.registry import Registry, parse_upload, plural, validate_name
 
 __all__ = ["registry_router"]
@@ -26,13 +26,7 @@ _BODY_DOC = {
         },
     }
 }
-_ERRORS = {
-    401: {"model": ErrorOut},
-    403: {"model": ErrorOut},
-    404: {"model": ErrorOut},
-    413: {"model": ErrorOut},
-    422: {"model": ErrorOut},
-}
+_ERRORS = error_responses(401, 403, 404, 413, 422)
 
 
 def _doc_out(doc: FileModel) -> dict[str, Any]:

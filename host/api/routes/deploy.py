@@ -5,20 +5,13 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from host.api.deps import AuthDep, RegistryDep, SettingsDep, ZenohDep
-from host.api.schemas import DeployIn, DeployOut, ErrorOut
+from host.api.schemas import DeployIn, DeployOut, error_responses
 from host.deploy import deploy as deploy_to_target
 
 __all__ = ["router"]
 
 router = APIRouter(tags=["deploy"])
-_ERRORS = {
-    401: {"model": ErrorOut},
-    403: {"model": ErrorOut},
-    404: {"model": ErrorOut},
-    409: {"model": ErrorOut},
-    422: {"model": ErrorOut},
-    504: {"model": ErrorOut},
-}
+_ERRORS = error_responses(401, 403, 404, 409, 422, 504)
 
 
 @router.post("/deploy", response_model=DeployOut, responses=_ERRORS)

@@ -20,7 +20,7 @@ from common.design.request import DesignRequest
 from common.errors import ValidationError
 from common.schemas import Name, PlantFile, dump_yaml, parse_document
 from host.api.deps import AuthDep, RegistryDep
-from host.api.schemas import ErrorOut
+from host.api.schemas import error_responses
 
 __all__ = ["DesignIn", "DesignOut", "router"]
 
@@ -60,12 +60,7 @@ def _plant(spec: str | dict[str, Any], registry) -> PlantFile:
 @router.post(
     "/design",
     response_model=DesignOut,
-    responses={
-        401: {"model": ErrorOut},
-        403: {"model": ErrorOut},
-        404: {"model": ErrorOut},
-        422: {"model": ErrorOut},
-    },
+    responses=error_responses(401, 403, 404, 422),
     summary="Design a PD / lead / PID controller by pole placement",
 )
 async def design(body: DesignIn, _auth: AuthDep, registry: RegistryDep) -> DesignOut:

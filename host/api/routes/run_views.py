@@ -23,13 +23,13 @@ from pydantic import BaseModel, Field
 from common import wire
 from common.errors import LsctlError
 from host.api.deps import AuthDep, RunsDep
-from host.api.schemas import ErrorOut, RunOut
+from host.api.schemas import RunOut, error_responses
 
 __all__ = ["RunMetaOut", "RunSeriesOut", "router", "run_meta", "run_series"]
 
 router = APIRouter(prefix="/runs", tags=["runs"])
-_ERRORS = {404: {"model": ErrorOut}, 422: {"model": ErrorOut}}
-_AUTH_ERRORS = {401: {"model": ErrorOut}, 403: {"model": ErrorOut}, **_ERRORS}
+_ERRORS = error_responses(404, 422)
+_AUTH_ERRORS = error_responses(401, 403) | _ERRORS
 
 #: Columns of a series besides ``t_s`` (those the run has; null where a sample is NaN).
 SERIES_COLUMNS = ("ref_m", "base_m", "u_v")

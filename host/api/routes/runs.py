@@ -6,12 +6,12 @@ from fastapi import APIRouter
 from fastapi.responses import FileResponse
 
 from host.api.deps import RunsDep
-from host.api.schemas import ErrorOut, RunOut, RunsOut
+from host.api.schemas import RunOut, RunsOut, error_responses
 
 __all__ = ["router"]
 
 router = APIRouter(prefix="/runs", tags=["runs"])
-_ERRORS = {404: {"model": ErrorOut}, 422: {"model": ErrorOut}}
+_ERRORS = error_responses(404, 422)
 
 
 @router.get("", response_model=RunsOut)

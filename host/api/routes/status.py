@@ -9,7 +9,8 @@ from fastapi import APIRouter, HTTPException, Query, Request
 
 from common.errors import LsctlError, StateError
 from host.api.deps import AuthDep, ZenohDep
-from host.api.schemas import CommandOut, ErrorOut, EstopOut, StatusOut, TargetIn
+from host.api.schemas import CommandOut, EstopOut, StatusOut, TargetIn, error_responses
+from host.zenoh_client import ZenohClient
 
 __all__ = ["router"]
 
@@ -17,17 +18,17 @@ router = APIRouter(tags=["status"])
 log = logging.getLogger("lsctl.host")
 
 TargetQuery = Query(None, description="stage id; may be omitted when one target is online")
-_ERRORS = {
-    401: {"model": ErrorOut},
-    403: {"model": ErrorOut},
-    404: {"model": ErrorOut},
-    409: {"model": ErrorOut},
-    422: {"model": ErrorOut},
-}
+_ERRORS = error_responses(401, 403, 404, 409, 422)
 
 
 def _target(query: str | None, body: TargetIn | None) -> str | None:
     return query if query is not None else (body.target if body is not None else None)
+
+
+async def _command(zenoh: ZenohClient, target: str | None, command: str) -> CommandOut:
+    """Send the argument-less state ``command`` to the stage ``target`` resolves to."""
+    stage = zenoh.resolve(target)
+    return CommandOut(target=stage, result=await zenoh.command(stage, command, {}))
 
 
 @router.get("/status", response_model=StatusOut, responses=_ERRORS)
@@ -45,8 +46,7 @@ async def stop(
     target: str | None = TargetQuery,
 ) -> CommandOut:
     """Controlled stop of the move in progress (it ends ``aborted``)."""
-    stage = zenoh.resolve(_target(target, body))
-    return CommandOut(target=stage, result=await zenoh.command(stage, "stop", {}))
+    return await _command(zenoh, _target(target, body), "stop")
 
 
 @router.post("/reset", response_model=CommandOut, responses=_ERRORS)
@@ -57,8 +57,7 @@ async def reset(
     target: str | None = TargetQuery,
 ) -> CommandOut:
     """Leave FAULT (back to ACTIVE, holding the current position)."""
-    stage = zenoh.resolve(_target(target, body))
-    return CommandOut(target=stage, result=await zenoh.command(stage, "reset", {}))
+    return await _command(zenoh, _target(target, body), "reset")
 
 
 def _check_estop_origin(request: Request) -> None:

@@ -20,7 +20,7 @@ from fastapi import APIRouter
 from pydantic import BaseModel, Field
 
 from host.api.deps import AuthDep, RunsDep
-from host.api.schemas import ErrorOut
+from host.api.schemas import error_responses
 
 __all__ = ["SysIdIn", "router"]
 
@@ -50,12 +50,7 @@ class SysIdIn(BaseModel):
 
 @router.post(
     "",
-    responses={
-        401: {"model": ErrorOut},
-        403: {"model": ErrorOut},
-        404: {"model": ErrorOut},
-        422: {"model": ErrorOut},
-    },
+    responses=error_responses(401, 403, 404, 422),
     summary="Identify a plant model from stored runs (lsctl analyze sysid)",
 )
 async def sysid(body: SysIdIn, _auth: AuthDep, runs: RunsDep) -> dict[str, Any]:

@@ -19,19 +19,13 @@ from pydantic import BaseModel, ConfigDict, Field
 from common.errors import LsctlError, NotFoundError, ValidationError
 from common.schemas import FiniteFloat, Name, PositiveFloat
 from host.api.deps import AuthDep, ServicesDep
-from host.api.schemas import ErrorOut
+from host.api.schemas import error_responses
 from host.tune_jobs import SERVED_SUFFIXES, TuneJob, TuneJobs
 
 __all__ = ["TuneAccepted", "TuneIn", "TuneJobOut", "router"]
 
 router = APIRouter(prefix="/tune", tags=["tune"])
-_ERRORS = {
-    401: {"model": ErrorOut},
-    403: {"model": ErrorOut},
-    404: {"model": ErrorOut},
-    409: {"model": ErrorOut},
-    422: {"model": ErrorOut},
-}
+_ERRORS = error_responses(401, 403, 404, 409, 422)
 _UNSPECIFIED = {"", "0.0.0.0", "::", "[::]"}
 
 
