@@ -13,11 +13,9 @@ one-stage, peer-to-peer counterpart.
 
 from __future__ import annotations
 
-import os
 import secrets
 import signal
 import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +23,7 @@ from pathlib import Path
 import httpx
 
 from common.errors import LsctlTimeoutError, StateError
-from host.stack import free_port, reap
+from host.stack import free_port, reap, spawn_module
 
 __all__ = ["CLIENT_CONFIG", "FleetConfig", "LocalFleet"]
 
@@ -97,18 +95,8 @@ class LocalFleet:
         return Path(self.config.data_dir) / "host"
 
     def _spawn(self, name: str, module: str, args: list[str]) -> subprocess.Popen:
-        self.log_dir.mkdir(parents=True, exist_ok=True)
-        log = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop()
-        self._logs.append(log)
-        env = {**os.environ, "LSCTL_TOKEN": self.token, "PYTHONUNBUFFERED": "1"}
-        proc = subprocess.Popen(
-            [sys.executable, "-m", module, *args],
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            env=env,
-            start_new_session=True,
-        )
+        proc, log = spawn_module(module, args, self.log_dir / f"{name}.log", self.token)
+        self._logs.append(log)  # closed in stop()
         self.procs[name] = proc
         return proc
 

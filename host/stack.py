@@ -16,12 +16,13 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
 import httpx
 
 from common.errors import LsctlTimeoutError, StateError
 
-__all__ = ["LocalStack", "StackConfig", "free_port", "reap"]
+__all__ = ["LocalStack", "StackConfig", "free_port", "reap", "spawn_module"]
 
 
 def free_port() -> int:
@@ -79,19 +80,9 @@ class LocalStack:
 
     # ------------------------------------------------------------------ processes
     def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
-        log_dir = Path(self.config.data_dir) / "logs"
-        log_dir.mkdir(parents=True, exist_ok=True)
-        log = open(log_dir / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop()
-        self._logs.append(log)
-        env = {**os.environ, "LSCTL_TOKEN": self.token, "PYTHONUNBUFFERED": "1"}
-        proc = subprocess.Popen(
-            [sys.executable, "-m", name, *args],
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            env=env,
-            start_new_session=True,  # Ctrl-C in a terminal reaches us, we stop them in order
-        )
+        log_path = Path(self.config.data_dir) / "logs" / f"{name}.log"
+        proc, log = spawn_module(name, args, log_path, self.token)
+        self._logs.append(log)  # closed in stop()
         self._procs[name] = proc
         return proc
 
@@ -207,6 +198,49 @@ class LocalStack:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def spawn_module(
+    module: str, args: list[str], log_path: Path, token: str
+) -> tuple[subprocess.Popen, BinaryIO]:
+    """Start ``python -m module *args`` for a local stack or fleet.
+
+    The child gets the bearer token in ``LSCTL_TOKEN``, unbuffered output appended to
+    ``log_path`` (its folder made if missing), no stdin, and a session of its own, so a
+    Ctrl-C in the terminal reaches the caller only, which stops the children in order.
+
+    Parameters
+    ----------
+    module : str
+        Module to run (``target``, ``host``, ``host.router``).
+    args : list of str
+        Its command-line arguments.
+    log_path : Path
+        File the child's stdout and stderr are appended to.
+    token : str
+        The host's bearer token.
+
+    Returns
+    -------
+    tuple of (subprocess.Popen, file)
+        The child and its open log file, which the caller closes once the child ended.
+    """
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    log = open(log_path, "ab")  # noqa: SIM115 - returned, the caller closes it
+    env = {**os.environ, "LSCTL_TOKEN": token, "PYTHONUNBUFFERED": "1"}
+    try:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", module, *args],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+            start_new_session=True,
+        )
+    except BaseException:
+        log.close()
+        raise
+    return proc, log
 
 
 def reap(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
