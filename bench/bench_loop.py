@@ -18,6 +18,33 @@ once for scale. ``LSCTL_BENCH_LOOP_S`` sets each target run's duration (default
 Goals (the loop-process issue): lateness p99 <= 2x the floor's (the floor taken
 as at least 5 us) and p99.9 <= 2x the floor's (at least 20 us); overruns per
 minute <= 2x the floor's misses + 2; TET p99 <= 50 us; drift within +-20 ppm.
+
+What the figures are:
+
+- ``tet_us``: each sample's own field, the loop's task execution time: from the
+  tick's start (``Loop.tick``, right after the wait returned) to the moment its
+  sample is written into the ring; the commands drained after the tick and, in the
+  loop process, the status block written after it are not in it.
+- ``late_us``: each sample's wake-up lateness, ``monotonic() - deadline`` when the
+  wait returned (deadline ``k`` is ``t0 + k * period`` on ``CLOCK_MONOTONIC``).
+- ``schedule_drift_ppm``: the rate of the loop's ticks against this process's
+  ``CLOCK_MONOTONIC`` (the same clock on the same machine), measured from outside
+  the loop: a sample's age at arrival is ``arrival - (t0 + t_s)``; its *lower
+  envelope* (the youngest arrival in each 0.2 s window: the sample delivered
+  fastest) is fitted with a line, and the slope is the drift. A loop whose
+  ``t_s = k * period`` ran slower or faster than its deadlines would make the
+  envelope climb or fall; skipped ticks do not bias it (a skipped tick has no
+  sample; ``t_s`` of the others stays on the schedule). With absolute deadlines it
+  is 0 up to the envelope's noise (a few ppm over 10 s).
+- ``arrival_fit_drift_ppm``: the previous definition, a line fitted through every
+  sample's age. It is not the loop's rate: telemetry leaves in batches every
+  20 ms, so the ages are a 0-20 ms sawtooth whose least-squares slope over a 10 s
+  run is biased by up to ~12 * 10 ms * 20 ms / (10 s)^2 = 24 ppm depending on where
+  the batches fall, and any trend in the delivery latency (the service's or the
+  subscriber's load) adds to it: it gave -56..+46 ppm for loops on absolute deadlines.
+- ``own_clock_drift_ppm``: the slope of ``late_us`` against ``t_s``, i.e. of the
+  wake-ups ``t0 + t_s + late`` the loop measured on its own clock against the
+  schedule (0 unless lateness trends).
 """
 
 from __future__ import annotations
@@ -87,10 +114,7 @@ def _measure_target(duration_s: float, extra: list[str]) -> dict:
     t0_mono = st["clock"]["t0_monotonic_s"]
     keep = (samples["flags"] & rec_flag) != 0
     rec = samples[keep]
-    # Age of each sample at the subscriber against the target's schedule: a loop that
-    # drifted from its absolute deadlines would show a trend (slope) in it.
-    age_s = arrival_s[keep] - (t0_mono + rec["t_s"])
-    slope = float(np.polyfit(rec["t_s"] - rec["t_s"][0], age_s, 1)[0])
+    drift = _drift_ppm(rec["t_s"], rec["late_us"].astype(float), arrival_s[keep], t0_mono)
     seq = rec["seq"].astype(np.int64)
     overruns = st["timing"]["overruns"] - before["timing"]["overruns"]
     t = rec["t_s"]
@@ -101,12 +125,56 @@ def _measure_target(duration_s: float, extra: list[str]) -> dict:
         "overruns": int(overruns),
         "overruns_per_minute": float(overruns / (t[-1] - t[0]) * 60.0),
         "skipped_in_move": round((t[-1] - t[0]) * 1000.0) - (len(t) - 1),
-        "schedule_drift_ppm": slope * 1e6,
+        **drift,
         "lateness_us": _pcts(rec["late_us"].astype(float)),
         "tet_us": _pcts(rec["tet_us"].astype(float)),
         "status_timing": st["timing"],
         "rt": st.get("rt"),
         "recorder": {k: st["recorder"].get(k) for k in ("samples_written", "dropped_samples")},
+    }
+
+
+def _drift_ppm(
+    t_s: np.ndarray, late_us: np.ndarray, arrival_s: np.ndarray, t0_mono_s: float,
+    window_s: float = 0.2,
+) -> dict[str, float]:  # fmt: skip
+    """The loop's tick rate against ``CLOCK_MONOTONIC`` [ppm] (see the module docstring).
+
+    Parameters
+    ----------
+    t_s : numpy.ndarray
+        The samples' schedule times ``k * period`` [s].
+    late_us : numpy.ndarray
+        Their wake-up lateness [µs].
+    arrival_s : numpy.ndarray
+        ``time.monotonic()`` at the subscriber when each arrived [s].
+    t0_mono_s : float
+        ``time.monotonic()`` of the loop's deadline 0 [s].
+    window_s : float
+        Width of the windows whose youngest arrival forms the lower envelope [s].
+
+    Returns
+    -------
+    dict
+        ``schedule_drift_ppm`` (lower envelope), ``arrival_fit_drift_ppm`` (every
+        arrival), ``own_clock_drift_ppm`` (lateness against the schedule).
+    """
+    rel = t_s - t_s[0]
+    age_s = arrival_s - (t0_mono_s + t_s)
+    win = np.floor(rel / window_s).astype(np.int64)
+    per_window = window_s / float(np.median(np.diff(t_s)))
+    env_t, env_age = [], []
+    for w in range(int(win[-1])):  # the last, partial window left out
+        idx = np.flatnonzero(win == w)
+        if len(idx) >= 0.5 * per_window:  # not a window the loop mostly skipped
+            j = idx[np.argmin(age_s[idx])]
+            env_t.append(rel[j])
+            env_age.append(age_s[j])
+    env = float(np.polyfit(env_t, env_age, 1)[0]) if len(env_t) >= 3 else float("nan")
+    return {
+        "schedule_drift_ppm": env * 1e6,
+        "arrival_fit_drift_ppm": float(np.polyfit(rel, age_s, 1)[0]) * 1e6,
+        "own_clock_drift_ppm": float(np.polyfit(rel, late_us * 1e-6, 1)[0]) * 1e6,
     }
 
 
@@ -160,6 +228,8 @@ def run() -> dict:
             "overruns_per_minute": [r["target"]["overruns_per_minute"] for r in mine],
             "tet_p99_us": [r["target"]["tet_us"]["p99"] for r in mine],
             "drift_ppm": [r["target"]["schedule_drift_ppm"] for r in mine],
+            "arrival_fit_drift_ppm": [r["target"]["arrival_fit_drift_ppm"] for r in mine],
+            "tet_p50_us": [r["target"]["tet_us"]["p50"] for r in mine],
             "floor_lateness_p99_us": [r["floor"]["lateness_us"]["p99"] for r in mine],
             "floor_lateness_p99.9_us": [r["floor"]["lateness_us"]["p99.9"] for r in mine],
             "floor_missed_per_minute": [r["floor"]["missed_per_minute"] for r in mine],
@@ -174,9 +244,12 @@ def run() -> dict:
             f"{t['lateness_us']['p50']:.1f}/{t['lateness_us']['p99']:.1f}/"
             f"{t['lateness_us']['p99.9']:.1f}/{t['lateness_us']['max']:.0f} us "
             f"(floor {f['lateness_us']['p99']:.1f}/{f['lateness_us']['p99.9']:.1f}), "
-            f"TET p99 {t['tet_us']['p99']:.1f} us, overruns {t['overruns']} "
+            f"TET p50/p99 {t['tet_us']['p50']:.1f}/{t['tet_us']['p99']:.1f} us, "
+            f"overruns {t['overruns']} "
             f"({t['overruns_per_minute']:.1f}/min, floor {f['missed_per_minute']:.1f}/min), "
-            f"drift {t['schedule_drift_ppm']:+.1f} ppm; p99 {q['lateness_p99_vs_floor']:.2f}x, "
+            f"drift {t['schedule_drift_ppm']:+.1f} ppm "
+            f"(all-arrival fit {t['arrival_fit_drift_ppm']:+.1f}); "
+            f"p99 {q['lateness_p99_vs_floor']:.2f}x, "
             f"p99.9 {q['lateness_p99.9_vs_floor']:.2f}x of the floor; goals "
             + ("met" if not missed else "not met: " + ", ".join(missed))
         )
