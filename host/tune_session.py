@@ -239,6 +239,38 @@ class MoveGuard:
         self.checks.append(entry)
         return entry
 
+    def admit(self, label: str, peaks: Sequence[MovePeaks], *, what: str, field: str,
+              hint: str = "", **extra: Any) -> None:  # fmt: skip
+        """Check a move's predicted ``peaks``, keep the check, refuse it if a limit breaks.
+
+        Parameters
+        ----------
+        label : str
+            The move's name in the report.
+        peaks : sequence of MovePeaks
+            Its prediction on each model.
+        what : str
+            How the refusal names the move (``"<what> not started: ..."``).
+        field : str
+            The option the refusal names.
+        hint : str
+            Appended to the refusal (what the operator can change).
+        **extra
+            Kept with the check (the move's velocity, pluck, ...).
+
+        Raises
+        ------
+        LimitError
+            Naming ``field`` and each limit the prediction breaks, with the margin.
+        """
+        viol = self.violations(peaks)
+        self.record(label, peaks, viol, **extra)
+        if viol:
+            raise LimitError(
+                f"{what} not started: " + "; ".join(v.message() for v in viol) + hint,
+                field=field,
+            )
+
 
 def _plant(plant_text: str | None) -> Any:
     """The plant file of a run's metadata, or None."""

@@ -198,14 +198,13 @@ def position(
     here = s.position_m()
     ref = move_reference(here, goal_m, velocity_m_s=_POSITIONING_M_S, settle_s=0.5)
     peaks = _move_peaks(guard, s.cfg.mode_loads_kg[0], ref, models)
-    viol = guard.violations(peaks)
-    guard.record(label, peaks, viol, velocity_m_s=_POSITIONING_M_S)
-    if viol:
-        raise LimitError(
-            f"{label} ({here:.3f} -> {goal_m:.3f} m) not started: "
-            + "; ".join(v.message() for v in viol),
-            field="position_m",
-        )
+    guard.admit(
+        label,
+        peaks,
+        what=f"{label} ({here:.3f} -> {goal_m:.3f} m)",
+        field="position_m",
+        velocity_m_s=_POSITIONING_M_S,
+    )
     return s.move(label, goal_m, profile="ramp", velocity_m_s=_POSITIONING_M_S, dwell_s=0.5)
 
 
@@ -311,14 +310,8 @@ def measure_modes(s: TuneSession, guard: MoveGuard) -> list[dict[str, Any]]:
             predict_pluck(spring, mass, guard.controller, at_m=here, pluck_m=cfg.pluck_m,
                           duration_s=cfg.free_response_s)
         ]  # fmt: skip
-        viol = guard.violations(peaks)
-        guard.record(label, peaks, viol, pluck_m=cfg.pluck_m)
-        if viol:
-            raise LimitError(
-                f"{label} not started: " + "; ".join(v.message() for v in viol)
-                + " (give a smaller --pluck)",
-                field="pluck_m",
-            )  # fmt: skip
+        guard.admit(label, peaks, what=label, field="pluck_m",
+                    hint=" (give a smaller --pluck)", pluck_m=cfg.pluck_m)  # fmt: skip
         s.say(f"free response, tip mass {mass:.3f} kg (pluck {cfg.pluck_m * 1e3:.0f} mm)")
         rec = s.move(
             label,
@@ -454,14 +447,13 @@ def verify(
         label = f"{'shaped' if shaper else 'unshaped'} m_t={mass:.3f}"
         ref = move_reference(here, goal, profile=cfg.profile, velocity_m_s=velocity, shaper=shaper)
         peaks = _move_peaks(guard, mass, ref)
-        viol = guard.violations(peaks)
-        guard.record(label, peaks, viol, velocity_m_s=velocity)
-        if viol:
-            raise LimitError(
-                f"{label} ({here:.3f} -> {goal:.3f} m at {velocity:g} m/s) not started: "
-                + "; ".join(v.message() for v in viol),
-                field="velocity_m_s",
-            )
+        guard.admit(
+            label,
+            peaks,
+            what=f"{label} ({here:.3f} -> {goal:.3f} m at {velocity:g} m/s)",
+            field="velocity_m_s",
+            velocity_m_s=velocity,
+        )
         worst = max(p.peak_speed_m_s for p in peaks)
         s.say(f"{label}: {cfg.profile} {here:.3f} -> {goal:.3f} m (predicted peak {worst:.2f} m/s)")
         rec = s.move(
