@@ -16,7 +16,7 @@ from pathlib import Path
 from fastapi import HTTPException, Request, status
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-__all__ = ["BodySizeLimitMiddleware", "check_bearer", "ensure_token"]
+__all__ = ["BodySizeLimitMiddleware", "auth_error", "check_bearer", "ensure_token"]
 
 
 def ensure_token(configured: str | None, path: Path) -> str:
@@ -42,36 +42,42 @@ def ensure_token(configured: str | None, path: Path) -> str:
     return token
 
 
+def auth_error(status_code: int, message: str, field: str = "Authorization") -> HTTPException:
+    """The reply refusing a request's credentials: ``AuthError`` naming ``field``.
+
+    Parameters
+    ----------
+    status_code : int
+        401 (no or malformed credentials: with ``WWW-Authenticate: Bearer``) or 403.
+    message : str
+        What was refused (never the token).
+    field : str
+        The header at fault.
+    """
+    headers = (
+        {"WWW-Authenticate": "Bearer"} if status_code == status.HTTP_401_UNAUTHORIZED else None
+    )
+    return HTTPException(
+        status_code,
+        detail={"type": "AuthError", "message": message, "field": field},
+        headers=headers,
+    )
+
+
 def check_bearer(request: Request, expected: str) -> None:
     """Raise 401/403 unless the request carries ``Authorization: Bearer <expected>``."""
     header = request.headers.get("authorization")
     if not header:
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            detail={
-                "type": "AuthError",
-                "message": "missing Authorization: Bearer <token>",
-                "field": "Authorization",
-            },
-            headers={"WWW-Authenticate": "Bearer"},
-        )
+        raise auth_error(status.HTTP_401_UNAUTHORIZED, "missing Authorization: Bearer <token>")
     scheme, _, given = header.partition(" ")
     given = given.strip()
     if scheme.lower() != "bearer" or not given or " " in given:
-        raise HTTPException(
+        raise auth_error(
             status.HTTP_401_UNAUTHORIZED,
-            detail={
-                "type": "AuthError",
-                "message": "malformed Authorization header: expected 'Bearer <token>'",
-                "field": "Authorization",
-            },
-            headers={"WWW-Authenticate": "Bearer"},
+            "malformed Authorization header: expected 'Bearer <token>'",
         )
     if not hmac.compare_digest(given.encode(), expected.encode()):
-        raise HTTPException(
-            status.HTTP_403_FORBIDDEN,
-            detail={"type": "AuthError", "message": "token refused", "field": "Authorization"},
-        )
+        raise auth_error(status.HTTP_403_FORBIDDEN, "token refused")
 
 
 class BodySizeLimitMiddleware:

@@ -1,4 +1,5 @@
-"""The routes' documented error replies come from one helper (``error_responses``)."""
+"""The routes' documented error replies (``error_responses``) and the refusal of
+credentials (``auth_error``): one helper each."""
 
 from __future__ import annotations
 
@@ -20,3 +21,14 @@ def test_state_commands_document_their_error_replies(tmp_path):
         for code in ("401", "403", "404", "409", "422"):
             ref = responses[code]["content"]["application/json"]["schema"]["$ref"]
             assert ref.endswith("/ErrorOut"), (path, code)
+
+
+def test_auth_error_401_asks_for_a_bearer_token_403_does_not():
+    from host.core.security import auth_error
+
+    e401 = auth_error(401, "missing")
+    assert e401.status_code == 401 and e401.headers == {"WWW-Authenticate": "Bearer"}
+    assert e401.detail == {"type": "AuthError", "message": "missing", "field": "Authorization"}
+    e403 = auth_error(403, "refused", field="Origin")
+    assert e403.headers is None
+    assert e403.detail == {"type": "AuthError", "message": "refused", "field": "Origin"}

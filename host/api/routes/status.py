@@ -5,11 +5,12 @@ from __future__ import annotations
 import asyncio
 import logging
 
-from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi import APIRouter, Query, Request
 
 from common.errors import LsctlError, StateError
 from host.api.deps import AuthDep, ZenohDep
 from host.api.schemas import CommandOut, EstopOut, StatusOut, TargetIn, error_responses
+from host.core.security import auth_error
 from host.zenoh_client import ZenohClient
 
 __all__ = ["router"]
@@ -73,13 +74,8 @@ def _check_estop_origin(request: Request) -> None:
         return
     own = f"{request.url.scheme}://{request.headers.get('host', '')}"
     if origin != own:
-        raise HTTPException(
-            403,
-            detail={
-                "type": "AuthError",
-                "message": f"e-stop from a page of another origin ({origin[:80]}) refused",
-                "field": "Origin",
-            },
+        raise auth_error(
+            403, f"e-stop from a page of another origin ({origin[:80]}) refused", field="Origin"
         )
 
 
