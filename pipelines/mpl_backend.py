@@ -1,10 +1,11 @@
-"""Matplotlib for the pipeline's PNGs: the headless backend and one way to save a figure."""
+"""Matplotlib for the pipeline's PNGs: the headless backend, one look for an axis and one
+way to save a figure."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["pyplot", "save_figure"]
+__all__ = ["label_axes", "pyplot", "save_figure"]
 
 
 def pyplot():
@@ -15,6 +16,26 @@ def pyplot():
     from matplotlib import pyplot as plt
 
     return plt
+
+
+def label_axes(ax, xlabel: str, ylabel: str, title: str | None = None) -> None:
+    """The report's look of one axis: labels (with units), title, a light grid, a legend.
+
+    Parameters
+    ----------
+    ax : matplotlib.axes.Axes
+        An axis whose lines are drawn (those with a label make the legend).
+    xlabel, ylabel : str
+        Axis labels, the unit in brackets (``"time [s]"``).
+    title : str, optional
+        The axis title.
+    """
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title is not None:
+        ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
 
 
 def save_figure(fig, path: str | Path) -> Path:

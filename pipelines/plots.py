@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from pipelines.mpl_backend import label_axes as _label
 from pipelines.mpl_backend import pyplot as _pyplot
 from pipelines.mpl_backend import save_figure as _save
 
@@ -46,11 +47,7 @@ def plot_positions(series: Series, path: str | Path) -> Path:
     raw = _finite(series[0][1], "ref_raw_m")
     if raw is not None:
         ax.plot(series[0][1]["t_s"], raw, color="k", lw=0.8, ls=":", label="desired (profile)")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("position [m]")
-    ax.set_title("Desired and measured position")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
+    _label(ax, "time [s]", "position [m]", "Desired and measured position")
     return _save(fig, path)
 
 
@@ -86,11 +83,12 @@ def plot_tip_deflection(
     ax.set_xlim(-DEFLECTION_LEAD_S, max(t_end, 0.1))
     ax.axvline(0.0, color="k", ls=":", lw=1, label="reference arrived")
     ax.axhline(0.0, color="k", lw=0.8)
-    ax.set_xlabel("time from the reference's arrival [s]")
-    ax.set_ylabel("tip past the final position [mm]")
-    ax.set_title("Tip deflection: shaped vs unshaped (same direction, aligned at arrival)")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
+    _label(
+        ax,
+        "time from the reference's arrival [s]",
+        "tip past the final position [mm]",
+        "Tip deflection: shaped vs unshaped (same direction, aligned at arrival)",
+    )
     return _save(fig, path)
 
 
@@ -109,11 +107,12 @@ def plot_tip_mass_sensitivity(
         m, v = zip(*measured, strict=True)
         ax.plot(m, v, "bx", ms=10, mew=3, label="run")
     ax.axvline(sens["nominal_tip_mass_kg"], color="k", ls=":", lw=1)
-    ax.set_xlabel("tip mass m_t [kg]")
-    ax.set_ylabel("vibration [% of unshaped]")
-    ax.set_title("Vibration sensitivity to tip (load) mass")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
+    _label(
+        ax,
+        "tip mass m_t [kg]",
+        "vibration [% of unshaped]",
+        "Vibration sensitivity to tip (load) mass",
+    )
     return _save(fig, path)
 
 
@@ -127,9 +126,10 @@ def plot_frequency_sensitivity(fsens: dict, path: str | Path) -> Path:
     for mode in fsens["modes"]:
         ax.axvline(mode["freq_hz"], color="k", ls=":", lw=1)
     ax.axhline(5.0, color="r", ls="--", lw=1, label="5 %")
-    ax.set_xlabel("mode frequency [Hz]")
-    ax.set_ylabel("residual vibration V [%]")
-    ax.set_title(f"Shaper sensitivity (duration {1000 * fsens['duration_s']:.0f} ms)")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
+    _label(
+        ax,
+        "mode frequency [Hz]",
+        "residual vibration V [%]",
+        f"Shaper sensitivity (duration {1000 * fsens['duration_s']:.0f} ms)",
+    )
     return _save(fig, path)
