@@ -9,7 +9,10 @@ code path under either:
   slack (~50 µs) makes a plain sleep late by that much. A tick whose deadline
   has already passed when the loop comes to wait for it is counted as an
   overrun and skipped: the clock moves to the next future deadline, never
-  catching up in a burst.
+  catching up in a burst. Its :attr:`RealTimeClock.prime` hook, if set, runs
+  once when the sleep ends and at least ``prime_margin_s`` remain before the
+  deadline: the loop computes the next tick's reference there and reads what the
+  tick will read, so the tick starts at the deadline with warm caches.
 - :class:`VirtualClock`: every deadline is "now"; time advances exactly one
   period per tick, lateness is 0, as fast as the CPU allows.
 
@@ -23,6 +26,7 @@ import gc
 import os
 import threading
 import time
+from collections.abc import Callable
 
 __all__ = ["RealTimeClock", "VirtualClock", "apply_rt_policy", "freeze_gc"]
 
@@ -40,9 +44,15 @@ class RealTimeClock:
 
     virtual = False
 
-    def __init__(self, period_s: float, spin_s: float = 200e-6) -> None:
+    def __init__(
+        self, period_s: float, spin_s: float = 200e-6, prime_margin_s: float = 50e-6
+    ) -> None:
         self.period_s = float(period_s)
         self.spin_s = float(spin_s)
+        self.prime_margin_s = float(prime_margin_s)
+        #: Called (no arguments) between the sleep and the spin, before a deadline at
+        #: least ``prime_margin_s`` [s] away; None: nothing.
+        self.prime: Callable[[], None] | None = None
         self.tick = 0
         self._t0 = 0.0
 
@@ -84,6 +94,9 @@ class RealTimeClock:
         sleep_s = deadline - now - self.spin_s
         if sleep_s > 0:
             time.sleep(sleep_s)
+        prime = self.prime
+        if prime is not None and deadline - time.monotonic() > self.prime_margin_s:
+            prime()
         now = time.monotonic()
         while now < deadline:
             now = time.monotonic()

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import queue
 import struct
 import time
@@ -204,6 +205,7 @@ class Loop:
         # zeroed pages of a fresh allocation are mapped on first write; in a VM that
         # can cost the host's fault too: milliseconds, measured as late ticks).
         np.frombuffer(self._ring, dtype=np.uint8).fill(0)
+        self._ring_records = np.frombuffer(self._ring, dtype=SAMPLE_DTYPE)
         self._pack = _SAMPLE.pack_into
         self._mask = ring_size - 1
         self.written = 0  # samples written so far; the next sample's seq
@@ -227,6 +229,10 @@ class Loop:
         self._overrun_flag = 0
         self._sample_seq = -1
         self.running = False
+        # Real time: the compiled tick (target.loop_rt.RtFast) once enable_rt_fast ran,
+        # and it again in _rt while the move's ticks run compiled (None: Python ticks).
+        self._rt_path: Any = None
+        self._rt: Any = None
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -289,6 +295,8 @@ class Loop:
             del err
 
     def _drain_mailbox(self) -> None:
+        if self._rt is not None:
+            self._rt_exit()  # a command sees (and changes) the loop's own objects
         mb = self.mailbox
         while not mb.empty():
             fn, reply = mb.get_nowait()
@@ -386,6 +394,8 @@ class Loop:
     def stop_move(self, reason: str = "stop requested", code: str = "") -> dict:
         """Controlled stop of the move in progress: decelerate the reference at
         ``accel_max_m_s2`` and let the shaper settle; the move ends ``aborted``."""
+        if self._rt is not None:
+            self._rt_exit()
         mv = self.move
         if mv is None:
             return {"stopped": False}
@@ -417,6 +427,8 @@ class Loop:
 
     def host_presence(self, host_id: str, alive: bool) -> None:
         """The service saw a host's liveliness token appear or disappear."""
+        if self._rt is not None:
+            self._rt_exit()
         mv = self.move
         if mv is None or mv.start.cmd.host_id != host_id:
             return
@@ -434,6 +446,8 @@ class Loop:
 
     def _trip(self, code: str, message: str) -> None:
         """Fault now: output 0, amplifier disabled, the move failed, the reason kept."""
+        if self._rt is not None:
+            self._rt_exit()
         self.driver.disable()
         self.amp_enabled = False
         self.u_v = 0.0
@@ -510,6 +524,37 @@ class Loop:
         Never raises; an exception becomes FAULT(``internal``).
         """
         t_start = time.perf_counter()
+        rt = self._rt
+        if rt is not None:
+            # An ordinary tick of a move, compiled (target.loop_rt): the reference here,
+            # the rest in one call; 0 back means not ordinary: the Python tick runs it.
+            seq = self.written
+            late_us = late_s * 1e6
+            try:
+                if rt.primed_seq == seq:  # the clock's prime computed it before the deadline
+                    ref_raw = rt.primed_ref
+                else:
+                    mv = rt.mv
+                    ref_raw = mv.position_at((seq - mv.start_tick) * self.period_s)
+                done = rt.step(rt.f, rt.ki, rt.plant, rt.ring, ref_raw, seq, self.clock.tick,
+                               late_us, self._overrun_flag, 0)  # fmt: skip
+            except Exception:
+                done = 0  # the Python tick meets the same failure and faults with it
+            if done:
+                rt.pack_tet(rt.ring_buf, (seq & self._mask) * _RECORD_BYTES + rt.tet_offset,
+                            (time.perf_counter() - t_start) * 1e6)  # fmt: skip
+                self._overrun_flag = 0
+                self._sample_seq = seq
+                self.written = seq + 1
+                self.t_s = self.clock.tick * self.period_s
+                self.base_m, self.u_v = rt.base_u()
+                self.stats.add((time.perf_counter() - t_start) * 1e6, late_us)
+                if done == 2:  # the sim kernel raised a flag: Python handles it
+                    self._rt_exit()
+                if not self.mailbox.empty():
+                    self._drain_mailbox()
+                return
+            self._rt_exit()
         try:
             self._tick_body(late_s, t_start)
         except Exception as err:
@@ -518,6 +563,49 @@ class Loop:
             self._fault_sample()
         if not self.mailbox.empty():
             self._drain_mailbox()
+        if self._rt_path is not None and self.move is not None:
+            self._rt_enter()
+
+    def enable_rt_fast(self) -> bool:
+        """Real time: tick the ordinary ticks of a move compiled (``target.loop_rt``), unless
+        ``LSCTL_LOOP_FAST=0``; compiles (or loads) the kernel now. Returns whether it is on."""
+        if self.virtual or os.environ.get("LSCTL_LOOP_FAST", "1") == "0":
+            return False
+        from target.loop_rt import RtFast
+
+        self._rt_path = RtFast(self._ring_records, self._ring)
+        if hasattr(self.clock, "prime"):
+            self.clock.prime = self._rt_prime
+        return True
+
+    def _rt_prime(self) -> None:
+        """Before the deadline (the clock's prime hook): the next tick's reference, and a
+        dry run of the kernel that reads what the tick will (warm caches at the deadline).
+
+        The reference depends on the move and the sample's seq only, and neither can
+        change before the tick (commands are drained after a tick)."""
+        rt = self._rt
+        if rt is None:
+            return
+        seq = self.written
+        mv = rt.mv
+        try:
+            rt.primed_ref = mv.position_at((seq - mv.start_tick) * self.period_s)
+            rt.primed_seq = seq
+            rt.step(rt.f, rt.ki, rt.plant, rt.ring, 0.0, seq, 0, 0.0, 0, 1)
+        except Exception:
+            rt.primed_seq = -1  # the tick computes it itself (and meets the failure)
+
+    def _rt_enter(self) -> None:
+        """After a Python tick: the next ticks compiled, if the move is ordinary."""
+        if self._rt is None and self._rt_path.enter(self):
+            self._rt = self._rt_path
+
+    def _rt_exit(self) -> None:
+        """The compiled path's state back into the loop's objects; Python ticks next."""
+        rt = self._rt
+        self._rt = None
+        rt.exit(self)
 
     def _fault_sample(self) -> None:
         """The sample of a tick that failed half-way: what is known, output 0, FAULT."""
@@ -678,6 +766,7 @@ class Loop:
         """
         clock = self.clock
         stats = self.stats
+        self.enable_rt_fast()
         self.running = True
         clock.start()
         try:
@@ -726,6 +815,8 @@ class Loop:
 
     def shutdown(self) -> None:
         """End a move and its run, disable the amplifier, close the driver: FINALIZED."""
+        if self._rt is not None:
+            self._rt_exit()
         if self.move is not None:
             self._end_move("aborted", "target shut down")
         if self.recording:

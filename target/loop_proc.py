@@ -243,6 +243,7 @@ class ProcLoop(Loop):
         self.segment = segment
         self._hdr = segment.header
         self._ring = segment.ring.buf  # the tick packs straight into shared memory
+        self._ring_records = segment.ring._records
         self._status_write = segment.status.write
         self.stats.tet._bins = segment.tet_bins
         self.stats.lateness._bins = segment.late_bins
@@ -382,6 +383,7 @@ class ProcLoop(Loop):
     def run_segment(self) -> None:
         """Tick until a shutdown is requested (command or SIGTERM)."""
         clock = self.clock
+        self.enable_rt_fast()
         self.running = True
         clock.start()
         t0 = getattr(clock, "t0_monotonic_s", None)
