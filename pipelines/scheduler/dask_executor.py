@@ -27,6 +27,7 @@ from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 from common.errors import LsctlError, ValidationError
+from pipelines.scheduler.executors import limit_blas_threads
 
 __all__ = ["DaskExecutor", "dask_address", "executor_factory"]
 
@@ -49,16 +50,6 @@ def dask_address(spec: str) -> str:
         f"executor {spec!r} must be 'process' or dask://HOST:PORT (e.g. dask://127.0.0.1:8786)",
         field="executor",
     )
-
-
-def _worker_init() -> None:
-    # as the process pool's workers: one BLAS thread per analysis
-    try:
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(1, user_api="blas")
-    except ImportError:  # pragma: no cover - optional speed-up
-        pass
 
 
 class _Future:
@@ -120,7 +111,7 @@ class DaskExecutor:
         else:
             self._client = address
             self._owned = False
-        self._client.run(_worker_init)
+        self._client.run(limit_blas_threads)  # as the process pool's workers
 
     @property
     def client(self) -> Any:

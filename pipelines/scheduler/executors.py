@@ -16,7 +16,7 @@ from typing import Any, Protocol
 
 from common.errors import ValidationError
 
-__all__ = ["Executor", "ProcessExecutor", "SerialExecutor"]
+__all__ = ["Executor", "ProcessExecutor", "SerialExecutor", "limit_blas_threads"]
 
 
 class Executor(Protocol):
@@ -38,8 +38,14 @@ class Executor(Protocol):
         """Release the workers (idempotent)."""
 
 
-def _worker_init() -> None:
-    # many small matrix products per analysis: BLAS threads would only contend
+def limit_blas_threads() -> None:
+    """Give this worker process one BLAS thread (each worker of a pool, local or Dask).
+
+    An analysis makes many small matrix products: BLAS threads of several workers
+    on the same cores would only contend. Without ``threadpoolctl`` nothing changes.
+    threadpoolctl limits the BLAS libraries loaded when it is called: in a fresh
+    (spawned) worker that has not imported numpy yet, that is none.
+    """
     try:
         from threadpoolctl import threadpool_limits
 
@@ -64,7 +70,7 @@ class ProcessExecutor:
         if workers < 1:
             raise ValidationError(f"workers {workers} must be >= 1", field="workers")
         ctx = multiprocessing.get_context(start_method)
-        self._pool = cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init)
+        self._pool = cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=limit_blas_threads)
 
     def submit(self, fn: Callable, /, *args: Any) -> cf.Future:
         return self._pool.submit(fn, *args)
