@@ -27,24 +27,26 @@ What the figures are:
   loop process, the status block written after it are not in it.
 - ``late_us``: each sample's wake-up lateness, ``monotonic() - deadline`` when the
   wait returned (deadline ``k`` is ``t0 + k * period`` on ``CLOCK_MONOTONIC``).
-- ``schedule_drift_ppm``: the rate of the loop's ticks against this process's
-  ``CLOCK_MONOTONIC`` (the same clock on the same machine), measured from outside
-  the loop: a sample's age at arrival is ``arrival - (t0 + t_s)``; its *lower
-  envelope* (the youngest arrival in each 0.2 s window: the sample delivered
-  fastest) is fitted with a line, and the slope is the drift. A loop whose
-  ``t_s = k * period`` ran slower or faster than its deadlines would make the
-  envelope climb or fall; skipped ticks do not bias it (a skipped tick has no
-  sample; ``t_s`` of the others stays on the schedule). With absolute deadlines it
-  is 0 up to the envelope's noise (a few ppm over 10 s).
-- ``arrival_fit_drift_ppm``: the previous definition, a line fitted through every
-  sample's age. It is not the loop's rate: telemetry leaves in batches every
-  20 ms, so the ages are a 0-20 ms sawtooth whose least-squares slope over a 10 s
-  run is biased by up to ~12 * 10 ms * 20 ms / (10 s)^2 = 24 ppm depending on where
-  the batches fall, and any trend in the delivery latency (the service's or the
-  subscriber's load) adds to it: it gave -56..+46 ppm for loops on absolute deadlines.
-- ``own_clock_drift_ppm``: the slope of ``late_us`` against ``t_s``, i.e. of the
-  wake-ups ``t0 + t_s + late`` the loop measured on its own clock against the
-  schedule (0 unless lateness trends).
+- ``schedule_drift_ppm`` (the goal's drift): the rate of the loop's ticks against
+  ``CLOCK_MONOTONIC``. Tick ``k`` woke at ``t0 + t_s + late`` (``late`` is a read of
+  the clock at the wake-up less the deadline ``t0 + k * period``, ``t_s = k *
+  period``); the slope of these wake-ups against ``t_s``, less 1, is the drift: a
+  loop that fell behind (or ran ahead of) its deadlines would show it. A skipped
+  tick has no sample and biases nothing (the others keep their ``k``). With
+  absolute deadlines it is 0 up to the lateness's own trend (< 1 ppm measured).
+- ``arrival_envelope_drift_ppm``: the same rate seen from outside the loop, by the
+  subscriber's ``CLOCK_MONOTONIC`` (same machine): a sample's age at arrival is
+  ``arrival - (t0 + t_s)``; the youngest arrival of each 0.2 s window (the sample
+  delivered fastest) forms a lower envelope, and its Theil-Sen slope is the drift.
+  A check only: the envelope scatters by ~0.4-1.2 ms from window to window
+  (telemetry batches every 20 ms, Zenoh, the subscriber's thread on a loaded
+  machine), so over a 10 s run it resolves about +-20 ppm, not better.
+- ``arrival_fit_drift_ppm``: the definition used before, a line fitted through every
+  sample's age. It is not the loop's rate: the ages are a 0-20 ms sawtooth (the
+  batches), whose least-squares slope over 10 s is biased by up to ~12 * 10 ms *
+  20 ms / (10 s)^2 = 24 ppm depending on where the batches fall, and any trend in
+  delivery latency adds to it (-170 .. +520 ppm measured for loops whose wake-ups
+  drifted by less than 1 ppm).
 """
 
 from __future__ import annotations
@@ -156,13 +158,14 @@ def _drift_ppm(
     Returns
     -------
     dict
-        ``schedule_drift_ppm`` (lower envelope), ``arrival_fit_drift_ppm`` (every
-        arrival), ``own_clock_drift_ppm`` (lateness against the schedule).
+        ``schedule_drift_ppm`` (the wake-ups), ``arrival_envelope_drift_ppm`` (the
+        arrivals' lower envelope), ``arrival_fit_drift_ppm`` (every arrival).
     """
     rel = t_s - t_s[0]
+    wake_s = rel + late_us * 1e-6  # since the first sample's deadline, on the loop's clock
     age_s = arrival_s - (t0_mono_s + t_s)
-    win = np.floor(rel / window_s).astype(np.int64)
     per_window = window_s / float(np.median(np.diff(t_s)))
+    win = np.floor(rel / window_s).astype(np.int64)
     env_t, env_age = [], []
     for w in range(int(win[-1])):  # the last, partial window left out
         idx = np.flatnonzero(win == w)
@@ -170,11 +173,15 @@ def _drift_ppm(
             j = idx[np.argmin(age_s[idx])]
             env_t.append(rel[j])
             env_age.append(age_s[j])
-    env = float(np.polyfit(env_t, env_age, 1)[0]) if len(env_t) >= 3 else float("nan")
+    env = float("nan")
+    if len(env_t) >= 3:
+        et, ea = np.array(env_t), np.array(env_age)
+        i, j = np.triu_indices(len(et), 1)
+        env = float(np.median((ea[j] - ea[i]) / (et[j] - et[i])))  # Theil-Sen
     return {
-        "schedule_drift_ppm": env * 1e6,
+        "schedule_drift_ppm": (float(np.polyfit(rel, wake_s, 1)[0]) - 1.0) * 1e6,
+        "arrival_envelope_drift_ppm": env * 1e6,
         "arrival_fit_drift_ppm": float(np.polyfit(rel, age_s, 1)[0]) * 1e6,
-        "own_clock_drift_ppm": float(np.polyfit(rel, late_us * 1e-6, 1)[0]) * 1e6,
     }
 
 
@@ -228,6 +235,7 @@ def run() -> dict:
             "overruns_per_minute": [r["target"]["overruns_per_minute"] for r in mine],
             "tet_p99_us": [r["target"]["tet_us"]["p99"] for r in mine],
             "drift_ppm": [r["target"]["schedule_drift_ppm"] for r in mine],
+            "arrival_envelope_drift_ppm": [r["target"]["arrival_envelope_drift_ppm"] for r in mine],
             "arrival_fit_drift_ppm": [r["target"]["arrival_fit_drift_ppm"] for r in mine],
             "tet_p50_us": [r["target"]["tet_us"]["p50"] for r in mine],
             "floor_lateness_p99_us": [r["floor"]["lateness_us"]["p99"] for r in mine],
@@ -248,7 +256,8 @@ def run() -> dict:
             f"overruns {t['overruns']} "
             f"({t['overruns_per_minute']:.1f}/min, floor {f['missed_per_minute']:.1f}/min), "
             f"drift {t['schedule_drift_ppm']:+.1f} ppm "
-            f"(all-arrival fit {t['arrival_fit_drift_ppm']:+.1f}); "
+            f"(arrivals: envelope {t['arrival_envelope_drift_ppm']:+.1f}, "
+            f"fit {t['arrival_fit_drift_ppm']:+.1f}); "
             f"p99 {q['lateness_p99_vs_floor']:.2f}x, "
             f"p99.9 {q['lateness_p99.9_vs_floor']:.2f}x of the floor; goals "
             + ("met" if not missed else "not met: " + ", ".join(missed))
