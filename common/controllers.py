@@ -26,26 +26,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.checks import finite as _finite
+from common.checks import positive
 from common.errors import ValidationError
 from common.schemas import ControllerFile
 
 __all__ = ["ControllerStepper", "DiscreteTF", "lead_lag", "pd", "pd_z", "pid"]
 
 
-def _finite(name: str, value: float) -> float:
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValidationError(f"{name} {value} must be finite", field=name)
-    return value
-
-
 def _check_rate(sample_rate_hz: float) -> float:
-    rate = float(sample_rate_hz)
-    if not (math.isfinite(rate) and rate > 0):
-        raise ValidationError(
-            f"sample_rate_hz {sample_rate_hz} must be finite and > 0", field="sample_rate_hz"
-        )
-    return rate
+    return positive("sample_rate_hz", sample_rate_hz)
 
 
 @dataclass(frozen=True)
@@ -290,10 +280,8 @@ def lead_lag(gain_v_m: float, zero_hz: float, pole_hz: float, sample_rate_hz: fl
     """
     rate = _check_rate(sample_rate_hz)
     k = _finite("gain_v_m", gain_v_m)
-    zero_hz = float(zero_hz)
+    zero_hz = positive("zero_hz", zero_hz)
     pole_hz = float(pole_hz)
-    if not (math.isfinite(zero_hz) and zero_hz > 0):
-        raise ValidationError(f"zero_hz {zero_hz} must be finite and > 0", field="zero_hz")
     if not pole_hz > 0 or math.isnan(pole_hz):
         raise ValidationError(f"pole_hz {pole_hz} must be > 0 (inf allowed)", field="pole_hz")
     a = math.exp(-2.0 * math.pi * zero_hz / rate)

@@ -28,6 +28,8 @@ from bisect import bisect_right
 
 import numpy as np
 
+from common.checks import finite as _finite
+from common.checks import positive as _positive
 from common.errors import LimitError, ValidationError
 from common.schemas import ChirpParams, LimitsFile, MoveRequest, StepParams
 
@@ -51,20 +53,6 @@ DEFAULT_VELOCITY_M_S = 1.0
 DEFAULT_ACCEL_M_S2 = 10.0
 #: Default jerk of the S-curve [m/s³].
 DEFAULT_JERK_M_S3 = 200.0
-
-
-def _positive(name: str, value: float) -> float:
-    value = float(value)
-    if not (math.isfinite(value) and value > 0):
-        raise ValidationError(f"{name} {value} must be finite and > 0", field=name)
-    return value
-
-
-def _finite(name: str, value: float) -> float:
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValidationError(f"{name} {value} must be finite", field=name)
-    return value
 
 
 class Profile(ABC):

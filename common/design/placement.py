@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.checks import positive
 from common.controllers import DiscreteTF
 from common.design.loop import plant_response
 from common.errors import ValidationError
@@ -142,9 +143,7 @@ def wn_zeta_to_z(freq_hz: float, zeta: float, sample_rate_hz: float) -> complex:
     sample_rate_hz : float
         Loop rate [Hz].
     """
-    f = float(freq_hz)
-    if not (math.isfinite(f) and f > 0):
-        raise ValidationError(f"freq_hz {freq_hz} must be finite and > 0", field="freq_hz")
+    f = positive("freq_hz", freq_hz)
     z = float(zeta)
     if not (math.isfinite(z) and 0 < z < 1):
         raise ValidationError(f"zeta {zeta} must be in (0, 1) for a complex pair", field="zeta")

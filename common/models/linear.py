@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import astuple, dataclass
 
 import numpy as np
 
+from common.checks import positive
 from common.errors import ValidationError
 from common.models.params import FlexibleParams, MassDamperParams, PlantParams
 
@@ -121,12 +121,7 @@ def continuous_ss(params: PlantParams) -> StateSpaceModel:
 
 
 def _check_rate(sample_rate_hz: float) -> float:
-    rate = float(sample_rate_hz)
-    if not (math.isfinite(rate) and rate > 0):
-        raise ValidationError(
-            f"sample_rate_hz {sample_rate_hz} must be finite and > 0", field="sample_rate_hz"
-        )
-    return rate
+    return positive("sample_rate_hz", sample_rate_hz)
 
 
 def discretize(model: StateSpaceModel, dt_s: float) -> StateSpaceModel:
@@ -146,9 +141,7 @@ def discretize(model: StateSpaceModel, dt_s: float) -> StateSpaceModel:
     """
     if model.is_discrete:
         raise ValidationError(f"model is already discrete (dt_s {model.dt_s})", field="dt_s")
-    if not (math.isfinite(dt_s) and dt_s > 0):
-        raise ValidationError(f"dt_s {dt_s} must be finite and > 0", field="dt_s")
-    rate = 1.0 / float(dt_s)
+    rate = 1.0 / positive("dt_s", dt_s)
     Ad, Bd = _zoh(np.asarray(model.A), np.asarray(model.B), 1.0 / rate)
     Cd, Dd = model.C, model.D
     return StateSpaceModel(

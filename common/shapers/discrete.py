@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.checks import positive
 from common.errors import ValidationError
 from common.schemas import ModeSpec, ShaperFile
 from common.shapers.design import design_mode, design_shaper
@@ -122,12 +123,7 @@ class Taps:
 
 
 def _check_rate(sample_rate_hz: float) -> float:
-    fs = float(sample_rate_hz)
-    if not (math.isfinite(fs) and fs > 0):
-        raise ValidationError(
-            f"sample_rate_hz = {sample_rate_hz!r} must be > 0 Hz", field="sample_rate_hz"
-        )
-    return fs
+    return positive("sample_rate_hz", sample_rate_hz)
 
 
 def _check_method(method: str) -> str:
