@@ -86,6 +86,8 @@ def _recording(
         from target.runfiles.store import RunIndex
     except ImportError:
         return None, None, []
+    from target.runfiles.chunks import DEFAULT_ZSTD_LEVEL
+    from target.runfiles.recorder import VIRTUAL_CLOCK_ZSTD_LEVEL
     from target.runfiles.recorder_proc import RecorderProcess, lock_run_dir
 
     # Wait for whoever still writes here (the recorder process of a killed target
@@ -93,10 +95,13 @@ def _recording(
     lock = lock_run_dir(run_dir)
     index = RunIndex(run_dir)
     recovered = index.recover_incomplete()
+    # The virtual clock's runs: compression is most of the recorder's CPU time there.
+    level = VIRTUAL_CLOCK_ZSTD_LEVEL if virtual_clock else DEFAULT_ZSTD_LEVEL
     if own_process:
         lock.close()  # the recorder process takes it
-        return RecorderProcess(run_dir, fsync=fsync, report_thread=virtual_clock), index, recovered
-    return _LockedRecorder(Recorder(run_dir, fsync=fsync), lock), index, recovered
+        rec = RecorderProcess(run_dir, fsync=fsync, report_thread=virtual_clock, zstd_level=level)
+        return rec, index, recovered
+    return _LockedRecorder(Recorder(run_dir, fsync=fsync, zstd_level=level), lock), index, recovered
 
 
 class _LockedRecorder:

@@ -20,18 +20,38 @@ framing (``RecordBuilder``).
 
 The writer's chunk state is private to ``mcap`` (checked for ``mcap`` 1.x); if
 it is not found, :func:`add_messages` falls back to ``add_message`` per message.
+
+:class:`LevelWriter` is the package's ``Writer`` with zstd chunks compressed at a
+level of the caller's choice through one reused ``ZstdCompressor`` (the package
+calls ``zstandard.compress`` at its default level 3, building a compressor per
+chunk). zstd dominates a virtual-clock run's recording: level 3 took 37 % of the
+recorder's CPU time (py-spy, the seed's shaped move); on that move's chunks, level 1
+compressed in 0.34-0.58x the time of level 3, at 1.85 against 2.08 times smaller.
+At level 3 the file is byte for byte ``Writer``'s (tested).
 """
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Sequence
 
 import numpy as np
+import zstandard
 from mcap.opcode import Opcode
-from mcap.records import MessageIndex
-from mcap.writer import Writer
+from mcap.records import Chunk, ChunkIndex, MessageIndex
+from mcap.writer import CompressionType, IndexType, Writer
 
-__all__ = ["MESSAGE_HEADER_BYTES", "add_messages", "add_messages_each", "message_records"]
+__all__ = [
+    "DEFAULT_ZSTD_LEVEL",
+    "MESSAGE_HEADER_BYTES",
+    "LevelWriter",
+    "add_messages",
+    "add_messages_each",
+    "message_records",
+]
+
+#: The zstd level of the ``mcap`` package's writer (``zstandard.compress``'s default).
+DEFAULT_ZSTD_LEVEL = 3
 
 #: Bytes of a Message record before its data: opcode, record length, channel id,
 #: sequence, log time, publish time.
@@ -249,3 +269,89 @@ def _writer_state(writer: Writer):
     if not hasattr(stats, "channel_message_counts"):
         return None
     return builder, stats, int(chunk_size), finalize
+
+
+# The private attributes of mcap 1.x's Writer that LevelWriter's chunk closing uses.
+_CHUNK_STATE = (
+    "chunk_builder",
+    "statistics",
+    "enable_crcs",
+    "record_builder",
+    "stream",
+    "index_types",
+    "chunk_indices",
+)
+
+
+class LevelWriter(Writer):
+    """An ``mcap.writer.Writer`` with zstd chunks at compression level ``zstd_level``.
+
+    Parameters
+    ----------
+    output : file-like
+        As ``Writer``'s.
+    zstd_level : int
+        zstd compression level of every chunk (negative: zstd's fast levels).
+    **kwargs
+        ``Writer``'s other parameters (``compression`` is zstd).
+
+    Notes
+    -----
+    A chunk is closed exactly as ``Writer`` closes it (the same records in the same
+    order: Chunk, then its Message Index records), only its data compressed with a
+    ``zstandard.ZstdCompressor(level=zstd_level)`` made once. If the package's chunk
+    state is not where mcap 1.x keeps it, the package's own closing is used (level 3).
+    """
+
+    def __init__(self, output, *, zstd_level: int = DEFAULT_ZSTD_LEVEL, **kwargs) -> None:
+        super().__init__(output, compression=CompressionType.ZSTD, **kwargs)
+        self.zstd_level = int(zstd_level)
+        self._zstd = zstandard.ZstdCompressor(level=self.zstd_level)
+        self._own_chunks = all(hasattr(self, f"_Writer__{name}") for name in _CHUNK_STATE) and (
+            hasattr(self, "_Writer__flush")
+        )
+
+    def _Writer__finalize_chunk(self) -> None:  # noqa: N802 - overrides Writer.__finalize_chunk
+        if not self._own_chunks:
+            super()._Writer__finalize_chunk()
+            return
+        builder = self._Writer__chunk_builder
+        if not builder or builder.num_messages == 0:
+            return
+        self._Writer__statistics.chunk_count += 1
+        chunk_data = builder.end()
+        compressed = self._zstd.compress(chunk_data)
+        chunk = Chunk(
+            compression="zstd",
+            data=compressed,
+            message_start_time=builder.message_start_time,
+            message_end_time=builder.message_end_time,
+            uncompressed_crc=zlib.crc32(chunk_data) if self._Writer__enable_crcs else 0,
+            uncompressed_size=len(chunk_data),
+        )
+        records = self._Writer__record_builder
+        stream = self._Writer__stream
+        self._Writer__flush()
+        chunk_start = stream.tell()
+        chunk.write(records)
+        chunk_index = ChunkIndex(
+            message_start_time=chunk.message_start_time,
+            message_end_time=chunk.message_end_time,
+            chunk_start_offset=chunk_start,
+            chunk_length=records.count,
+            message_index_offsets={},
+            message_index_length=0,
+            compression=chunk.compression,
+            compressed_size=len(compressed),
+            uncompressed_size=chunk.uncompressed_size,
+        )
+        self._Writer__flush()
+        index_start = stream.tell()
+        if self._Writer__index_types & IndexType.MESSAGE:
+            for channel_id, index in builder.message_indices.items():
+                chunk_index.message_index_offsets[channel_id] = index_start + records.count
+                index.write(records)
+        chunk_index.message_index_length = records.count
+        self._Writer__flush()
+        self._Writer__chunk_indices.append(chunk_index)
+        builder.reset()

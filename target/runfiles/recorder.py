@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
+from mcap.writer import Writer
 
 from common import runformat as rf
 from common import sample_pb
@@ -47,7 +47,10 @@ from common.strict_json import strict_json
 from common.wire import SAMPLE_DTYPE, SAMPLE_FIELDS, encode_batch, validate_run_id
 from target.runfiles import chunks
 
-__all__ = ["Recorder", "write_index_entry"]
+__all__ = ["VIRTUAL_CLOCK_ZSTD_LEVEL", "Recorder", "warm_up", "write_index_entry"]
+
+#: zstd level of run files recorded on the virtual clock (real time: the package's 3).
+VIRTUAL_CLOCK_ZSTD_LEVEL = 1
 
 _FLUSH_FILL = 0.8  # close a chunk at this fraction of flush_interval_s: margin for queueing
 # fsync a flush unless the last fsync is younger than this fraction of flush_interval_s of
@@ -146,6 +149,11 @@ class Recorder:
         Called on the writer thread once a :meth:`finish_run` has been handled (the
         run closed, or its closing failed), when :meth:`status` already shows it:
         :mod:`target.runfiles.recorder_proc` reports it at once.
+    zstd_level : int
+        zstd level of the file's chunks (:class:`target.runfiles.chunks.LevelWriter`):
+        3, the ``mcap`` package's, by default; the virtual clock's target uses
+        :data:`VIRTUAL_CLOCK_ZSTD_LEVEL`, where compression is most of the recorder's
+        CPU time.
     """
 
     def __init__(
@@ -157,6 +165,7 @@ class Recorder:
         fsync: bool = True,
         share_gil: bool = True,
         on_run_end: Callable[[], None] | None = None,
+        zstd_level: int = chunks.DEFAULT_ZSTD_LEVEL,
         _per_message: bool = False,
     ) -> None:
         if not flush_interval_s > 0:
@@ -174,6 +183,7 @@ class Recorder:
         # one Writer.add_message per sample): the baseline of benchmarks and tests.
         self._per_message = bool(_per_message)
         self._on_run_end = on_run_end
+        self._zstd_level = int(zstd_level)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False
         self._close_lock = threading.Lock()
@@ -389,7 +399,7 @@ class Recorder:
             if run.final_path.exists():
                 raise FileExistsError(f"run {run_id} already exists: {run.final_path}")
             run.file = _HashingFile(run.part_path)
-            run.writer = _open_writer(run)
+            run.writer = _open_writer(run, self._zstd_level)
             run.file.flush()
         except Exception as err:
             self._fail(run, err)
@@ -523,6 +533,29 @@ class Recorder:
             write_index_entry(self.run_dir, entry, fsync=self._fsync)
 
 
+def warm_up(zstd_level: int = chunks.DEFAULT_ZSTD_LEVEL) -> None:
+    """Do once what a process's first run would otherwise do when it starts.
+
+    A run into memory, never to disk: the ``lsctl.Sample`` schema (the protobuf
+    descriptor modules' import, 0.3-0.9 s of CPU on the loaded 2-core VM), the MCAP
+    writer, zstd at ``zstd_level`` and the bulk encoders. The recorder's process calls
+    it at its start, so the first move of a target does not wait for that.
+    """
+    import io
+
+    samples = np.zeros(2, SAMPLE_DTYPE)
+    writer = chunks.LevelWriter(io.BytesIO(), zstd_level=zstd_level, enable_data_crcs=True)
+    writer.start(profile=rf.PROFILE, library="lsctl")
+    schema_id = writer.register_schema(
+        rf.SAMPLE_SCHEMA_NAME, rf.PROTOBUF_ENCODING, sample_pb.descriptor_set()
+    )
+    channel_id = writer.register_channel(rf.TOPIC_SAMPLES, rf.PROTOBUF_ENCODING, schema_id)
+    writer.add_message(channel_id, log_time=0, data=encode_batch(samples), publish_time=0)
+    times = np.arange(len(samples), dtype=np.int64)
+    chunks.add_messages(writer, channel_id, 1, times, sample_pb.encode_payloads(samples))
+    writer.finish()
+
+
 def write_index_entry(run_dir: Path, entry: dict, *, fsync: bool = True) -> Path:
     """Atomically write the sidecar index entry ``<run_id>.json`` of a run.
 
@@ -553,13 +586,13 @@ def write_index_entry(run_dir: Path, entry: dict, *, fsync: bool = True) -> Path
     return path
 
 
-def _open_writer(run: _Run) -> Writer:
+def _open_writer(run: _Run, zstd_level: int = chunks.DEFAULT_ZSTD_LEVEL) -> Writer:
     assert run.file is not None
     # enable_data_crcs: the Data End record carries the CRC-32 of the whole data
     # section (mcap leaves it 0 by default), so a reader can check the file as a whole.
-    writer = Writer(
+    writer = chunks.LevelWriter(
         run.file,
-        compression=CompressionType.ZSTD,
+        zstd_level=zstd_level,
         chunk_size=4 * 1024 * 1024,
         enable_data_crcs=True,
     )
@@ -630,17 +663,27 @@ def _as_metadata(metadata: dict[str, Any]) -> dict[str, str]:
 
 
 def _log_times_ns(run: _Run, t_s: np.ndarray) -> np.ndarray:
-    """Log times [ns] (int64) of samples at ``t_s``, in slices of :data:`_TIME_SLICE`."""
-    out = np.empty(len(t_s), dtype=np.int64)
-    for start in range(0, len(t_s), _TIME_SLICE):
-        part = t_s[start : start + _TIME_SLICE]
-        first = run.log_time_ns(float(part[0]))  # anchors the origin if needed
-        assert run.origin_ns is not None
-        t = np.where(np.isfinite(part), part, part[0] if np.isfinite(part[0]) else 0.0)
-        times = np.round(t.astype(np.float64) * 1e9).astype(np.int64) + run.origin_ns
-        times[0] = first
-        out[start : start + len(part)] = np.maximum(times, 0)
-    return out
+    """Log times [ns] (int64) of samples at ``t_s``, in slices of :data:`_TIME_SLICE`.
+
+    Each slice's samples are timed from their own ``t_s``; a non-finite ``t_s`` takes
+    its slice's first (or 0 if that one is not finite either), and a slice's first
+    sample, if not finite, the run's last good time (:meth:`_Run.log_time_ns`). All
+    slices at once, with numpy: the same values as slice by slice (tested).
+    """
+    n = len(t_s)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    run.log_time_ns(float(t_s[0]))  # anchors the origin if needed
+    assert run.origin_ns is not None
+    t = np.asarray(t_s, dtype=np.float64)
+    heads = t[::_TIME_SLICE]
+    good_heads = np.isfinite(heads)
+    fill = np.repeat(np.where(good_heads, heads, 0.0), _TIME_SLICE)[:n]
+    t = np.where(np.isfinite(t), t, fill)
+    times = np.round(t * 1e9).astype(np.int64) + run.origin_ns
+    if not good_heads.all():
+        times[::_TIME_SLICE][~good_heads] = run.log_time_ns(math.nan)
+    return np.maximum(times, 0)
 
 
 def _samples_protobuf_each(samples: np.ndarray) -> list[bytes]:

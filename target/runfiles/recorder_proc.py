@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from common.wire import SAMPLE_DTYPE
+from target.runfiles.chunks import DEFAULT_ZSTD_LEVEL
 
 __all__ = ["LOCK_NAME", "RecorderProcess", "lock_run_dir"]
 
@@ -68,6 +69,8 @@ class RecorderProcess:
         False (real time): they are read by whoever asks for :meth:`status` or
         :meth:`behind` (the publisher, in its quiet window after a tick), so no
         thread of this process takes the GIL at a moment of the child's choosing.
+    zstd_level : int
+        Passed to the recorder (the zstd level of the file's chunks).
     """
 
     def __init__(
@@ -77,6 +80,7 @@ class RecorderProcess:
         fsync: bool = True,
         flush_interval_s: float = 1.0,
         report_thread: bool = False,
+        zstd_level: int = DEFAULT_ZSTD_LEVEL,
     ):
         ctx = multiprocessing.get_context("spawn")  # never fork a process with Zenoh in it
         cmd_r, self._cmd = ctx.Pipe(duplex=False)
@@ -91,6 +95,7 @@ class RecorderProcess:
                 bool(fsync),
                 float(flush_interval_s),
                 os.getpid(),
+                int(zstd_level),
             ),
             name="lsctl-recorder",
             daemon=False,
@@ -323,9 +328,19 @@ def _watch_parent(parent_pid: int, gone: threading.Event, status_q: Any) -> None
 
 
 def _child_main(
-    cmd_r, status_q, run_dir: str, fsync: bool, flush_interval_s: float, parent_pid: int = 0
+    cmd_r,
+    status_q,
+    run_dir: str,
+    fsync: bool,
+    flush_interval_s: float,
+    parent_pid: int = 0,
+    zstd_level: int = DEFAULT_ZSTD_LEVEL,
 ) -> None:
-    """The child: forward every command to a Recorder; report status ~20 times a second."""
+    """The child: forward every command to a Recorder; report status ~20 times a second.
+
+    Before it reads the first command it writes a run into memory
+    (:func:`target.runfiles.recorder.warm_up`): the target's first move does not wait
+    for the imports and first calls of a run's start."""
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
     sys.setswitchinterval(_CHILD_SWITCH_INTERVAL_S)
@@ -336,9 +351,11 @@ def _child_main(
         name="lsctl-recorder-parent",
         daemon=True,
     ).start()
-    from target.runfiles.recorder import Recorder
+    from target.runfiles.recorder import Recorder, warm_up
 
     lock = lock_run_dir(Path(run_dir))  # released when this process exits
+    with contextlib.suppress(Exception):  # a failure here shows at the first run instead
+        warm_up(zstd_level)
 
     processed = 0
     last_report = 0.0
@@ -359,6 +376,7 @@ def _child_main(
         flush_interval_s=flush_interval_s,
         share_gil=False,
         on_run_end=report,
+        zstd_level=zstd_level,
     )
     try:
         while True:

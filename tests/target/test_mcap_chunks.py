@@ -147,3 +147,43 @@ def test_fixed_size_payload_array_gives_the_same_file_as_bytes_each():
         assert len(summary.chunk_indexes) > 3  # chunks filled mid-batch
         got = [m.data for _, _, m in make_reader(f).iter_messages()]
     assert got == [row.tobytes() for row in payloads]
+
+
+def _write_level(writer_cls, **kwargs) -> bytes:
+    """A file of single messages and bulk batches over several chunks, CRCs on."""
+    samples = make_samples(1200, seed=5)
+    payloads = sample_pb.encode_payloads(samples)
+    times = ORIGIN_NS + np.arange(len(samples), dtype=np.int64) * 1_000_000
+    out = io.BytesIO()
+    w = writer_cls(out, chunk_size=30_000, enable_data_crcs=True, **kwargs)
+    w.start(profile="p", library="t")
+    ch = w.register_channel("/s", "protobuf", w.register_schema("s", "protobuf", b""))
+    w.add_message(ch, log_time=ORIGIN_NS, data=b"first", publish_time=ORIGIN_NS, sequence=0)
+    chunks.add_messages(w, ch, 1, times[:700], payloads[:700])
+    w.flush()
+    chunks.add_messages(w, ch, 701, times[700:], payloads[700:])
+    w.finish()
+    return out.getvalue()
+
+
+def test_level_writer_at_level_3_writes_the_library_writers_file():
+    """The reference is mcap's own Writer (zstd at zstandard.compress's default level 3)."""
+    want = _write_level(Writer, compression=CompressionType.ZSTD)
+    assert _write_level(chunks.LevelWriter, zstd_level=chunks.DEFAULT_ZSTD_LEVEL) == want
+
+
+@pytest.mark.parametrize("level", [1, -1, 9])
+def test_level_writer_files_read_back_with_the_library_reader(level):
+    """Another level: other compressed bytes, the same messages; chunk CRCs checked."""
+    want = _write_level(Writer, compression=CompressionType.ZSTD)
+    got = _write_level(chunks.LevelWriter, zstd_level=level)
+    assert got != want
+
+    def messages(data):
+        reader = make_reader(io.BytesIO(data), validate_crcs=True)
+        return [(m.sequence, m.log_time, m.data) for _, _, m in reader.iter_messages()]
+
+    assert messages(got) == messages(want)
+    summary = make_reader(io.BytesIO(got)).get_summary()
+    assert summary.statistics.chunk_count > 3
+    assert {c.compression for c in summary.chunk_indexes} == {"zstd"}

@@ -384,3 +384,64 @@ def test_recorder_process_round_trip_and_backlog(tmp_path, report_thread):
         np.testing.assert_array_equal(
             bits(run.samples[name].to_numpy()), bits(samples[name]), err_msg=name
         )
+
+
+def _log_times_by_slice(run, t_s: np.ndarray) -> np.ndarray:
+    """The definition, one slice of 50 at a time (the recorder's code before it did all
+    slices at once): a non-finite time takes its slice's first (or 0), a non-finite first
+    the run's last good time."""
+    from target.runfiles.recorder import _TIME_SLICE
+
+    out = np.empty(len(t_s), dtype=np.int64)
+    for start in range(0, len(t_s), _TIME_SLICE):
+        part = t_s[start : start + _TIME_SLICE]
+        first = run.log_time_ns(float(part[0]))
+        t = np.where(np.isfinite(part), part, part[0] if np.isfinite(part[0]) else 0.0)
+        times = np.round(t.astype(np.float64) * 1e9).astype(np.int64) + run.origin_ns
+        times[0] = first
+        out[start : start + len(part)] = np.maximum(times, 0)
+    return out
+
+
+def test_log_times_of_all_slices_at_once_equal_slice_by_slice():
+    from target.runfiles.recorder import _log_times_ns, _Run
+
+    rng = np.random.default_rng(3)
+    for trial in range(200):
+        n = int(rng.integers(1, 1200))
+        t_s = rng.uniform(-1.0, 100.0, n)
+        if trial % 3:
+            bad = rng.random(n) < rng.choice([0.01, 0.2, 0.9])
+            t_s[bad] = rng.choice([np.nan, np.inf, -np.inf], int(bad.sum()))
+        origin = None if trial % 5 == 0 else int(rng.integers(0, 2**62))
+        got_run = _Run("r", {}, Path("p"), Path("f"), 0.0, origin, last_t_s=float(trial))
+        want_run = _Run("r", {}, Path("p"), Path("f"), 0.0, origin, last_t_s=float(trial))
+        got = _log_times_ns(got_run, t_s)
+        want_run.origin_ns = got_run.origin_ns  # anchored to the wall clock if None
+        np.testing.assert_array_equal(got, _log_times_by_slice(want_run, t_s))
+
+
+@pytest.mark.parametrize("level", [1, -1])
+def test_faster_zstd_levels_write_the_same_run(tmp_path, level):
+    """The virtual clock's level: the same messages as at level 3, read by the loader."""
+    from target.runfiles.recorder import VIRTUAL_CLOCK_ZSTD_LEVEL
+
+    assert VIRTUAL_CLOCK_ZSTD_LEVEL == 1
+    samples = make_samples(2600)
+    messages = {}
+    for lvl in (3, level):
+        with Recorder(tmp_path / str(lvl), fsync=False, zstd_level=lvl) as rec:
+            rec.start_run("r-level", METADATA, time_origin_ns=1_700_000_000_000_000_000)
+            rec.event(EVENTS[0])
+            for i in range(0, len(samples), 1000):
+                rec.write(samples[i : i + 1000])
+            rec.finish_run()
+        with open(tmp_path / str(lvl) / "r-level.mcap", "rb") as f:
+            reader = make_reader(f, validate_crcs=True)
+            messages[lvl] = [(c.topic, m.log_time, m.data) for _, c, m in reader.iter_messages()]
+        run = load_mcap(tmp_path / str(lvl) / "r-level.mcap")
+        for name in SAMPLE_FIELDS:
+            np.testing.assert_array_equal(bits(run.samples[name].to_numpy()), bits(samples[name]))
+    assert messages[level] == messages[3]
+    files = [(tmp_path / str(lvl) / "r-level.mcap").read_bytes() for lvl in (3, level)]
+    assert files[0] != files[1]
