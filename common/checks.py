@@ -35,20 +35,8 @@ def finite(name: str, value: float) -> float:
 
 
 def positive(name: str, value: float) -> float:
-    """``value`` as a float, refused unless finite and > 0.
-
-    Parameters
-    ----------
-    name : str
-        The input's field name (in the message and as ``field``).
-    value : float
-        The value given (a rate [Hz], a duration [s], a mass [kg], ...).
-
-    Raises
-    ------
-    ValidationError
-        ``value`` is NaN, infinite, zero or negative.
-    """
+    """As :func:`finite` (a rate [Hz], a duration [s], a mass [kg], ...), and refused
+    unless > 0 too: ``ValidationError`` for NaN, infinite, zero or negative."""
     value = float(value)
     if not (math.isfinite(value) and value > 0):
         raise ValidationError(f"{name} {value} must be finite and > 0", field=name)
