@@ -547,7 +547,9 @@ class Loop:
                 self._sample_seq = seq
                 self.written = seq + 1
                 self.t_s = self.clock.tick * self.period_s
-                self.base_m, self.u_v = rt.base_u()
+                f = rt.f  # no tuple: nothing for the garbage collector per tick
+                self.base_m = f.item(rt.i_base)
+                self.u_v = f.item(rt.i_u)
                 self.stats.add((time.perf_counter() - t_start) * 1e6, late_us)
                 if done == 2:  # the sim kernel raised a flag: Python handles it
                     self._rt_exit()

@@ -225,6 +225,9 @@ class RtFast:
         ki[K_CB], ki[K_NB], ki[K_CA], ki[K_NA] = cb, nb, ca, na
         ki[K_CZ], ki[K_NZ], ki[K_TA], ki[K_NT] = cz, nz, ta, nt
         ki[K_SB], ki[K_SIZE], ki[K_OUT], ki[K_REFS] = sb, size, out, refs
+        #: Where in ``f`` the last tick's base reading [m] and output [V] are.
+        self.i_base = out + 3
+        self.i_u = N_PARAMS + S_U
 
     def enter(self, loop: Any) -> bool:
         """Copy ``loop``'s tick state into the arrays, if its move is ordinary (between
@@ -337,11 +340,6 @@ class RtFast:
         self.shaper = None
         self.mv = None
         self.primed_seq = -1
-
-    def base_u(self) -> tuple[float, float]:
-        """The last tick's base reading [m] and output [V] (for the loop's attributes)."""
-        o = int(self.ki[K_OUT])
-        return float(self.f[o + 3]), float(self.f[N_PARAMS + S_U])
 
 
 def _entry_point(args: tuple) -> Any:
