@@ -34,6 +34,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from common.checks import positive
 from common.errors import ValidationError
 from common.lab_defaults import MODE_LOADS_KG, TABLE3_MODES, VERIFY_LOADS_KG, seed_controller_doc
 from common.schemas import dump_yaml
@@ -198,13 +199,10 @@ class TuneConfig:
             "step_voltage_v", "step_s", "step_distance_m", "rigid_v_tol", "distance_m",
             "velocity_m_s",
         ):  # fmt: skip
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValidationError(f"{name} {value} must be finite and > 0", field=name)
+            positive(name, getattr(self, name))
         for name in ("encoder_max_speed_m_s", "no_load_speed_m_s"):
-            value = getattr(self, name)
-            if value is not None and not (math.isfinite(value) and value > 0):
-                raise ValidationError(f"{name} {value} must be finite and > 0", field=name)
+            if getattr(self, name) is not None:
+                positive(name, getattr(self, name))
         for name in ("speed_margin", "following_margin"):
             value = getattr(self, name)
             if not 0.0 <= value < 1.0:

@@ -31,6 +31,7 @@ import numpy as np
 from numba import njit
 from scipy.linalg import expm
 
+from common.checks import positive
 from common.errors import ValidationError
 from common.profiles import make_profile
 from common.schemas import LimitsFile, MoveRequest, ShaperFile
@@ -88,9 +89,7 @@ class StageModel:
 
     def __post_init__(self) -> None:
         for name in ("base_kg", "k_m_n_v"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValidationError(f"{name} {value} must be finite and > 0", field=name)
+            positive(name, getattr(self, name))
         if not (math.isfinite(self.b_n_s_m) and self.b_n_s_m >= 0):
             raise ValidationError(f"b_n_s_m {self.b_n_s_m} must be >= 0", field="b_n_s_m")
 

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from common.errors import ValidationError
+from common.checks import positive
 
 __all__ = ["COLUMNS", "DriftConfig", "drift_of", "read_table", "trend", "upsert_row"]
 
@@ -81,9 +81,7 @@ class DriftConfig:
 
     def __post_init__(self) -> None:
         for name in ("freq_tol_pct", "zeta_tol_pct"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValidationError(f"{name} {value} must be finite and > 0", field=name)
+            positive(name, getattr(self, name))
 
 
 def _key(stage_id, tag) -> str:
