@@ -45,7 +45,7 @@ class RealTimeClock:
     virtual = False
 
     def __init__(
-        self, period_s: float, spin_s: float = 200e-6, prime_margin_s: float = 50e-6
+        self, period_s: float, spin_s: float = 200e-6, prime_margin_s: float = 100e-6
     ) -> None:
         self.period_s = float(period_s)
         self.spin_s = float(spin_s)

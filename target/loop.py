@@ -18,6 +18,12 @@ saturation → driver. Other threads never touch the loop's state directly:
 Nothing in the tick blocks on a lock, and no exception leaves it: a failure
 becomes FAULT with a reason.
 
+On the real-time clock the ordinary ticks of a move run compiled
+(:mod:`target.loop_rt`, :meth:`Loop.enable_rt_fast`): the same samples bit for
+bit, one numba call a tick, its state written back to the loop's objects before
+any command or any tick that is not ordinary. ``tet_us`` is from the start of
+:meth:`Loop.tick` until the tick's sample is in the ring.
+
 In virtual-clock mode the loop ticks as fast as the CPU allows while a move
 or a recording is in progress and stands still while idle (it waits for the
 next command instead), so a given sequence of commands always produces the

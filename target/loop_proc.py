@@ -7,8 +7,9 @@ current position, creates the shared-memory segment (:mod:`target.shm`) and
 ticks. Nothing else runs Python in this process: no Zenoh, no logging, no
 other thread, so no GIL is ever held by anyone else when the loop wakes.
 
-Per tick, on top of :meth:`target.loop.Loop.tick`: the ring's ``written`` is
-published and the status block written (~0.5 µs); every 64 ticks the
+Per tick, on top of :meth:`target.loop.Loop.tick` (compiled on real time for the
+ordinary ticks of a move, :mod:`target.loop_rt`): the ring's ``written`` is
+published and the status block written (~1.4 µs warm); every 64 ticks the
 service's heartbeat is checked. Commands come through the command channel
 (drained after each tick, as :attr:`Loop.mailbox`), events and replies go out
 through the event channel without waiting (a full channel drops the event

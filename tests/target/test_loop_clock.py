@@ -124,3 +124,23 @@ def test_rt_policy_reports_instead_of_failing():
     if report["cpus"] is not None:
         assert out["cpus"] == {0} == set(report["cpus"])
     assert (os.sched_getscheduler(0), os.sched_getaffinity(0)) == (main_policy, main_cpus)
+
+
+def test_real_time_clock_primes_only_before_deadlines_it_has_time_for():
+    # The prime hook runs between the sleep and the spin when >= prime_margin_s remain:
+    # with a 400 us spin nearly always (a loaded VM wakes a sleep late now and then),
+    # with a 50 us spin never (the sleep ends at most 50 us before the deadline).
+    for spin_s, expect_some in ((400e-6, True), (50e-6, False)):
+        clock = RealTimeClock(2e-3, spin_s=spin_s, prime_margin_s=100e-6)
+        left_s: list[float] = []
+        clock.prime = lambda c=clock, out=left_s: out.append(
+            c.t0_monotonic_s + c.tick * c.period_s - time.monotonic()
+        )
+        clock.start()
+        for _ in range(50):
+            clock.wait_next()
+        if expect_some:
+            assert len(left_s) >= 10
+            assert sorted(left_s)[len(left_s) // 2] > 50e-6  # primed well before
+        else:
+            assert left_s == []
