@@ -27,9 +27,9 @@ from bench.measure import ratio, summarize, time_interleaved, time_repeats
 from common.lab_defaults import UNLOADED_TIP_MASS_KG
 from common.models import FlexibleParams, simulate_closed_loop
 from common.schemas import load_document
-from common.wire import SAMPLE_DTYPE
 from pipelines.report import write_report
 from pipelines.sensitivity import SEED_PD, shape_reference, tip_mass_sensitivity
+from tests._runfiles import closed_loop_samples, record_run
 
 __all__ = ["run"]
 
@@ -44,24 +44,10 @@ def _samples(shaper, seed: int) -> np.ndarray:
     ref = shape_reference(ref_raw, shaper, 1000.0)
     sim = simulate_closed_loop(FlexibleParams(m_t=UNLOADED_TIP_MASS_KG), SEED_PD, ref)
     rng = np.random.default_rng(seed)
-    out = np.zeros(t.size, SAMPLE_DTYPE)
-    out["seq"] = np.arange(t.size)
-    out["t_s"] = t
-    out["ref_raw_m"] = ref_raw
-    out["ref_m"] = ref
-    out["base_m"] = np.round(sim.base_m / 1e-6) * 1e-6
-    out["base_true_m"] = sim.base_m
-    out["tip_m"] = sim.tip_m
-    accel = np.gradient(np.gradient(sim.tip_m, t), t)
-    out["accel_v"] = accel / 9.81 + 0.01 * rng.standard_normal(t.size)
-    out["u_v"] = sim.u_v
-    out["err_m"] = ref - out["base_m"]
-    return out
+    return closed_loop_samples(sim, ref_raw, ref, rng=rng, accel_noise_v=0.01, t_s=t)
 
 
 def _record(run_dir: Path, run_id: str, samples: np.ndarray, shaper_yaml: str) -> Path:
-    from target.runfiles.recorder import Recorder
-
     meta = {
         "stage_id": "bench",
         "move_id": run_id.rsplit("-", 1)[-1],
@@ -74,11 +60,7 @@ def _record(run_dir: Path, run_id: str, samples: np.ndarray, shaper_yaml: str) -
         "shaper": shaper_yaml,
         "move": '{"position_m": 1.0, "profile": "ramp"}',
     }
-    with Recorder(run_dir, fsync=False) as rec:
-        rec.start_run(run_id, meta, time_origin_ns=1_700_000_000_000_000_000)
-        for i in range(0, samples.size, 50):
-            rec.write(samples[i : i + 50])
-        rec.finish_run()
+    record_run(run_dir, run_id, samples, metadata=meta)
     return run_dir / f"{run_id}.mcap"
 
 

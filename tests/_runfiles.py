@@ -11,7 +11,7 @@ import numpy as np
 
 from common.wire import FLAG_BITS, SAMPLE_DTYPE, SAMPLE_FIELDS
 
-__all__ = ["METADATA", "bits", "make_samples", "record_run", "tmpfs"]
+__all__ = ["METADATA", "bits", "closed_loop_samples", "make_samples", "record_run", "tmpfs"]
 
 METADATA = {
     "stage_id": "stage1",
@@ -45,12 +45,68 @@ def make_samples(n: int, *, start_seq: int = 0, rate_hz: float = 1000.0, seed: i
     return out
 
 
-def record_run(run_dir: Path, run_id: str, samples, *, batch: int = 50, events=(), **finish):
-    """Record ``samples`` as one run with a real Recorder; return the Recorder's status."""
+def closed_loop_samples(
+    sim, ref_raw_m, ref_m, *, rng, accel_noise_v: float, accel_offset_v: float = 0.0, t_s=None
+) -> np.ndarray:
+    """The samples a target records of a simulated closed-loop move.
+
+    Parameters
+    ----------
+    sim : common.models.ClosedLoopResponse
+        ``simulate_closed_loop`` of the move (``t_s``, ``base_m``, ``tip_m``, ``u_v``).
+    ref_raw_m, ref_m : array_like
+        The profile and the (shaped) reference the loop followed [m].
+    rng : numpy.random.Generator
+        Draws the accelerometer's noise.
+    accel_noise_v, accel_offset_v : float
+        The accelerometer's Gaussian noise (standard deviation) and offset [V].
+    t_s : array_like, optional
+        Sample times [s] (default ``sim.t_s``).
+
+    Returns
+    -------
+    numpy.ndarray of SAMPLE_DTYPE
+        The base quantised to the encoder's 1 µm, the true base and tip, the
+        accelerometer at 1 V/g of the tip's acceleration (twice differentiated),
+        ``u_v`` and the following error.
+    """
+    t = sim.t_s if t_s is None else t_s
+    n = len(ref_m)
+    out = np.zeros(n, SAMPLE_DTYPE)
+    out["seq"] = np.arange(n)
+    out["t_s"] = t
+    out["ref_raw_m"] = ref_raw_m
+    out["ref_m"] = ref_m
+    out["base_m"] = np.round(sim.base_m / 1e-6) * 1e-6
+    out["base_true_m"] = sim.base_m
+    out["tip_m"] = sim.tip_m
+    accel = np.gradient(np.gradient(sim.tip_m, t), t)
+    out["accel_v"] = accel / 9.81 + accel_offset_v + accel_noise_v * rng.standard_normal(n)
+    out["u_v"] = sim.u_v
+    out["err_m"] = ref_m - out["base_m"]
+    return out
+
+
+def record_run(
+    run_dir: Path,
+    run_id: str,
+    samples,
+    *,
+    batch: int = 50,
+    events=(),
+    metadata: dict | None = None,
+    **finish,
+):
+    """Record ``samples`` as one run with a real Recorder; return the Recorder's status.
+
+    ``metadata`` is the run's (default :data:`METADATA`); the file is
+    ``run_dir / f"{run_id}.mcap"``.
+    """
     from target.runfiles.recorder import Recorder
 
     with Recorder(run_dir, fsync=False) as rec:
-        rec.start_run(run_id, METADATA, time_origin_ns=1_700_000_000_000_000_000)
+        meta = METADATA if metadata is None else metadata
+        rec.start_run(run_id, meta, time_origin_ns=1_700_000_000_000_000_000)
         for event in events:
             rec.event(event)
         for i in range(0, len(samples), batch):

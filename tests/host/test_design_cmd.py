@@ -138,7 +138,7 @@ def _record(tmp_path: Path) -> Path:
     from common.schemas import PlantFile, dump_yaml
     from common.wire import SAMPLE_DTYPE
     from pipelines.prediction import simulate_run
-    from target.runfiles.recorder import Recorder
+    from tests._runfiles import record_run
 
     ref = np.concatenate([np.arange(0, 300) * 1e-3 * 0.5, np.full(700, 0.15)])
     sim = simulate_run(FlexibleParams(), pd_z(2750, 0.95, 1000), ref, encoder_resolution_m=1e-6)
@@ -155,11 +155,7 @@ def _record(tmp_path: Path) -> Path:
         "controller": dump_yaml(pd_z(2750, 0.95, 1000).to_file("seed-pd")), "shaper": "",
         "move": "{}",
     }  # fmt: skip
-    with Recorder(tmp_path, fsync=False) as rec:
-        rec.start_run("r1", meta, time_origin_ns=1_700_000_000_000_000_000)
-        for i in range(0, ref.size, 50):
-            rec.write(samples[i : i + 50])
-        rec.finish_run()
+    record_run(tmp_path, "r1", samples, metadata=meta)
     return tmp_path / "r1.mcap"
 
 

@@ -26,6 +26,7 @@ from common.profiles import Ramp
 from common.schemas import ControllerFile, LimitsFile, PlantFile, dump_yaml
 from common.wire import FLAG_BITS, SAMPLE_DTYPE
 from target.sim_plant import SimPlant, default_plant
+from tests._runfiles import record_run
 
 __all__ = [
     "SEED_PD",
@@ -190,8 +191,6 @@ def record(
     move: str = '{"position_m": 1.0, "profile": "ramp"}',
 ) -> Path:
     """Record ``samples`` with the target's Recorder and the target's metadata keys."""
-    from target.runfiles.recorder import Recorder
-
     plant_file = plant_file or default_plant()
     meta = {
         "run_id": run_id,
@@ -208,9 +207,5 @@ def record(
         "move": move,
     }
     run_dir.mkdir(parents=True, exist_ok=True)
-    with Recorder(run_dir, fsync=False) as rec:
-        rec.start_run(run_id, meta, time_origin_ns=1_700_000_000_000_000_000)
-        for i in range(0, samples.size, 500):
-            rec.write(samples[i : i + 500])
-        rec.finish_run()
+    record_run(run_dir, run_id, samples, batch=500, metadata=meta)
     return run_dir / f"{run_id}.mcap"

@@ -25,9 +25,9 @@ import pytest
 from common import lab_defaults as lab
 from common.models import FlexibleParams, simulate_closed_loop
 from common.schemas import load_document
-from common.wire import SAMPLE_DTYPE
 from pipelines.report import REPORT_FILES, write_report
 from pipelines.sensitivity import SEED_PD, shape_reference, tip_mass_sensitivity
+from tests._runfiles import METADATA, closed_loop_samples, record_run
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 PICKPLACE = load_document((EXAMPLES / "pickplace.yaml").read_text(), expected_kind="shaper")
@@ -57,43 +57,22 @@ def _simulated_run(shaper, seed: int, tip_mass_kg: float = 1.481) -> np.ndarray:
     ref = shape_reference(ref_raw, shaper, 1000.0)
     sim = simulate_closed_loop(FlexibleParams(m_t=tip_mass_kg), SEED_PD, ref)
     rng = np.random.default_rng(seed)
-    out = np.zeros(ref.size, SAMPLE_DTYPE)
-    out["seq"] = np.arange(ref.size)
-    out["t_s"] = sim.t_s
-    out["ref_raw_m"] = ref_raw
-    out["ref_m"] = ref
-    out["base_m"] = np.round(sim.base_m / 1e-6) * 1e-6
-    out["base_true_m"] = sim.base_m
-    out["tip_m"] = sim.tip_m
-    accel = np.gradient(np.gradient(sim.tip_m, sim.t_s), sim.t_s)
-    out["accel_v"] = accel / 9.81 + 0.002 + 0.01 * rng.standard_normal(ref.size)
-    out["u_v"] = sim.u_v
-    out["err_m"] = ref - out["base_m"]
-    return out
+    return closed_loop_samples(sim, ref_raw, ref, rng=rng, accel_noise_v=0.01, accel_offset_v=0.002)
 
 
 def _record(
     run_dir: Path, run_id: str, samples: np.ndarray, shaper_yaml: str, tip_mass_kg: float = 1.481
 ) -> Path:
-    from target.runfiles.recorder import Recorder
-
     meta = {
-        "stage_id": "stage1",
+        **METADATA,
         "move_id": run_id.rsplit("-", 1)[-1],
         "tag": "report-test",
-        "sample_rate_hz": "1000.0",
-        "software_version": "0.1.0",
         "tip_mass_kg": str(tip_mass_kg),
         "plant": TABLE2_YAML,
         "controller": SEED_PD_YAML,
         "shaper": shaper_yaml,
-        "move": '{"position_m": 1.0, "profile": "ramp"}',
     }
-    with Recorder(run_dir, fsync=False) as rec:
-        rec.start_run(run_id, meta, time_origin_ns=1_700_000_000_000_000_000)
-        for i in range(0, samples.size, 50):
-            rec.write(samples[i : i + 50])
-        rec.finish_run()
+    record_run(run_dir, run_id, samples, metadata=meta)
     return run_dir / f"{run_id}.mcap"
 
 

@@ -33,6 +33,7 @@ from pipelines.scheduler.schedule import (
     run_once,
 )
 from pipelines.sysid.linear import SEED_CONTROLLER
+from tests._runfiles import METADATA, closed_loop_samples, record_run
 
 REPO = Path(__file__).resolve().parents[2]
 TABLE2_YAML = (REPO / "examples" / "table2.yaml").read_text()
@@ -45,19 +46,7 @@ def _samples(tip_mass_kg: float, seed: int) -> np.ndarray:
     ref = np.clip(t_ref - 0.5, 0.0, 1.0)
     sim = simulate_closed_loop(FlexibleParams(m_t=tip_mass_kg), SEED_CONTROLLER, ref)
     rng = np.random.default_rng(seed)
-    out = np.zeros(ref.size, SAMPLE_DTYPE)
-    out["seq"] = np.arange(ref.size)
-    out["t_s"] = sim.t_s
-    out["ref_raw_m"] = ref
-    out["ref_m"] = ref
-    out["base_m"] = np.round(sim.base_m / 1e-6) * 1e-6
-    out["base_true_m"] = sim.base_m
-    out["tip_m"] = sim.tip_m
-    accel = np.gradient(np.gradient(sim.tip_m, sim.t_s), sim.t_s)
-    out["accel_v"] = accel / 9.81 + 0.002 + 0.002 * rng.standard_normal(ref.size)
-    out["u_v"] = sim.u_v
-    out["err_m"] = ref - out["base_m"]
-    return out
+    return closed_loop_samples(sim, ref, ref, rng=rng, accel_noise_v=0.002, accel_offset_v=0.002)
 
 
 def _free_samples(tip_mass_kg: float, seed: int) -> np.ndarray:
@@ -89,26 +78,16 @@ def _free_samples(tip_mass_kg: float, seed: int) -> np.ndarray:
 def record(
     run_dir: Path, run_id: str, tip_mass_kg: float = 1.481, seed: int = 0, *, free=False
 ) -> Path:
-    from target.runfiles.recorder import Recorder
-
     meta = {
-        "stage_id": "stage1",
+        **METADATA,
         "move_id": run_id.rsplit("-", 1)[-1],
         "tag": "unloaded",
-        "sample_rate_hz": "1000.0",
-        "software_version": "0.1.0",
         "tip_mass_kg": str(tip_mass_kg),
         "plant": TABLE2_YAML,
         "controller": SEED_PD_YAML,
-        "shaper": "",
-        "move": '{"position_m": 1.0, "profile": "ramp"}',
     }
     samples = (_free_samples if free else _samples)(tip_mass_kg, seed)
-    with Recorder(run_dir, fsync=False) as rec:
-        rec.start_run(run_id, meta, time_origin_ns=1_700_000_000_000_000_000)
-        for i in range(0, samples.size, 50):
-            rec.write(samples[i : i + 50])
-        rec.finish_run()
+    record_run(run_dir, run_id, samples, metadata=meta)
     return run_dir / f"{run_id}.mcap"
 
 
