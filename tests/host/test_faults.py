@@ -10,6 +10,7 @@ import pytest
 
 from host.http_client import HostClient
 from tests._loop_procs import LAYOUT_ARGS
+from tests._wait import wait_for as _wait
 from tests.host.conftest import EXAMPLES, SHORT_MOVE, TOKEN, kill_stack, start_stack
 
 pytestmark = pytest.mark.slow
@@ -17,16 +18,6 @@ pytestmark = pytest.mark.slow
 
 def _online(client: HostClient) -> bool:
     return client.targets()[0]["online"]
-
-
-def _wait(pred, timeout_s: float, poll_s: float = 0.02) -> float:
-    """Seconds until ``pred()`` is true; fails after ``timeout_s``."""
-    t0 = time.monotonic()
-    while not pred():
-        if time.monotonic() - t0 > timeout_s:
-            raise AssertionError(f"condition not met within {timeout_s} s")
-        time.sleep(poll_s)
-    return time.monotonic() - t0
 
 
 @pytest.mark.parametrize("layout", ["single", "split"])

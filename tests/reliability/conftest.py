@@ -4,29 +4,19 @@ the stage did is seen even while the host is dead or cut off."""
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from host.stack import LocalStack
+from tests._wait import wait_for as wait_for  # the fault tests import it from here
 from tests.host.conftest import kill_stack, start_stack
 from tests.target.conftest import TargetClient, client_config
 from tests.target.conftest import target_factory as target_factory  # the fixture, shared
 
 #: A slow move: 0.5 m at 0.1 m/s, five seconds of motion, then 0.5 s of dwell.
 SLOW_MOVE = {"velocity_m_s": 0.1, "dwell_s": 0.5}
-
-
-def wait_for(pred, timeout_s: float, poll_s: float = 0.02) -> float:
-    """Seconds until ``pred()`` is true; AssertionError after ``timeout_s``."""
-    t0 = time.monotonic()
-    while not pred():
-        if time.monotonic() - t0 > timeout_s:
-            raise AssertionError(f"condition not met within {timeout_s} s")
-        time.sleep(poll_s)
-    return time.monotonic() - t0
 
 
 def observe(stack: LocalStack, endpoint: str | None = None) -> TargetClient:
