@@ -25,7 +25,8 @@ from common.lab_defaults import OUTPUT_LIMIT_V, SEED_PD_NUM
 from target.cia402_sim import RATED_V
 from target.drivers import get_driver
 from target.sim_plant import SimPlant, default_plant
-from tests.target._cia402_emulator import ROOT, Emulator
+from tests._modules import run_module
+from tests.target._cia402_emulator import Emulator
 from tests.target.test_drivers import DriverContract
 
 #: A wall-clock wait for each TPDO generous enough for a loaded 2-core machine
@@ -292,23 +293,11 @@ def test_bad_target_config_fails_before_any_bus_traffic(fresh_emulator, tmp_path
         f"kind: target\ndriver: cia402\ndriver_options: {opts!r}\n".replace("'", '"')
         + f"data_dir: {tmp_path / 'data'}\nlisten: tcp/127.0.0.1:0\n"
     )
-    out = subprocess.run(
-        [sys.executable, "-m", "target", "--config", str(cfg)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    out = run_module("target", "--config", str(cfg))
     assert out.returncode == 2, out.stderr
     assert "driver_options.accel_index" in out.stderr and "0x2999" in out.stderr
     cfg.write_text(cfg.read_text().replace('"accel_index": 10649', '"node_id": 0'))
-    out = subprocess.run(
-        [sys.executable, "-m", "target", "--config", str(cfg)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    out = run_module("target", "--config", str(cfg))
     assert out.returncode == 2 and "driver_options.node_id" in out.stderr, out.stderr
     st = fresh_emulator.status()
     assert st["frames_in"] == 0 and st["clients"] == 0  # nobody touched the bus

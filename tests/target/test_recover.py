@@ -27,6 +27,7 @@ from common.wire import SAMPLE_FIELDS
 from pipelines.io import load_mcap
 from target.runfiles.recover import default_out_path, recover_file
 from target.runfiles.store import RunIndex
+from tests._modules import run_module
 from tests._runfiles import bits, make_samples, record_run
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -187,14 +188,7 @@ def test_cli_reports_messages_kept(tmp_path):
     cut = tmp_path / "r-cli.mcap.part"
     _cut(tmp_path / "r-cli.mcap", cut, 0.7)
     (tmp_path / "r-cli.mcap").unlink()
-    done = subprocess.run(
-        [sys.executable, "-m", "target.runfiles.recover", str(cut), "--json"],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=60,
-        check=False,
-    )
+    done = run_module("target.runfiles.recover", str(cut), "--json")
     assert done.returncode == 0, done.stderr
     report = json.loads(done.stdout)
     assert report["ok"] and report["out"] == str(tmp_path / "r-cli.mcap")
@@ -202,14 +196,7 @@ def test_cli_reports_messages_kept(tmp_path):
     assert len(load_mcap(tmp_path / "r-cli.mcap").samples) == report["samples_kept"]
 
     (tmp_path / "junk.mcap").write_text("nope")
-    done = subprocess.run(
-        [sys.executable, "-m", "target.runfiles.recover", str(tmp_path / "junk.mcap")],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=60,
-        check=False,
-    )
+    done = run_module("target.runfiles.recover", str(tmp_path / "junk.mcap"))
     assert done.returncode == 1 and "not an MCAP file" in done.stderr
 
 

@@ -36,6 +36,7 @@ from target.drivers import get_driver
 from target.drivers.zenoh_io import ZenohIODriver
 from target.io_node import IONode
 from target.sim_plant import SimPlant, default_plant
+from tests._modules import run_module
 from tests.target.test_drivers import DriverContract
 
 ROOT = Path(__file__).parents[2]
@@ -232,22 +233,10 @@ def test_bad_options_are_refused():
 def test_io_node_refuses_a_bad_plant_file(tmp_path):
     bad = tmp_path / "p.yaml"
     bad.write_text("kind: plant\nname: p\nparams: {m: 1, b: 1, k_m: 1}\nbogus: 1\n")
-    out = subprocess.run(
-        [sys.executable, "-m", "target.io_node", "--plant", str(bad)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
+    out = run_module("target.io_node", "--plant", str(bad), timeout_s=30)
     assert out.returncode == 2
     assert "bogus" in out.stderr
     bad.write_text("kind: plant\nname: p\nmodel: mass-damper\nparams: {m: 1, b: 1, k_m: 1}\n")
-    out = subprocess.run(
-        [sys.executable, "-m", "target.io_node", "--plant", str(bad)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
+    out = run_module("target.io_node", "--plant", str(bad), timeout_s=30)
     assert out.returncode == 2
     assert "flexible-two-mass" in out.stderr
