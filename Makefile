@@ -17,8 +17,10 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/lsctl demo
 
-# Two workers (CI has 2 cores); tests/conftest.py groups the tests (real-time ones on one
-# worker, one after another; the rest by module) and queues the slowest groups first.
+# Two workers (CI has 2 cores); tests/conftest.py groups the tests by module (those of a
+# shared stack or wheel together), queues the slowest groups first and re-runs a
+# "wallclock" test (a real-time target, seconds of margin) up to twice. Then the
+# "realtime" ones (ms latencies, lateness, CPU budgets) alone, one after another.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -m 'not realtime' -n 2 --dist loadgroup --no-loadscope-reorder
 	$(BIN)/python -m pytest -q -m realtime --reruns 2 --reruns-delay 1

@@ -1,25 +1,34 @@
 """How ``make test`` splits the suite: a parallel pass, then a quiet serial one.
 
-Every test whose assertions read the wall clock, of a real-time (1 kHz) target
-(fault-trip latencies, lateness percentiles, "answered within 1 s", a stack online within
-30 s, a SIGKILL mid-move losing at most the last second) or of a CPU-time budget (the
-simulation, a shaper step), is marked ``realtime``. ``make test`` runs the others on two
-pytest-xdist workers (``-m "not realtime" -n 2 --dist loadgroup``), then the ``realtime``
-ones alone, one after another (``-m realtime``): on a 2-core machine a real-time target
-beside another worker's test misses its deadlines, which the first split (realtime tests
-on one worker while the other worker ran the rest) showed as failures that never
-reproduced alone.
+A test whose assertions read the wall clock tightly, against a real-time (1 kHz)
+target (fault-trip latencies of ms, lateness percentiles, overruns, a reply within
+0.5 s, a loop death seen within 1 s, watchdog ping intervals) or against a CPU-time
+budget (the simulation, a shaper step), is marked ``realtime``. ``make test`` runs
+the others on two pytest-xdist workers (``-m "not realtime" -n 2 --dist loadgroup``),
+then the ``realtime`` ones alone, one after another (``-m realtime``): on a 2-core
+machine a real-time target beside another worker's test misses its deadlines, which
+the first split (realtime tests on one worker while the other worker ran the rest)
+showed as failures that never reproduced alone.
+
+A test that only needs a real-time clock and real processes, and reads the wall clock
+with seconds of margin (a stack online within 30 s, offline within 5 s, a move ended
+within 4.5 s of a kill where 2 s is expected, a SIGKILL mid-move losing at most the
+last second of samples), is marked ``wallclock``: it runs in the parallel pass and,
+as the serial pass's tests, is re-run up to twice before it fails (pytest-rerunfailures;
+``flaky(reruns=2)``): a loaded 2-core VM delays a process now and then, a real
+regression fails all three times; the re-runs are listed in the summary (``R``).
+Their real-time targets do not spin before deadlines (tests/_spin.py: ``spin_us: 0``
+when the test is not ``realtime``), which saves ~40 % of an idle target's CPU.
 
 On an xdist worker every test gets an ``xdist_group``: a test is grouped with its
 module, so a module-scoped fixture (a target + host stack, a recorded run, a dask
 cluster) is built once, on one worker; the modules that share the session-scoped
 stack of tests/host/conftest.py form one group (``SESSION_STACK``) for the same reason.
 
-The serial pass re-runs a failed real-time test up to twice (pytest-rerunfailures): this VM
+The serial pass re-runs a failed real-time test up to twice (``--reruns 2``): this VM
 skips ticks now and then whatever the target does (the floor in docs/target.md), and a
 fault-trip timing assertion, e.g. the 200th tick of a stuck accelerometer within 2 ms,
-fails about one run in three on landed code with nothing else running. A real
-regression fails all three times; the re-runs are listed in the summary (``R``).
+fails about one run in three on landed code with nothing else running.
 
 Groups are queued slowest first (``SLOW_FIRST``, from ``--durations``) so that a long
 module does not start last and leave the other worker idle; ``make test`` passes
@@ -31,37 +40,58 @@ from __future__ import annotations
 
 import pytest
 
-#: Files (or tests) whose assertions read the wall clock.
+from tests import _spin
+from tests._wheel import demo_run, wheel, wheel_demo, wheel_venv  # noqa: F401 (fixtures)
+
+#: Files (or tests) whose assertions read the wall clock tightly: the quiet serial pass.
 REALTIME = (
-    "tests/reliability/",
-    "tests/target/test_loop_clock.py",
-    "tests/target/test_cmd_fuzz.py",
-    "tests/target/test_zenoh_io.py",
-    "tests/target/test_shm.py",
-    "tests/target/test_cia402.py",
-    "tests/host/test_zenoh_client.py",
-    "tests/host/test_fleet.py",
-    "tests/host/test_telemetry_stream.py",
-    "tests/host/test_faults.py",
-    "tests/host/test_end_to_end.py",
-    "tests/host/test_doc_client.py",
-    "tests/target/test_service.py",
-    "tests/target/test_sdnotify.py",
-    "tests/target/test_cia402_stack.py",
-    "tests/target/test_loop_process.py",
-    "tests/target/test_command_plane.py",
-    "tests/test_packaging.py",
+    "tests/reliability/test_sensor_faults.py",  # a stuck sensor's fault within 2 ms
+    "tests/reliability/test_hung_target.py",  # < 800 ticks while stopped, offline ≤ 2 s
+    "tests/reliability/test_loop_process_faults.py",  # a dead loop seen within 1 s
+    "tests/target/test_loop_clock.py",  # drift and lateness of the real-time clock
+    "tests/target/test_cmd_fuzz.py",  # lateness p99 and overruns under fuzzing
+    # a 1 kHz closed loop over Zenoh; reads with a 20 ms deadline
+    "tests/target/test_zenoh_io.py::test_closed_loop_at_1_khz_matches_local_sim_and_kill",
+    "tests/target/test_zenoh_io.py::test_max_missed_tolerates_late_samples",
+    "tests/target/test_cia402.py",  # heartbeat loss within 1 s, lockstep TPDOs
+    "tests/target/test_command_plane.py",  # every reply within 0.5 s
+    "tests/target/test_sdnotify.py",  # watchdog ping intervals
+    "tests/host/test_zenoh_client.py",  # a query's timeout between 0.45 and 1.6 s
     # CPU-time budgets measured with perf_counter
     "tests/common/test_models.py::test_simulation_is_fast_enough_for_an_optimiser",
     "tests/common/test_shapers_discrete.py::test_step_cost_is_a_few_taps_not_the_delay_line",
 )
 
+#: Files whose real-time targets or wall-clock bounds have seconds of margin: the
+#: parallel pass, each test re-run up to twice before it fails.
+WALLCLOCK = (
+    "tests/reliability/test_disk_full.py",
+    "tests/reliability/test_move_reconcile.py",
+    "tests/reliability/test_process_faults.py",
+    "tests/target/test_shm.py",
+    "tests/target/test_zenoh_io.py::TestZenohIODriver",  # the contract, 50 ms deadlines
+    "tests/target/test_service.py",
+    "tests/target/test_loop_process.py",
+    "tests/target/test_cia402_stack.py",
+    "tests/host/test_fleet.py",
+    "tests/host/test_telemetry_stream.py",
+    "tests/host/test_faults.py",
+    "tests/host/test_end_to_end.py",
+    "tests/host/test_doc_client.py",
+    "tests/host/test_ops_cmd.py::test_up_starts_target_and_host_until_terminated",
+    "tests/test_packaging.py",
+)
+
 #: Groups that take longest, longest first (a full run's ``--durations``, on 2 cores).
 SLOW_FIRST = (
+    "session-stack",
     "tests/host/test_schemathesis.py",
+    "wheel-demo",
+    "tests/target/test_cia402_stack.py",
     "tests/pipelines/test_scheduler.py",
     "tests/pipelines/test_dask.py",
-    "tests/host/test_demo.py",
+    "tests/host/test_console.py",
+    "tests/host/test_tune_family.py",
     "tests/security/test_auth.py",
 )
 
@@ -75,7 +105,13 @@ SESSION_STACK = (
     "tests/host/test_design_api.py",
     "tests/host/test_live_page.py",
     "tests/host/test_ops_cmd.py",
+    "tests/host/test_end_to_end.py",
+    "tests/host/test_telemetry_stream.py",
 )
+
+
+#: Modules that share tests/_wheel.py's session-scoped wheel and demo run: one group.
+WHEEL_DEMO = ("tests/test_packaging.py", "tests/host/test_demo.py")
 
 
 def _group(nodeid: str) -> str:
@@ -83,6 +119,8 @@ def _group(nodeid: str) -> str:
         return "realtime"
     if nodeid.startswith(SESSION_STACK):
         return "session-stack"
+    if nodeid.startswith(WHEEL_DEMO):
+        return "wheel-demo"
     return nodeid.split("::", 1)[0]
 
 
@@ -91,6 +129,10 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if item.nodeid.startswith(REALTIME):
             item.add_marker(pytest.mark.realtime)
+        elif item.nodeid.startswith(WALLCLOCK):
+            item.add_marker(pytest.mark.wallclock)
+            if item.get_closest_marker("flaky") is None:
+                item.add_marker(pytest.mark.flaky(reruns=2, reruns_delay=1))
     if not hasattr(config, "workerinput"):  # not an xdist worker: the plain order
         return
     rank = {name: i for i, name in enumerate(SLOW_FIRST)}
@@ -98,3 +140,19 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         item.add_marker(pytest.mark.xdist_group(_group(item.nodeid)))
     # stable: the tests of one group keep their order (module fixtures stay contiguous)
     items.sort(key=lambda item: rank.get(_group(item.nodeid), len(rank)))
+
+
+def pytest_ignore_collect(collection_path, config: pytest.Config) -> bool | None:
+    """With ``-m realtime`` (the serial pass), collect only the files of ``REALTIME``: the
+    other ~1100 tests would be collected (their modules imported) only to be deselected."""
+    if config.getoption("markexpr", "") != "realtime" or collection_path.suffix != ".py":
+        return None
+    if not collection_path.name.startswith("test_"):
+        return None
+    rel = collection_path.relative_to(config.rootpath).as_posix()
+    return not any(entry.split("::", 1)[0] == rel for entry in REALTIME)
+
+
+@pytest.hookimpl(tryfirst=True)  # before the test's fixtures (a module's stack) are set up
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    _spin.state["quiet"] = item.get_closest_marker("realtime") is not None

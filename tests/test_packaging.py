@@ -12,71 +12,25 @@ demo needs at run time (plant, controller, shaper defaults, the host's static
 page) may live only in ``examples/`` or elsewhere outside the packages.
 
 The build is isolated (setuptools from the package index, as any user's
-``python -m build``); without network the test is skipped, saying so.
+``python -m build``); without network the test is skipped, saying so. The wheel, the
+venv and the demo run are session fixtures of tests/_wheel.py: tests/host/test_demo.py
+asserts the figures of the same demo run.
 """
 
 from __future__ import annotations
 
-import json
-import os
-import site
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from common import __version__
+from tests._wheel import clean_env
 
-pytestmark = pytest.mark.slow
+#: the wheel, its venv and the demo (tests/_wheel.py) are set up inside the first test
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _clean_env() -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("LSCTL_", "PYTHON"))}
-    env["PYTHONNOUSERSITE"] = "1"
-    return env
-
-
-@pytest.fixture(scope="module")
-def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    pytest.importorskip("build", reason="the 'build' package is not installed (dev extra)")
-    out = tmp_path_factory.mktemp("dist")
-    proc = subprocess.run(
-        [sys.executable, "-m", "build", "--wheel", "--outdir", str(out), str(REPO)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        env=_clean_env(),
-    )
-    if proc.returncode != 0:
-        text = proc.stdout + proc.stderr
-        if "Could not find a version" in text or "NewConnectionError" in text:
-            pytest.skip("isolated build needs setuptools from the package index (offline)")
-        raise AssertionError(f"wheel build failed:\n{text[-3000:]}")
-    wheels = list(out.glob("lsctl-*.whl"))
-    assert len(wheels) == 1, wheels
-    return wheels[0]
-
-
-@pytest.fixture(scope="module")
-def venv(wheel: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("venv") / "v"
-    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(root)], check=True)
-    py = root / "bin" / "python"
-    own_site = subprocess.run(
-        [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-        capture_output=True, text=True, check=True,
-    ).stdout.strip()  # fmt: skip
-    deps = [p for p in site.getsitepackages() if Path(p).is_dir()]
-    Path(own_site, "_lsctl_deps.pth").write_text("\n".join(deps) + "\n")
-    subprocess.run(
-        [sys.executable, "-m", "pip", "--python", str(py), "install", "-q", "--no-deps",
-         "--no-index", str(wheel)],
-        check=True, timeout=300, env=_clean_env(),
-    )  # fmt: skip
-    return root
 
 
 def test_wheel_holds_the_packages_and_data(wheel: Path):
@@ -91,29 +45,25 @@ def test_wheel_holds_the_packages_and_data(wheel: Path):
     assert "lsctl = host.cli.main:main" in zipfile.ZipFile(wheel).read(entry).decode()
 
 
-def test_installed_lsctl_runs_from_the_wheel(venv: Path, tmp_path: Path):
+def test_installed_lsctl_runs_from_the_wheel(wheel_venv: Path, tmp_path: Path):
+    venv = wheel_venv
     lsctl = venv / "bin" / "lsctl"
     proc = subprocess.run(
         [str(lsctl), "--version"], capture_output=True, text=True, cwd=tmp_path,
-        env=_clean_env(), timeout=60,
+        env=clean_env(), timeout=60,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == f"lsctl {__version__}"
     where = subprocess.run(
         [str(venv / "bin" / "python"), "-c",
          "import common, host, pipelines, target; print(host.__file__, target.__file__)"],
-        capture_output=True, text=True, cwd=tmp_path, env=_clean_env(), check=True,
+        capture_output=True, text=True, cwd=tmp_path, env=clean_env(), check=True,
     ).stdout  # fmt: skip
     assert str(REPO) not in where and str(venv) in where
 
 
-def test_demo_fast_runs_from_the_wheel(venv: Path, tmp_path: Path):
-    proc = subprocess.run(
-        [str(venv / "bin" / "lsctl"), "demo", "--fast", "--json", "--out", str(tmp_path / "d")],
-        capture_output=True, text=True, cwd=tmp_path, env=_clean_env(), timeout=600,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    table = json.loads(proc.stdout)
+def test_demo_fast_runs_from_the_wheel(wheel_demo: tuple[dict, Path]):
+    table, _out = wheel_demo  # run from the wheel's venv, outside the source tree
     assert len(table["loads"]) >= 2
     # The seed's hardware result: >= 94 % removed for every load. The sim demo is held
     # to 90 % here: this test is about the install, tests/host/test_demo.py about the result.

@@ -16,6 +16,7 @@ import pytest
 from host.http_client import HostClient
 from host.stack import LocalStack, StackConfig
 from tests._loop_procs import kill_loop_processes
+from tests._spin import no_spin_args
 
 TOKEN = "test-token-0123456789"
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
@@ -25,7 +26,11 @@ SHORT_MOVE = {"velocity_m_s": 1.0, "dwell_s": 0.4}
 
 
 def start_stack(data_dir: Path, **kwargs) -> LocalStack:
-    """Start a target and a host under ``data_dir``; the caller kills them."""
+    """Start a target and a host under ``data_dir``; the caller kills them. A real-time
+    target of a test that does not time it does not spin (tests/_spin.py)."""
+    kwargs["target_args"] = no_spin_args(
+        data_dir, kwargs.get("target_args", []), kwargs.get("virtual_clock", False)
+    )
     stack = LocalStack(StackConfig(data_dir=data_dir, token=TOKEN, **kwargs))
     try:
         stack.start(timeout_s=60.0)

@@ -5,33 +5,27 @@ process on loopback, the tune procedure over HTTP, the pipeline's analysis.
 The bar is the issue's (every load's shaped residual vibration at most 10 % of
 its unshaped one) and the seed's hardware result: "the shaper removed at least
 94% of vibration for all loading conditions". The virtual clock makes the run
-deterministic, so the figures do not vary from run to run.
+deterministic, so the figures do not vary from run to run. The run is shared with
+tests/test_packaging.py (tests/_wheel.py): the same demo, from the installed wheel.
 """
 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.slow
+#: the demo run of tests/_wheel.py (the wheel built, installed, the demo: ~3 min loaded) is
+#: set up inside the first test that asks for it
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, Path]:
-    out = tmp_path_factory.mktemp("demo")
-    lsctl = Path(sys.executable).with_name("lsctl")
-    proc = subprocess.run(
-        [str(lsctl), "demo", "--fast", "--json", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    return json.loads(proc.stdout), out
+def demo(demo_run: tuple[dict, Path]) -> tuple[dict, Path]:
+    """``(table, out)`` of one ``lsctl demo --fast --json`` run: tests/_wheel.py's, from
+    the wheel that tests/test_packaging.py installs (the editable install's offline)."""
+    return demo_run
 
 
 def test_every_load_loses_at_least_94_percent_of_its_vibration(demo):

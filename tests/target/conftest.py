@@ -32,6 +32,7 @@ from common.wire import (
 )
 from common.zenoh_config import zenoh_config
 from tests._loop_procs import kill_loop_processes
+from tests._spin import no_spin_args
 
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLES = REPO / "examples"
@@ -175,7 +176,9 @@ def start_target_process(
     extra: list[str] | None = None,
     timeout_s: float = 30.0,
 ) -> TargetProcess:
-    """Start ``python -m target`` on a free loopback port; wait for its ready line."""
+    """Start ``python -m target`` on a free loopback port; wait for its ready line. A
+    real-time target of a test that does not time it does not spin (tests/_spin.py)."""
+    extra = no_spin_args(data_dir, extra or [], virtual)
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     args = [
