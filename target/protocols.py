@@ -4,7 +4,8 @@ Structural types (:class:`typing.Protocol`): any object with these members will
 do, whatever its class. The real ones, checked in tests/target/test_protocols.py:
 
 - :class:`Clock`: :class:`target.clock.RealTimeClock`, :class:`target.clock.VirtualClock`.
-- :class:`LoopDriver`: every driver of :mod:`target.drivers` (sim, zenoh_io, cia402).
+- :data:`LoopDriver`: :class:`target.drivers.base.Driver` itself (not a protocol), the base
+  of every driver of :mod:`target.drivers` (sim, zenoh_io, cia402).
 - :class:`RunRecorder`: :class:`target.runfiles.recorder.Recorder` and
   :class:`target.runfiles.recorder_proc.RecorderProcess`.
 - :class:`RunStore`: :class:`target.runfiles.store.RunIndex`.
@@ -22,10 +23,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
+from target.drivers.base import Driver
+
 if TYPE_CHECKING:
     import numpy as np
-
-    from target.drivers.base import PreparedRun, Sensors
 
 __all__ = [
     "BatchPublisher",
@@ -57,42 +58,11 @@ class Clock(Protocol):
         ...
 
 
-@runtime_checkable
-class LoopDriver(Protocol):
-    """A stage's sensors and amplifier, as the loop's thread uses them each tick."""
-
-    sensors: Sensors  # the last reading (also after a failed read)
-
-    def read(self) -> Sensors:
-        """Sample the sensors."""
-        ...
-
-    def write(self, u_v: float) -> None:
-        """Command the amplifier [V]."""
-
-    def enable(self) -> None:
-        """Enable the amplifier."""
-
-    def disable(self) -> None:
-        """Disable the amplifier (also from another thread: the E-stop path)."""
-
-    def prepare_run(
-        self, *, tip_mass_kg: float | None = None, tip_offset_m: float | None = None
-    ) -> PreparedRun:
-        """Validate and prepare per-run knobs, off the loop's thread."""
-        ...
-
-    def configure_run(
-        self,
-        prepared: PreparedRun | None = None,
-        *,
-        tip_mass_kg: float | None = None,
-        tip_offset_m: float | None = None,
-    ) -> None:
-        """Apply per-run knobs between two ticks."""
-
-    def close(self) -> None:
-        """Release the hardware (or the simulation)."""
+#: What the loop's thread uses of a stage each tick (``read``, ``write``, ``enable``,
+#: ``disable``, ``prepare_run``, ``configure_run``, ``close``, ``sensors``). The driver
+#: contract has one home, the base class every driver derives from; the loop is typed
+#: against it (a structural copy here had to be kept in step with it by hand).
+LoopDriver = Driver
 
 
 @runtime_checkable
