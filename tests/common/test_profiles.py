@@ -20,6 +20,13 @@ from common.schemas import ChirpParams, LimitsFile, MoveRequest
 
 LIMITS = LimitsFile(name="default")  # travel [-0.05, 1.45] m, 1.25 m/s, 20 m/s²
 FS = 1000.0
+#: Moves inside LIMITS (the property tests): ends [m], velocity [m/s], acceleration [m/s²].
+MOVES = {
+    "start": st.floats(-0.05, 1.45),
+    "final": st.floats(-0.05, 1.45),
+    "v": st.floats(0.01, 1.25),
+    "a": st.floats(0.1, 20.0),
+}
 
 
 def _req(**kw) -> MoveRequest:
@@ -115,13 +122,7 @@ def test_scurve_full_profile_duration_closed_form():
 
 
 @settings(max_examples=60, deadline=None)
-@given(
-    start=st.floats(-0.05, 1.45),
-    final=st.floats(-0.05, 1.45),
-    v=st.floats(0.01, 1.25),
-    a=st.floats(0.1, 20.0),
-    j=st.floats(1.0, 5000.0),
-)
+@given(**MOVES, j=st.floats(1.0, 5000.0))
 def test_scurve_properties(start, final, v, a, j):
     p = SCurve(start, final, v, a, j)
     assert p.position_at(p.duration_s) == final
@@ -263,12 +264,7 @@ def test_sample_rate_must_be_positive():
 
 
 @settings(max_examples=60, deadline=None)
-@given(
-    start=st.floats(-0.05, 1.45),
-    final=st.floats(-0.05, 1.45),
-    v=st.floats(0.01, 1.25),
-    a=st.floats(0.1, 20.0),
-)
+@given(**MOVES)
 def test_trapezoid_properties(start, final, v, a):
     # kinematics: d = v^2/a + v t_c when cruising, else d = a t_a^2 (triangle)
     p = Trapezoid(start, final, v, a)

@@ -290,6 +290,16 @@ def test_stages_drawn_from_the_issues_ranges(seed, tmp_path):
     assert not res.fit["bounds_hit"].keys() & {"m_b", "b_b", "k_t", "k_m"}
 
 
+def _plucks(run_dir, plant, tip_masses_kg) -> list:
+    """8 s free responses of the stage held at 0.2 m, one per tip mass, recorded."""
+    hold = '{"position_m": 0.2, "profile": "hold"}'
+    return [
+        record(run_dir, f"pluck-{i}", free_response(plant, m, duration_s=8.0),
+               tip_mass_kg=m, plant_file=plant, move=hold)
+        for i, m in enumerate(tip_masses_kg)
+    ]  # fmt: skip
+
+
 def _tune_like_run(plant, tip_kg: float, start_m: float, goal_m: float, velocity_m_s: float):
     """What tune's verification move records: a positioning ramp from 0 to ``start_m`` at
     0.25 m/s and 0.5 s of hold (not recorded; the controller keeps its state and the
@@ -337,12 +347,7 @@ def test_tune_like_runs_centred_slowed_never_at_the_clamp(tmp_path):
         samples = _tune_like_run(plant, m, a, b, 0.755)
         assert np.max(np.abs(samples["u_v"])) < 9.9  # the ramp never reaches the clamp
         paths.append(record(tmp_path, f"tune-{i}", samples, tip_mass_kg=m, plant_file=plant))
-    hold = '{"position_m": 0.2, "profile": "hold"}'
-    frees = [
-        record(tmp_path, f"pluck-{i}", free_response(plant, m, duration_s=8.0),
-               tip_mass_kg=m, plant_file=plant, move=hold)
-        for i, m in enumerate(stage.mode_loads_kg)
-    ]  # fmt: skip
+    frees = _plucks(tmp_path, plant, stage.mode_loads_kg)
     res, _ = identify_runs(paths, "flexible-nl", free=frees)
     p = res.params
     print({k: round(100 * _rel(p[k], true[k]), 2) for k in ("m_b", "b_b", "k_t", "k_m")})
@@ -418,12 +423,7 @@ def test_a_free_response_whose_base_never_stops_does_not_fix_b_t(tmp_path):
                plant_file=plant)
         for i, (m, (a, b)) in enumerate(zip(stage.verify_loads_kg, ends, strict=True))
     ]  # fmt: skip
-    hold = '{"position_m": 0.2, "profile": "hold"}'
-    frees = [
-        record(tmp_path, f"pluck-{i}", free_response(plant, m, duration_s=8.0),
-               tip_mass_kg=m, plant_file=plant, move=hold)
-        for i, m in enumerate(stage.mode_loads_kg)
-    ]  # fmt: skip
+    frees = _plucks(tmp_path, plant, stage.mode_loads_kg)
     held = {k: true[k] for k in ("m_b", "b_b", "k_t", "k_m", "viscous_quadratic_n_s2_m2",
                                   "no_load_speed_m_s")}  # fmt: skip
     res, info = identify_runs(paths, "flexible-nl", free=frees, fix=held)
