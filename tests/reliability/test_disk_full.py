@@ -56,42 +56,44 @@ def test_run_directory_full_during_a_move(tmp_path, tiny_fs):
     try:
         with HostClient(stack.base_url, TOKEN) as c:
             st0 = c.status()
-            assert st0["recorder"]["ok"]
+            assert st0["recorder"]["ok"], st0["recorder"]
             start = st0["position_m"]
             goal = start + 0.5
             mv = c.start_move(goal, **SLOW_MOVE)
             # The condition shows in the status (through the host) while the move goes on.
             st = obs.wait_status(lambda s: not s["recorder"]["ok"], 20.0, 0.05)
-            assert st["state"] == "ACTIVE" and st["amp_enabled"]
+            assert st["state"] == "ACTIVE" and st["amp_enabled"], st
             err = st["recorder"]["error"]
             assert "space" in err.lower() or "errno 28" in err.lower(), err
             via_host = c.status()
-            assert via_host["recorder"]["ok"] is False and via_host["recorder"]["error"]
+            assert via_host["recorder"]["ok"] is False and via_host["recorder"]["error"], via_host
             # Control goes on: the move ends where it was sent, the stage is ACTIVE.
             st = obs.wait_status(lambda s: move_ended(s, mv["run_id"]), 20.0)
             assert st["last_move"]["state"] == "done", st["last_move"]
-            assert abs(st["position_m"] - goal) < ARRIVED_M
-            assert st["state"] == "ACTIVE" and st["fault"] in (None, {})
+            assert abs(st["position_m"] - goal) < ARRIVED_M, (st["position_m"], goal)
+            assert st["state"] == "ACTIVE" and st["fault"] in (None, {}), st
             # No partial run is offered as complete, nor served.
             listing = {r["run_id"]: r for r in obs.call("runs")["runs"]}
             entry = listing.get(mv["run_id"])
             assert entry is None or (not entry["complete"] and entry["sha256"] is None), entry
             body = encode_json({"offset": 0, "length": 64})
             got = list(obs.session.get(run_key(stack.config.stage_id, mv["run_id"]), payload=body))
-            assert all(r.ok is None or r.ok.payload.to_bytes().startswith(b"{") for r in got)
+            assert all(r.ok is None or r.ok.payload.to_bytes().startswith(b"{") for r in got), got
             # The host: the move is over, its run not stored, and nothing pulled.
             t_w = time.monotonic()
             rec = c.wait_move(mv["id"], timeout_s=30.0)
             # ... at once: the target says why the run is incomplete, nobody waits run_wait_s.
-            assert time.monotonic() - t_w < 10.0
+            assert time.monotonic() - t_w < 10.0, rec
             assert rec["state"] in ("done", "failed"), rec
             assert not rec.get("run_stored"), rec
-            assert "errno 28" in rec["run_error"].lower() or "space" in rec["run_error"].lower()
-            assert mv["run_id"] not in [r["run_id"] for r in c.runs_list()]
+            why = rec["run_error"].lower()
+            assert "errno 28" in why or "space" in why, rec
+            assert mv["run_id"] not in [r["run_id"] for r in c.runs_list()], c.runs_list()
             # Still commandable: a short move (its recording fails too) completes.
             again = c.move(goal - 0.05, velocity_m_s=1.0, dwell_s=0.6)
-            assert again["state"] in ("done", "failed") and not again.get("run_stored")
-            assert abs(c.status()["position_m"] - (goal - 0.05)) < ARRIVED_M
+            assert again["state"] in ("done", "failed") and not again.get("run_stored"), again
+            st = c.status()
+            assert abs(st["position_m"] - (goal - 0.05)) < ARRIVED_M, (st, goal - 0.05)
     finally:
         close_observer(obs)
         kill_stack(stack)
