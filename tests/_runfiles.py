@@ -11,7 +11,15 @@ import numpy as np
 
 from common.wire import FLAG_BITS, SAMPLE_DTYPE, SAMPLE_FIELDS
 
-__all__ = ["METADATA", "bits", "closed_loop_samples", "make_samples", "record_run", "tmpfs"]
+__all__ = [
+    "METADATA",
+    "bits",
+    "closed_loop_samples",
+    "make_samples",
+    "record_run",
+    "seed_metadata",
+    "tmpfs",
+]
 
 METADATA = {
     "stage_id": "stage1",
@@ -25,6 +33,25 @@ METADATA = {
     "shaper": "",
     "move": '{"position_m": 1.0, "profile": "ramp"}',
 }
+
+
+#: The repository's examples/ (the seed's Table 2 plant and PD, its shapers).
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def seed_metadata(run_id: str, *, tag: str, tip_mass_kg: float, shaper_yaml: str = "") -> dict:
+    """A run's metadata as a target on the seed's stage writes it: examples/table2.yaml
+    and examples/seed-pd.yaml, the move ``position_m`` 1.0 ``ramp``, ``move_id`` the
+    run id's last part."""
+    return {
+        **METADATA,
+        "move_id": run_id.rsplit("-", 1)[-1],
+        "tag": tag,
+        "tip_mass_kg": str(tip_mass_kg),
+        "plant": (EXAMPLES / "table2.yaml").read_text(),
+        "controller": (EXAMPLES / "seed-pd.yaml").read_text(),
+        "shaper": shaper_yaml,
+    }
 
 
 def make_samples(n: int, *, start_seq: int = 0, rate_hz: float = 1000.0, seed: int = 0):

@@ -27,12 +27,10 @@ from common.models import FlexibleParams, simulate_closed_loop
 from common.schemas import load_document
 from pipelines.report import REPORT_FILES, write_report
 from pipelines.sensitivity import SEED_PD, shape_reference, tip_mass_sensitivity
-from tests._runfiles import METADATA, closed_loop_samples, record_run
+from tests._runfiles import closed_loop_samples, record_run, seed_metadata
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 PICKPLACE = load_document((EXAMPLES / "pickplace.yaml").read_text(), expected_kind="shaper")
-TABLE2_YAML = (EXAMPLES / "table2.yaml").read_text()
-SEED_PD_YAML = (EXAMPLES / "seed-pd.yaml").read_text()
 SEED_LOADS_KG = np.array(list(lab.SEED_LOADS_KG.values()))
 
 
@@ -63,15 +61,9 @@ def _simulated_run(shaper, seed: int, tip_mass_kg: float = 1.481) -> np.ndarray:
 def _record(
     run_dir: Path, run_id: str, samples: np.ndarray, shaper_yaml: str, tip_mass_kg: float = 1.481
 ) -> Path:
-    meta = {
-        **METADATA,
-        "move_id": run_id.rsplit("-", 1)[-1],
-        "tag": "report-test",
-        "tip_mass_kg": str(tip_mass_kg),
-        "plant": TABLE2_YAML,
-        "controller": SEED_PD_YAML,
-        "shaper": shaper_yaml,
-    }
+    meta = seed_metadata(
+        run_id, tag="report-test", tip_mass_kg=tip_mass_kg, shaper_yaml=shaper_yaml
+    )
     record_run(run_dir, run_id, samples, metadata=meta)
     return run_dir / f"{run_id}.mcap"
 

@@ -21,8 +21,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.models import FlexibleParams, closed_loop, modes, plant_discrete, simulate_closed_loop
-from common.wire import SAMPLE_DTYPE
+from common.models import (
+    ClosedLoopResponse,
+    FlexibleParams,
+    closed_loop,
+    modes,
+    plant_discrete,
+    simulate_closed_loop,
+)
 from pipelines.runs_table import DriftConfig, read_table, trend
 from pipelines.scheduler import schedule
 from pipelines.scheduler.schedule import (
@@ -33,11 +39,9 @@ from pipelines.scheduler.schedule import (
     run_once,
 )
 from pipelines.sysid.linear import SEED_CONTROLLER
-from tests._runfiles import METADATA, closed_loop_samples, record_run
+from tests._runfiles import closed_loop_samples, record_run, seed_metadata
 
 REPO = Path(__file__).resolve().parents[2]
-TABLE2_YAML = (REPO / "examples" / "table2.yaml").read_text()
-SEED_PD_YAML = (REPO / "examples" / "seed-pd.yaml").read_text()
 FAST = {"n_mass_points": 5}  # the report's tip-mass sweep, kept short for the tests
 
 
@@ -62,30 +66,14 @@ def _free_samples(tip_mass_kg: float, seed: int) -> np.ndarray:
     _, y, _ = dlsim((cl.A, cl.B, cl.C, cl.D, 1e-3), np.zeros(n), t, x0=x0)
     base, tip, u = y[:, 0], y[:, 1], y[:, 2]
     rng = np.random.default_rng(seed)
-    out = np.zeros(n, SAMPLE_DTYPE)
-    out["seq"] = np.arange(n)
-    out["t_s"] = t
-    out["base_m"] = np.round(base / 1e-6) * 1e-6
-    out["base_true_m"] = base
-    out["tip_m"] = tip
-    accel = np.gradient(np.gradient(tip, t), t)
-    out["accel_v"] = accel / 9.81 + 0.002 * rng.standard_normal(n)
-    out["u_v"] = u
-    out["err_m"] = -out["base_m"]
-    return out
+    free = ClosedLoopResponse(t, base, tip, u)
+    return closed_loop_samples(free, np.zeros(n), np.zeros(n), rng=rng, accel_noise_v=0.002)
 
 
 def record(
     run_dir: Path, run_id: str, tip_mass_kg: float = 1.481, seed: int = 0, *, free=False
 ) -> Path:
-    meta = {
-        **METADATA,
-        "move_id": run_id.rsplit("-", 1)[-1],
-        "tag": "unloaded",
-        "tip_mass_kg": str(tip_mass_kg),
-        "plant": TABLE2_YAML,
-        "controller": SEED_PD_YAML,
-    }
+    meta = seed_metadata(run_id, tag="unloaded", tip_mass_kg=tip_mass_kg)
     samples = (_free_samples if free else _samples)(tip_mass_kg, seed)
     record_run(run_dir, run_id, samples, metadata=meta)
     return run_dir / f"{run_id}.mcap"
