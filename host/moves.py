@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from common.errors import LsctlError, LsctlTimeoutError, NotFoundError, StateError
-from common.schemas import MoveCommand, MoveRequest
+from common.schemas import MoveRequest
 from common.strict_json import strict_json
 from host.deploy import deploy, known_limits
 from host.registry import Registry
@@ -206,18 +206,18 @@ class MoveTracker:
                     shaper=req.shaper,
                     timeout_s=self.deploy_timeout_s,
                 )
+            request = req.model_dump(mode="json")
             rec = MoveRecord(
                 id=move_id,
                 target=stage,
-                request=req.model_dump(mode="json"),
+                request=request,
                 duration_s=float(profile.duration_s),
             )
-            cmd = MoveCommand(
-                **{**req.model_dump(), "target": stage},
-                move_id=move_id,
-                host_id=self.zenoh.host_id,
-            )
-            result = await self.zenoh.command(stage, "move", cmd.model_dump(mode="json"))
+            # The MoveCommand payload: the validated request and two fields made here
+            # (the move id above, the host id validated when the client was built);
+            # the target validates it as a MoveCommand in any case.
+            cmd = {**request, "target": stage, "move_id": move_id, "host_id": self.zenoh.host_id}
+            result = await self.zenoh.command(stage, "move", cmd)
         except BaseException:
             self._busy.pop(stage, None)
             raise

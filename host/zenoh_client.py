@@ -3,7 +3,9 @@
 Threading model: Zenoh runs callbacks on its own threads. They do nothing but
 hand the raw sample to the asyncio loop with ``loop.call_soon_threadsafe`` (status,
 liveliness, query replies) or drop it into a Zenoh ring channel drained by one
-worker thread (telemetry, which arrives at ~50 batches/s per target). Every
+worker thread (telemetry, which arrives at ~50 batches/s per target). A query's
+reply callbacks run on Zenoh's network thread itself (``indirect=False``): a
+Python thread started per query would cost the loop more than the query. Every
 state this module keeps (the target table, pending queries) is touched only on
 the event loop's thread, so it needs no locks. No Zenoh call here blocks the
 loop: opening and closing the session run in a worker thread; ``session.get``
@@ -479,7 +481,11 @@ class ZenohClient:
 
         session.get(
             key,
-            zenoh.handlers.Callback(on_reply, on_done),
+            # Run on Zenoh's own thread (indirect=False): the default starts a Python
+            # thread per handler, i.e. per query, on the event loop's thread (0.6 ms
+            # median, up to 2 ms on this machine, in every command's path). Both
+            # callbacks only copy bytes and post to the loop; they never block.
+            zenoh.handlers.Callback(on_reply, on_done, indirect=False),
             payload=payload,
             encoding=zenoh.Encoding(wire.ENCODING_JSON),
             timeout=timeout_s,
