@@ -28,6 +28,7 @@ from pipelines.sysid.linear import (
     identify_mass_damper,
 )
 from pipelines.sysid.sim import modal_lsim
+from tests._eq3 import eq3
 
 TABLE2 = dict(TABLE2_PARAMS)  # the seed lab report, Table 2
 TABLE1 = {"m": 13.0, "b": 61.0, "k_m": 31.0}
@@ -35,18 +36,7 @@ TS = 1e-3
 
 
 def _control_plant(p):
-    mb, mt, bb, bt, kt, km = (p[k] for k in ("m_b", "m_t", "b_b", "b_t", "k_t", "k_m"))
-    A = np.array(
-        [
-            [0, 1, 0, 0],
-            [-kt / mb, -(bt + bb) / mb, kt / mb, bt / mb],
-            [0, 0, 0, 1],
-            [kt / mt, bt / mt, -kt / mt, -bt / mt],
-        ]
-    )
-    B = np.array([[0], [km / mb], [0], [0]])
-    C = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
-    return ct.ss(A, B, C, np.zeros((2, 1)))
+    return ct.ss(*eq3(p))
 
 
 def _control_closed_loop(p):

@@ -27,6 +27,7 @@ from common.schemas import (
     load_document,
 )
 from target.sim_plant import SimPlant, default_plant
+from tests._eq3 import eq3
 
 TABLE2 = dict(TABLE2_PARAMS)  # the seed lab report, Table 2
 NO_FRICTION = FrictionParams(
@@ -89,19 +90,8 @@ def _peaks_decrement(x: np.ndarray, dt_s: float, n_cycles: int) -> tuple[float, 
 @pytest.mark.parametrize("substeps", [1, 4])
 def test_linear_settings_reproduce_eq3(substeps):
     # eq. (3) of the seed with Table 2, ZOH-discretised by scipy in the test
-    m_b, m_t, b_b, b_t, k_t, k_m = (TABLE2[k] for k in ("m_b", "m_t", "b_b", "b_t", "k_t", "k_m"))
-    A = np.array(
-        [
-            [0, 1, 0, 0],
-            [-k_t / m_b, -(b_b + b_t) / m_b, k_t / m_b, b_t / m_b],
-            [0, 0, 0, 1],
-            [k_t / m_t, b_t / m_t, -k_t / m_t, -b_t / m_t],
-        ]
-    )
-    B = np.array([[0], [k_m / m_b], [0], [0]])
-    C = np.array([[1, 0, 0, 0], [0, 0, 1, 0]])
     dt = 1e-3
-    sysd = sig.cont2discrete((A, B, C, np.zeros((2, 1))), dt, method="zoh")
+    sysd = sig.cont2discrete(eq3(TABLE2), dt, method="zoh")
     rng = np.random.default_rng(3)
     u = np.repeat(rng.uniform(-5, 5, 30), 50)  # 1.5 s of held random voltages
     _, y_ref, _ = sig.dlsim((*sysd[:4], dt), u)
