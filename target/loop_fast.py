@@ -31,6 +31,7 @@ from typing import Any
 import numba
 import numpy as np
 
+from common.profiles import _Piecewise
 from common.wire import FLAG_BITS, SAMPLE_DTYPE
 from target import sim_kernel
 
@@ -267,6 +268,23 @@ def _ordinary(loop: Any) -> bool:
     return hasattr(ctl, "_z") and hasattr(plant, "_b")
 
 
+def _references(position_at: Any, k0: int, n: int, period_s: float, out: np.ndarray) -> None:
+    """``out[i] = position_at((k0 + i) * period_s)`` for ``i < n``: the raw references.
+
+    A piecewise profile's own (ramp, trapezoid, S-curve, hold) is evaluated for all
+    ``n`` times at once (``_Piecewise._positions``: the same IEEE operations in the
+    same order as ``position_at``, so the same values, tested); anything else (a
+    chirp, a stop's hold) one call per tick.
+    """
+    prof = getattr(position_at, "__self__", None)
+    if isinstance(prof, _Piecewise) and position_at.__func__ is _Piecewise.position_at:
+        t_s = np.arange(k0, k0 + n, dtype=np.int64).astype(np.float64) * period_s
+        out[:n] = prof._positions(t_s)
+        return
+    for i in range(n):
+        out[i] = position_at((k0 + i) * period_s)
+
+
 def batch(loop: Any, nmax: int, records: np.ndarray) -> int:
     """Run up to ``nmax`` ordinary ticks of ``loop`` (a :class:`target.loop.Loop` on the
     virtual clock) into ``records`` (the ring as :data:`SAMPLE_DTYPE`); 0 if not ordinary.
@@ -293,12 +311,10 @@ def batch(loop: Any, nmax: int, records: np.ndarray) -> int:
     seq0 = loop.written
     clock = loop.clock
     period = loop.period_s
-    # the raw references of the batch (the profile is Python)
-    pos = mv.position_at
+    # the raw references of the batch
     refs = buf.refs
     start_tick = mv.start_tick
-    for i in range(nmax):
-        refs[i] = pos((seq0 + i - start_tick) * period)
+    _references(mv.position_at, seq0 - start_tick, nmax, period, refs)
     p = buf.p
     p[P_PERIOD] = period
     p[P_INV_PERIOD] = safety.inv_period
@@ -394,7 +410,7 @@ def batch(loop: Any, nmax: int, records: np.ndarray) -> int:
     # statistics as the Python tick keeps them: every tick counted, the TET of every
     # 16th (here the batch's mean per tick)
     stats = loop.stats
-    timed = sum(1 for s in range(seq0, seq0 + done) if not s & 15)
+    timed = (seq0 + done + 15) // 16 - (seq0 + 15) // 16  # seqs of the batch that are 0 mod 16
     stats.ticks += done - timed
     if timed:
         tet_us = (time.perf_counter() - t0) / done * 1e6

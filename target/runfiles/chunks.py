@@ -103,12 +103,10 @@ def message_records(
         raise ValueError(f"{len(log_times_ns)} log times for {n} messages")
     h = MESSAGE_HEADER_BYTES
     fixed = isinstance(data, np.ndarray)
+    head = np.empty(n, dtype=_HEADER_DTYPE)
     if fixed:
-        head = np.empty(n, dtype=np.dtype([*_HEADER_DTYPE.descr, ("data", data.dtype)]))
-        head["data"] = data
         data_bytes = np.full(n, data.dtype.itemsize, dtype=np.int64)
     else:
-        head = np.empty(n, dtype=_HEADER_DTYPE)
         data_bytes = np.fromiter(map(len, data), dtype=np.int64, count=n)
     head["opcode"] = int(Opcode.MESSAGE)
     head["length"] = data_bytes + (h - 9)
@@ -117,9 +115,15 @@ def message_records(
     times = np.asarray(log_times_ns, dtype=np.int64).astype(np.uint64)
     head["log_time"] = times
     head["publish_time"] = times
-    raw = head.tobytes()
     if fixed:
-        return raw, data_bytes + h
+        # Headers and payloads side by side as bytes: two block copies (a structured
+        # array of header and payload fields took twice as long, field by field).
+        size = data.dtype.itemsize
+        out = np.empty((n, h + size), dtype=np.uint8)
+        out[:, :h] = head.view(np.uint8).reshape(n, h)
+        out[:, h:] = np.ascontiguousarray(data).view(np.uint8).reshape(n, size)
+        return out.tobytes(), data_bytes + h
+    raw = head.tobytes()
     parts: list[bytes] = [b""] * (2 * n)
     parts[0::2] = [raw[i : i + h] for i in range(0, n * h, h)]
     parts[1::2] = data

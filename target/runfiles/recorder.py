@@ -50,7 +50,10 @@ from target.runfiles import chunks
 __all__ = ["VIRTUAL_CLOCK_ZSTD_LEVEL", "Recorder", "warm_up", "write_index_entry"]
 
 #: zstd level of run files recorded on the virtual clock (real time: the package's 3).
-VIRTUAL_CLOCK_ZSTD_LEVEL = 1
+#: On the seed move's chunks (medians, CPU time of the recorder's writer per sample):
+#: level 3 2.2-3.5 us, 1 1.6-1.8 us, -1 1.35-1.45 us, at 2.08, 1.85 and 1.77 times
+#: smaller than raw.
+VIRTUAL_CLOCK_ZSTD_LEVEL = -1
 
 _FLUSH_FILL = 0.8  # close a chunk at this fraction of flush_interval_s: margin for queueing
 # fsync a flush unless the last fsync is younger than this fraction of flush_interval_s of
@@ -149,6 +152,10 @@ class Recorder:
         Called on the writer thread once a :meth:`finish_run` has been handled (the
         run closed, or its closing failed), when :meth:`status` already shows it:
         :mod:`target.runfiles.recorder_proc` reports it at once.
+    on_handled : callable, optional
+        Called on the writer thread after each command it took from its queue (a
+        batch, an event, a run's start or end) has been handled:
+        :mod:`target.runfiles.recorder_proc` counts them for the target's back-pressure.
     zstd_level : int
         zstd level of the file's chunks (:class:`target.runfiles.chunks.LevelWriter`):
         3, the ``mcap`` package's, by default; the virtual clock's target uses
@@ -165,6 +172,7 @@ class Recorder:
         fsync: bool = True,
         share_gil: bool = True,
         on_run_end: Callable[[], None] | None = None,
+        on_handled: Callable[[], None] | None = None,
         zstd_level: int = chunks.DEFAULT_ZSTD_LEVEL,
         _per_message: bool = False,
     ) -> None:
@@ -183,6 +191,9 @@ class Recorder:
         # one Writer.add_message per sample): the baseline of benchmarks and tests.
         self._per_message = bool(_per_message)
         self._on_run_end = on_run_end
+        self._on_handled = on_handled
+        #: Commands put on the writer's queue so far (the caller's thread counts them).
+        self.queued = 0
         self._zstd_level = int(zstd_level)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._closed = False
@@ -229,10 +240,12 @@ class Recorder:
         meta.setdefault("format_version", str(rf.FORMAT_VERSION))
         self._put(("start", run_id, meta, time_origin_ns))
 
-    def write(self, samples: np.ndarray) -> None:
+    def write(self, samples: np.ndarray, *, copy: bool = True) -> None:
         """Enqueue a batch of samples (:data:`common.wire.SAMPLE_DTYPE`, copied).
 
         Never blocks: when the writer is ``max_queue`` batches behind, the batch is dropped.
+        ``copy=False``: the caller hands the array over and never changes it again (the
+        recorder's process, whose batches come out of its pipe).
         """
         if not isinstance(samples, np.ndarray) or samples.dtype != SAMPLE_DTYPE:
             raise ValidationError(
@@ -245,7 +258,8 @@ class Recorder:
         if self._closed or self._queue.qsize() >= self._max_queue:
             self._dropped_samples += len(samples)
             return
-        self._queue.put(("samples", np.array(samples, copy=True).reshape(-1)))
+        self._queue.put(("samples", np.array(samples, copy=copy).reshape(-1)))
+        self.queued += 1
 
     def event(self, event: dict) -> None:
         """Enqueue one ``/events`` message: ``{"t_s": float, "type": str, ...}``.
@@ -329,6 +343,7 @@ class Recorder:
     def _put(self, item: tuple) -> None:
         if not self._closed:
             self._queue.put(item)
+            self.queued += 1
 
     # ------------------------------------------------------------------ writer thread
 
@@ -361,6 +376,9 @@ class Recorder:
                 self._run_id = None
                 return
             self._run_id = run.run_id if run is not None else None
+            if self._on_handled is not None:
+                with contextlib.suppress(Exception):  # a failing hook must not stop the writer
+                    self._on_handled()
 
     def _run_ended(self) -> None:
         if self._on_run_end is not None:

@@ -86,6 +86,11 @@ class RecorderProcess:
         cmd_r, self._cmd = ctx.Pipe(duplex=False)
         _grow_pipe(self._cmd.fileno())
         self._status_q = ctx.Queue()
+        # Commands the child is done with, in shared memory (no lock: one writer each):
+        # [0] by its reader thread (not queued: dropped or refused), [1] by its writer
+        # thread (handled). What back-pressure reads (:meth:`behind`), without waiting
+        # for a report.
+        self._done = ctx.RawArray("Q", 2)
         self._proc = ctx.Process(
             target=_child_main,
             args=(
@@ -96,6 +101,7 @@ class RecorderProcess:
                 float(flush_interval_s),
                 os.getpid(),
                 int(zstd_level),
+                self._done,
             ),
             name="lsctl-recorder",
             daemon=False,
@@ -201,16 +207,14 @@ class RecorderProcess:
 
     def behind(self, limit: int) -> bool:
         """True while more than ``limit`` commands wait to be written (sent to the child
-        and not yet handled, plus the child recorder's own queue).
+        and not yet handled by its writer: in the pipe or in the child recorder's queue).
 
-        Cheap while well below ``limit``: the last report bounds the backlog from
-        above (every command the child has handed to its queue since was counted as
-        handled), and reports waiting are read only when that bound exceeds ``limit``.
+        Read from the counters the child keeps in shared memory, as they are now: a
+        report (every 50 ms) counted commands handed over, not written, and waiting for
+        the next one held the virtual clock's publisher back while the child idled.
         """
-        if self._backlog_bound() <= limit:
-            return False
-        self._take_waiting()
-        return self._backlog_bound() > limit
+        done = self._done
+        return self._sent - int(done[0]) - int(done[1]) > limit
 
     def _backlog_bound(self) -> int:
         known = self._status
@@ -335,6 +339,7 @@ def _child_main(
     flush_interval_s: float,
     parent_pid: int = 0,
     zstd_level: int = DEFAULT_ZSTD_LEVEL,
+    done: Any = None,
 ) -> None:
     """The child: forward every command to a Recorder; report status ~20 times a second.
 
@@ -369,6 +374,10 @@ def _child_main(
         st["failed_runs"] = rec.failed_runs()
         status_q.put(st)
 
+    def handled() -> None:  # the writer thread: one more command done with
+        if done is not None:
+            done[1] += 1
+
     # A closed run is reported from the writer thread at once, not at the next period.
     rec = Recorder(
         Path(run_dir),
@@ -376,6 +385,7 @@ def _child_main(
         flush_interval_s=flush_interval_s,
         share_gil=False,
         on_run_end=report,
+        on_handled=handled,
         zstd_level=zstd_level,
     )
     try:
@@ -398,9 +408,11 @@ def _child_main(
             # (or, for a finish, its writing flag) covers it, so a report from the
             # writer thread never shows it in neither place.
             processed += 1
+            queued = rec.queued
             try:
-                if kind == "samples":
-                    rec.write(np.frombuffer(cmd_r.recv_bytes(), dtype=SAMPLE_DTYPE))
+                if kind == "samples":  # a buffer of its own: handed over, not copied
+                    raw = cmd_r.recv_bytes()
+                    rec.write(np.frombuffer(raw, dtype=SAMPLE_DTYPE), copy=False)
                 elif kind == "event":
                     rec.event(item[1])
                 elif kind == "start":
@@ -409,6 +421,8 @@ def _child_main(
                     rec.finish_run(complete=item[1], reason=item[2])
             except Exception as err:  # report, keep serving
                 status_q.put({"ok": False, "error": f"{type(err).__name__}: {err}"})
+            if rec.queued == queued and done is not None:  # dropped or refused: done with
+                done[0] += 1
             now = time.monotonic()
             if kind in ("start", "finish") or now - last_report >= _STATUS_PERIOD_S:
                 report()

@@ -368,6 +368,9 @@ def test_recorder_process_round_trip_and_backlog(tmp_path, report_thread):
         while rp.behind(0) and time.monotonic() < deadline:
             time.sleep(0.01)
         assert not rp.behind(0)
+        # behind() reads the child's counters; the status its reports, which may follow
+        while rp.status()["queue_depth"] and time.monotonic() < deadline:
+            time.sleep(0.01)
         status = rp.status()
         assert status["ok"] and status["queue_depth"] == 0, status
         assert status["samples_written"] == len(samples)
@@ -426,7 +429,7 @@ def test_faster_zstd_levels_write_the_same_run(tmp_path, level):
     """The virtual clock's level: the same messages as at level 3, read by the loader."""
     from target.runfiles.recorder import VIRTUAL_CLOCK_ZSTD_LEVEL
 
-    assert VIRTUAL_CLOCK_ZSTD_LEVEL == 1
+    assert VIRTUAL_CLOCK_ZSTD_LEVEL in (1, -1)
     samples = make_samples(2600)
     messages = {}
     for lvl in (3, level):
@@ -445,3 +448,27 @@ def test_faster_zstd_levels_write_the_same_run(tmp_path, level):
     assert messages[level] == messages[3]
     files = [(tmp_path / str(lvl) / "r-level.mcap").read_bytes() for lvl in (3, level)]
     assert files[0] != files[1]
+
+
+def test_recorder_process_counts_every_command_done_with_refused_ones_too(tmp_path):
+    """behind() counts commands sent and not yet done with, from the child's counters:
+    handled by its writer, or never queued (an event the recorder refuses). The
+    reference is the count of commands sent here."""
+    from target.runfiles.recorder_proc import RecorderProcess
+
+    samples = make_samples(3000)
+    with RecorderProcess(tmp_path, fsync=False) as rp:
+        rp.start_run("r-count", METADATA)
+        for i in range(0, len(samples), 500):
+            rp.write(samples[i : i + 500])
+        rp.event({"t_s": "late", "type": "bad"})  # refused in the child: never queued
+        rp.event(EVENTS[0])
+        rp.finish_run()
+        sent = 1 + 6 + 2 + 1
+        deadline = time.monotonic() + 20.0
+        while rp.behind(0) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not rp.behind(0)
+        assert rp._sent == sent
+        assert (rp._done[0], rp._done[1]) == (1, sent - 1)
+    assert len(load_mcap(tmp_path / "r-count.mcap").samples) == len(samples)
