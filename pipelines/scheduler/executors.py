@@ -43,9 +43,12 @@ def limit_blas_threads() -> None:
 
     An analysis makes many small matrix products: BLAS threads of several workers
     on the same cores would only contend. Without ``threadpoolctl`` nothing changes.
-    threadpoolctl limits the BLAS libraries loaded when it is called: in a fresh
-    (spawned) worker that has not imported numpy yet, that is none.
+    threadpoolctl limits only the BLAS libraries loaded when it is called, so numpy
+    (and with it the BLAS) is imported first: a fresh (spawned) worker has not
+    imported it yet, and would otherwise keep every BLAS thread.
     """
+    import numpy  # noqa: F401  (loads the BLAS that is then limited)
+
     try:
         from threadpoolctl import threadpool_limits
 
