@@ -579,9 +579,13 @@ class Loop:
         ``LSCTL_LOOP_FAST=0``; compiles (or loads) the kernel now. Returns whether it is on."""
         if self.virtual or os.environ.get("LSCTL_LOOP_FAST", "1") == "0":
             return False
-        from target.loop_rt import RtFast
+        try:
+            from target.loop_rt import RtFast
 
-        self._rt_path = RtFast(self._ring_records, self._ring)
+            self._rt_path = RtFast(self._ring_records, self._ring)
+        except Exception:  # no compiled kernel (numba could not build or load it)
+            self._rt_path = None
+            return False  # the Python tick, as with LSCTL_LOOP_FAST=0
         if hasattr(self.clock, "prime"):
             self.clock.prime = self._rt_prime
         return True

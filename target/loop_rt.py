@@ -37,6 +37,7 @@ import numpy as np
 
 from common.wire import SAMPLE_DTYPE
 from target import loop_fast
+from target.drivers.sim import SimDriver
 from target.loop_fast import (
     N_PARAMS,
     N_STATE,
@@ -71,6 +72,7 @@ from target.loop_fast import (
     S_UNSAT,
     S_VELOCITY,
 )
+from target.sim_plant import SimPlant
 
 __all__ = ["RtFast", "rt_tick"]
 
@@ -165,8 +167,11 @@ def _ordinary(loop: Any) -> bool:
     if loop.lifecycle.state.value != "ACTIVE" or not loop.amp_enabled or loop.virtual:
         return False
     d = loop.driver
-    plant = getattr(d, "plant", None)
-    if plant is None or not getattr(d, "_enabled", False) or not getattr(d, "_is_open", False):
+    # exactly the simulated stage: a subclass may read or write otherwise than the kernel
+    if type(d) is not SimDriver or type(d.plant) is not SimPlant:
+        return False
+    plant = d.plant
+    if not d._enabled or not d._is_open:
         return False
     if not getattr(plant, "ok", False) or not hasattr(plant, "_b"):
         return False  # the plant's own flag: the sensors object is the last tick's copy
