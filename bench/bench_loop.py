@@ -40,7 +40,7 @@ What the figures are:
   delivered fastest) forms a lower envelope, and its Theil-Sen slope is the drift.
   A check only: the envelope scatters by ~0.4-1.2 ms from window to window
   (telemetry batches every 20 ms, Zenoh, the subscriber's thread on a loaded
-  machine), so over a 10 s run it resolves about +-20 ppm, not better.
+  machine), so over a 10 s run it scatters by up to +-60 ppm.
 - ``arrival_fit_drift_ppm``: the definition used before, a line fitted through every
   sample's age. It is not the loop's rate: the ages are a 0-20 ms sawtooth (the
   batches), whose least-squares slope over 10 s is biased by up to ~12 * 10 ms *
