@@ -536,16 +536,7 @@ class Loop:
             # the rest in one call; 0 back means not ordinary: the Python tick runs it.
             seq = self.written
             late_us = late_s * 1e6
-            try:
-                if rt.primed_seq == seq:  # the clock's prime computed it before the deadline
-                    ref_raw = rt.primed_ref
-                else:
-                    mv = rt.mv
-                    ref_raw = mv.position_at((seq - mv.start_tick) * self.period_s)
-                done = rt.step(rt.f, rt.ki, rt.plant, rt.ring, ref_raw, seq, self.clock.tick,
-                               late_us, self._overrun_flag, 0)  # fmt: skip
-            except Exception:
-                done = 0  # the Python tick meets the same failure and faults with it
+            done = self._rt_step(rt, seq, late_us, 0)
             if done:
                 rt.pack_tet(rt.ring_buf, (seq & self._mask) * _RECORD_BYTES + rt.tet_offset,
                             (time.perf_counter() - t_start) * 1e6)  # fmt: skip
@@ -590,6 +581,23 @@ class Loop:
             self.clock.prime = self._rt_prime
         return True
 
+    def _rt_step(self, rt: Any, seq: int, late_us: float, dry: int) -> int:
+        """The compiled tick of sample ``seq`` (``dry``: read only, see ``loop_rt.rt_tick``).
+
+        The prime runs this same code dry before the deadline, so the tick finds it
+        (and what it reads) in the caches. Returns the kernel's answer, 0 on a failure
+        (the Python tick then meets it and faults with it)."""
+        try:
+            if rt.primed_seq == seq:  # the clock's prime computed it before the deadline
+                ref_raw = rt.primed_ref
+            else:
+                mv = rt.mv
+                ref_raw = mv.position_at((seq - mv.start_tick) * self.period_s)
+            return rt.step(rt.f, rt.ki, rt.plant, rt.ring, ref_raw, seq, self.clock.tick,
+                           late_us, self._overrun_flag, dry)  # fmt: skip
+        except Exception:
+            return 0
+
     def _rt_prime(self) -> None:
         """Before the deadline (the clock's prime hook): the next tick's reference, and a
         dry run of the kernel that reads what the tick will (warm caches at the deadline).
@@ -604,9 +612,10 @@ class Loop:
         try:
             rt.primed_ref = mv.position_at((seq - mv.start_tick) * self.period_s)
             rt.primed_seq = seq
-            rt.step(rt.f, rt.ki, rt.plant, rt.ring, 0.0, seq, 0, 0.0, 0, 1)
         except Exception:
             rt.primed_seq = -1  # the tick computes it itself (and meets the failure)
+            return
+        self._rt_step(rt, seq, 0.0, 1)
 
     def _rt_enter(self) -> None:
         """After a Python tick: the next ticks compiled, if the move is ordinary."""
