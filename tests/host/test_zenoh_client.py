@@ -92,3 +92,64 @@ def test_queries_time_out_or_fail_fast_without_blocking_the_loop():
 
         asyncio.run(main())
         token.undeclare()
+
+
+def test_queries_start_no_thread_each_and_concurrent_replies_all_arrive():
+    """Every query's reply callbacks run on Zenoh's own thread: 60 commands (20 at a time,
+    and one at a time) leave the process's Python thread count where it was, and each
+    command gets its own reply (the peer echoes the payload's ``n``).
+
+    zenoh-python's default ``Callback`` starts a Python thread per handler, i.e. one per
+    query, from the calling (event loop's) thread.
+    """
+    import asyncio
+    import threading
+
+    import zenoh
+
+    from common import wire
+    from host.zenoh_client import ZenohClient
+
+    port = _free_port()
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"peer"')
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+
+    def echo(query) -> None:
+        with query:
+            n = wire.decode_json(query.payload.to_bytes())["n"]
+            reply = wire.encode_reply_ok({"n": n})
+            query.reply(query.key_expr, reply, encoding=zenoh.Encoding(wire.ENCODING_JSON))
+
+    with zenoh.open(cfg) as peer:
+        peer.declare_queryable("lsctl/echo/cmd/status", echo)
+        token = peer.liveliness().declare_token("lsctl/echo/alive")
+
+        async def main():
+            client = ZenohClient([f"tcp/127.0.0.1:{port}"], "test-host")
+            await client.start()
+            try:
+                for _ in range(100):  # wait for the connection (liveliness)
+                    if "echo" in client.targets and client.targets["echo"].online:
+                        break
+                    await asyncio.sleep(0.05)
+                await client.command("echo", "status", {"n": -1})  # routes settled
+                before = threading.active_count()
+                peak = before
+                for start in (0, 20):
+                    batch = range(start, start + 20)
+                    got = await asyncio.gather(
+                        *(client.command("echo", "status", {"n": n}) for n in batch)
+                    )
+                    assert [g["n"] for g in got] == list(batch)
+                    peak = max(peak, threading.active_count())
+                for n in range(40, 60):
+                    assert (await client.command("echo", "status", {"n": n}))["n"] == n
+                    peak = max(peak, threading.active_count())
+                assert peak == before
+            finally:
+                await client.stop()
+
+        asyncio.run(main())
+        token.undeclare()
