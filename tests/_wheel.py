@@ -18,8 +18,10 @@ the wheel). Run from a directory outside the source tree with no ``LSCTL_*`` or
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import signal
 import site
 import subprocess
 import sys
@@ -79,14 +81,33 @@ def wheel_venv(wheel: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
+#: Wall-clock bound of one demo run [s]: ~1.5 min on the idle 2-core VM, 10 min seen
+#: with the machine's load at 20 (other work beside the suite).
+DEMO_TIMEOUT_S = 1200.0
+
+
 def run_demo(lsctl: Path, out: Path, cwd: Path, env: dict[str, str] | None) -> dict:
-    """``lsctl demo --fast --json --out out``; its JSON table (AssertionError if it failed)."""
-    proc = subprocess.run(
+    """``lsctl demo --fast --json --out out``; its JSON table (AssertionError if it failed).
+
+    The demo runs in a session of its own; past :data:`DEMO_TIMEOUT_S` the whole
+    session is killed (the demo's target and host too, not only ``lsctl``).
+    """
+    proc = subprocess.Popen(
         [str(lsctl), "demo", "--fast", "--json", "--out", str(out)],
-        capture_output=True, text=True, cwd=cwd, env=env, timeout=600,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd, env=env,
+        start_new_session=True,
     )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    return json.loads(proc.stdout)
+    try:
+        stdout, stderr = proc.communicate(timeout=DEMO_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate()
+        raise AssertionError(
+            f"demo not done within {DEMO_TIMEOUT_S:g} s: {stderr[-4000:]}"
+        ) from None
+    assert proc.returncode == 0, stderr[-4000:]
+    return json.loads(stdout)
 
 
 @pytest.fixture(scope="session")

@@ -80,7 +80,6 @@ WALLCLOCK = (
     "tests/host/test_end_to_end.py",
     "tests/host/test_doc_client.py",
     "tests/host/test_ops_cmd.py::test_up_starts_target_and_host_until_terminated",
-    "tests/test_packaging.py",
 )
 
 #: Groups that take longest, longest first (a full run's ``--durations``, on 2 cores).

@@ -28,7 +28,7 @@ from common import __version__
 from tests._wheel import clean_env
 
 #: the wheel, its venv and the demo (tests/_wheel.py) are set up inside the first test
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -18,7 +18,7 @@ import pytest
 
 #: the demo run of tests/_wheel.py (the wheel built, installed, the demo: ~3 min loaded) is
 #: set up inside the first test that asks for it
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 
 @pytest.fixture(scope="module")
