@@ -11,9 +11,9 @@ same loop in-process without Zenoh or recording, and the sim driver alone.
 Two target layouts alternate (``single``: the loop on the target process's main
 thread; ``split``: the loop in a process of its own, target/loop_proc.py), each
 ``LSCTL_BENCH_VIRTUAL_MOVES`` moves (default 3) per round, two rounds.
-Goal: >= 300x real time end to end. Also the recorder alone, per sample, with the bulk
-``/samples`` writer against one protobuf ``SerializeToString`` and one
-``add_message`` per sample (same run).
+Goal: >= 300x real time end to end. Also the recorder alone (at the virtual clock's
+zstd level), per sample, with the bulk ``/samples`` writer against one protobuf
+``SerializeToString`` and one ``add_message`` per sample (same run).
 """
 
 from __future__ import annotations
@@ -87,7 +87,11 @@ def _recorder_us_per_sample(n: int = 20000, repeats: int = 5) -> dict:
     from common import sample_pb
     from common.wire import SAMPLE_DTYPE, SAMPLE_FIELDS
     from target.runfiles import chunks
-    from target.runfiles.recorder import Recorder, _samples_protobuf_each
+    from target.runfiles.recorder import (
+        VIRTUAL_CLOCK_ZSTD_LEVEL,
+        Recorder,
+        _samples_protobuf_each,
+    )
 
     rng = np.random.default_rng(0)
     samples = np.zeros(n, SAMPLE_DTYPE)
@@ -103,9 +107,14 @@ def _recorder_us_per_sample(n: int = 20000, repeats: int = 5) -> dict:
             for mode in per:
                 t0 = time.perf_counter()
                 # share_gil=False: as in the recorder's own process (target.runfiles.recorder_proc,
-                # the target's default); the baseline is the per-message path in the same mode.
+                # the target's default), at the virtual clock's zstd level; the baseline is
+                # the per-message path in the same mode.
                 with Recorder(
-                    Path(tmp), fsync=False, share_gil=False, _per_message=mode == "per_message"
+                    Path(tmp),
+                    fsync=False,
+                    share_gil=False,
+                    zstd_level=VIRTUAL_CLOCK_ZSTD_LEVEL,
+                    _per_message=mode == "per_message",
                 ) as rec:
                     rec.start_run(f"b{k}-{mode}", {}, time_origin_ns=10**18)
                     for i in range(0, n, 50):
