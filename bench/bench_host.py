@@ -3,7 +3,9 @@
 
 A real simulated target (real-time clock) and a real host run on loopback as
 separate processes (``host.stack.LocalStack``). This process listens to the
-target's telemetry with its own Zenoh session.
+target's telemetry with its own Zenoh session (into a ring channel its main thread
+drains between moves: no callback thread of this process competes for the GIL with
+the request being timed).
 
 1. Move latency: 200 moves of 1 mm (ramp at 1 m/s, no dwell), alternating
    direction, one after the other. For each, the time from just before the
@@ -16,6 +18,10 @@ target's telemetry with its own Zenoh session.
    HTTP round trip of the 202 reply. Baseline in the same run, interleaved: the
    same move sent as ``cmd/move`` straight over Zenoh from this process (what the
    host adds is HTTP, validation and the tracker). Target (issue 4): p99 ≤ 10 ms.
+   The timed request goes through a minimal keep-alive HTTP/1.1 client (one
+   ``sendall``, :class:`_HttpConnection`): httpx costs 2-4 ms of this process's
+   CPU per request on the loaded 2-core machine, which is the client's time, not
+   the host's (``LSCTL_BENCH_HOST_CLIENT=httpx`` times httpx instead).
 Both target layouts are measured in turn, each with a target and a host of its own
 (``LSCTL_BENCH_HOST_LAYOUTS``, default ``single,split``: the loop on the target's
 main thread, or in a process of its own with ``--loop-process``), and the
@@ -36,8 +42,8 @@ import collections
 import json
 import os
 import secrets
+import socket
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -48,6 +54,9 @@ from bench.measure import percentile
 __all__ = ["run"]
 
 MOVES = int(os.environ.get("LSCTL_BENCH_HOST_MOVES", "200"))
+#: The client the timed ``POST /moves`` is sent with: ``raw`` (a minimal HTTP/1.1 client) or
+#: ``httpx``.
+CLIENT = os.environ.get("LSCTL_BENCH_HOST_CLIENT", "raw")
 CLIENTS = 50
 ROUND_S = 3.0
 ROUNDS = 3
@@ -55,41 +64,58 @@ TARGET_P99_MS = 10.0
 
 
 def _telemetry_listener(endpoint: str, stage: str):
-    """Own Zenoh session on the target; returns (session, {seq: monotonic run time - t0})."""
+    """Own Zenoh session on the target's telemetry; returns (session, ticks).
+
+    The batches wait in a Zenoh ring channel (Rust side) and are decoded by this
+    process's main thread when it looks a tick up (:func:`_first_tick`), between
+    moves: a Python callback thread would compete for the GIL with the HTTP client
+    while it sends the request being timed (its sendall of the headers and of the
+    body each release the GIL; getting it back behind a callback cost up to the
+    5 ms switch interval), and the time measured would be this process's own.
+    """
     import zenoh
 
-    from common.wire import decode_batch, telemetry_key
+    from common.wire import telemetry_key
     from host.zenoh_client import session_config
 
-    ticks: dict[int, float] = {}
-    order: collections.deque = collections.deque()
-    lock = threading.Lock()
+    session = zenoh.open(session_config([endpoint]))
+    sub = session.declare_subscriber(telemetry_key(stage), zenoh.handlers.RingChannel(8192))
+    return session, _Ticks(sub)
 
-    def on_sample(sample) -> None:
-        batch = decode_batch(sample.payload.to_bytes())
-        with lock:
+
+class _Ticks:
+    """Run time of each tick (``seq`` -> ``t_s + late``, s since the clock's t0), from the
+    telemetry batches drained from the subscriber's ring channel."""
+
+    def __init__(self, sub) -> None:
+        self.sub = sub
+        self.ran: dict[int, float] = {}
+        self._order: collections.deque = collections.deque()
+
+    def drain(self) -> None:
+        from common.wire import decode_batch
+
+        ran, order = self.ran, self._order
+        while (sample := self.sub.try_recv()) is not None:
+            batch = decode_batch(sample.payload.to_bytes())
             for seq, t_s, late_us in zip(
                 batch["seq"].tolist(),
                 batch["t_s"].tolist(),
                 batch["late_us"].tolist(),
                 strict=True,
             ):
-                ticks[seq] = t_s + late_us * 1e-6
+                ran[seq] = t_s + late_us * 1e-6
                 order.append(seq)
-            while len(order) > 200_000:
-                ticks.pop(order.popleft(), None)
-
-    session = zenoh.open(session_config([endpoint]))
-    sub = session.declare_subscriber(telemetry_key(stage), on_sample)
-    return session, sub, ticks, lock
+        while len(order) > 200_000:
+            ran.pop(order.popleft(), None)
 
 
-def _first_tick(ticks: dict, lock: threading.Lock, tick: int | None) -> float | None:
+def _first_tick(ticks: _Ticks, tick: int | None) -> float | None:
     """Target-clock run time [s since t0] of tick ``tick``, once its telemetry is in."""
     deadline = time.monotonic() + 1.0
     while tick is not None:
-        with lock:
-            ran = ticks.get(tick)
+        ticks.drain()
+        ran = ticks.ran.get(tick)
         if ran is not None or time.monotonic() > deadline:
             return ran
         time.sleep(0.01)
@@ -126,26 +152,112 @@ def _direct_move(session, stage: str, goal: float, n: int) -> tuple[float, int |
         time.sleep(0.005)
 
 
+class _HttpConnection:
+    """A minimal keep-alive HTTP/1.1 client: one blocking socket (TCP_NODELAY), each request
+    written with one ``sendall``, the reply read by its ``Content-Length``.
+
+    The timed ``POST /moves`` goes through it: httpx's Python cost in this process
+    (2-4 ms a request on the loaded 2-core machine, against a raw socket, for
+    ``GET /health``) is the client's, not the host's, and the direct-Zenoh baseline
+    has none of it. ``LSCTL_BENCH_HOST_CLIENT=httpx`` times httpx instead.
+    """
+
+    def __init__(self, base_url: str, timeout_s: float = 30.0) -> None:
+        host, port = base_url.rsplit("//", 1)[1].rsplit(":", 1)
+        self._host = host
+        self._addr = (host, int(port))
+        self._timeout_s = timeout_s
+        self._sock = self._connect()
+        self._buf = b""
+
+    def _connect(self) -> socket.socket:
+        sock = socket.create_connection(self._addr, timeout=self._timeout_s)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return sock
+
+    def ensure_open(self) -> None:
+        """Connect again if the host closed the connection (uvicorn closes one idle for 5 s);
+        called before a timed request, so the time never includes a reconnection."""
+        import select
+
+        readable, _, _ = select.select([self._sock], [], [], 0)
+        if readable and not self._sock.recv(1, socket.MSG_PEEK):
+            self._sock.close()
+            self._sock = self._connect()
+            self._buf = b""
+
+    def request(
+        self, method: str, path: str, body: dict | None = None, token: str | None = None
+    ) -> tuple[int, dict]:
+        """``(status, JSON body)`` of one request."""
+        data = b"" if body is None else json.dumps(body).encode()
+        head = f"{method} {path} HTTP/1.1\r\nHost: {self._host}\r\n"
+        if token is not None:
+            head += f"Authorization: Bearer {token}\r\n"
+        if body is not None:
+            head += f"Content-Type: application/json\r\nContent-Length: {len(data)}\r\n"
+        self._sock.sendall(head.encode() + b"\r\n" + data)
+        while b"\r\n\r\n" not in self._buf:
+            self._recv()
+        raw_head, self._buf = self._buf.split(b"\r\n\r\n", 1)
+        lines = raw_head.split(b"\r\n")
+        length = 0
+        for line in lines[1:]:
+            name, _, value = line.partition(b":")
+            if name.strip().lower() == b"content-length":
+                length = int(value)
+        while len(self._buf) < length:
+            self._recv()
+        payload, self._buf = self._buf[:length], self._buf[length:]
+        return int(lines[0].split()[1]), json.loads(payload) if payload else {}
+
+    def _recv(self) -> None:
+        chunk = self._sock.recv(65536)
+        if not chunk:
+            raise ConnectionError("the host closed the connection")
+        self._buf += chunk
+
+    def close(self) -> None:
+        """Close the socket."""
+        self._sock.close()
+
+
 def _move_latency(base_url: str, token: str, endpoint: str, stage: str) -> dict:
-    session, _sub, ticks, lock = _telemetry_listener(endpoint, stage)
+    session, ticks = _telemetry_listener(endpoint, stage)
     auth = {"Authorization": f"Bearer {token}"}
     lat_ms, rtt_ms, direct_ms, missing = [], [], [], 0
+    raw = None
     try:
         with httpx.Client(base_url=base_url, timeout=30.0) as http:
             status = http.get("/status").json()
             t0 = float(status["clock"]["t0_monotonic_s"])
             pos = float(status["position_m"])
             time.sleep(1.0)  # let the telemetry subscription settle
+            if CLIENT == "raw":  # opened now: the host closes a connection idle for 5 s
+                raw = _HttpConnection(base_url)
             for i in range(MOVES):
                 goal = pos + (0.001 if i % 2 == 0 else -0.001)
                 body = {"position_m": goal, "velocity_m_s": 1.0, "dwell_s": 0.0, "tag": "bench"}
-                t_post = time.monotonic()
-                r = http.post("/moves", json=body, headers=auth)
-                t_reply = time.monotonic()
-                r.raise_for_status()
-                move_id = r.json()["id"]
-                while True:
-                    rec = http.get(f"/moves/{move_id}").json()
+                if raw is not None:
+                    raw.ensure_open()
+                    t_post = time.monotonic()
+                    code, reply = raw.request("POST", "/moves", body, token)
+                    t_reply = time.monotonic()
+                    if code != 202:
+                        raise RuntimeError(f"POST /moves answered {code}: {reply}")
+                else:
+                    t_post = time.monotonic()
+                    r = http.post("/moves", json=body, headers=auth)
+                    t_reply = time.monotonic()
+                    r.raise_for_status()
+                    reply = r.json()
+                move_id = reply["id"]
+                while True:  # on the timed connection when raw: it never idles
+                    rec = (
+                        raw.request("GET", f"/moves/{move_id}")[1]
+                        if raw is not None
+                        else http.get(f"/moves/{move_id}").json()
+                    )
                     if rec["state"] in ("done", "failed", "aborted"):
                         break
                     time.sleep(0.005)
@@ -155,7 +267,7 @@ def _move_latency(base_url: str, token: str, endpoint: str, stage: str) -> dict:
                     )
                 pos = goal
                 rtt_ms.append((t_reply - t_post) * 1e3)
-                ran = _first_tick(ticks, lock, rec.get("start_tick"))
+                ran = _first_tick(ticks, rec.get("start_tick"))
                 if ran is None:
                     missing += 1
                 else:
@@ -163,13 +275,15 @@ def _move_latency(base_url: str, token: str, endpoint: str, stage: str) -> dict:
                 if i % 2 == 1:  # the baseline, interleaved so both see the same load
                     goal = pos + 0.001
                     t_send, tick = _direct_move(session, stage, goal, i)
-                    ran = _first_tick(ticks, lock, tick)
+                    ran = _first_tick(ticks, tick)
                     if ran is not None:
                         direct_ms.append((t0 + ran - t_send) * 1e3)
                     goal = pos
                     t_send, tick = _direct_move(session, stage, goal, i + MOVES)
     finally:
         session.close()
+        if raw is not None:
+            raw.close()
 
     def stats(xs: list[float]) -> dict:
         return {
@@ -182,6 +296,7 @@ def _move_latency(base_url: str, token: str, endpoint: str, stage: str) -> dict:
 
     return {
         "moves": MOVES,
+        "client": CLIENT,
         "measured": len(lat_ms),
         "missing_ticks": missing,
         "first_tick_ms": stats(lat_ms),
@@ -294,7 +409,7 @@ def run() -> dict:
         fl, dz = moves["first_tick_ms"], moves["direct_zenoh_first_tick_ms"]
         lines.append(
             f"{name}: POST /moves -> first tick: p50 {fl['p50']:.2f} ms, p99 {fl['p99']:.2f} ms, "
-            f"max {fl['max']:.2f} ms over {moves['measured']} moves "
+            f"max {fl['max']:.2f} ms over {moves['measured']} moves ({moves['client']} client) "
             f"(p99 <= {TARGET_P99_MS:g} ms: {'met' if moves['meets_target'] else 'NOT met'}); "
             f"202 reply p50 {moves['http_202_ms']['p50']:.2f} ms; cmd/move straight over "
             f"Zenoh: p50 {dz['p50']:.2f} ms, p99 {dz['p99']:.2f} ms (host / direct p50 "
