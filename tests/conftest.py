@@ -4,8 +4,7 @@ A test whose assertions read the wall clock tightly, against a real-time (1 kHz)
 target (fault-trip latencies of ms, lateness percentiles, overruns, a reply within
 0.5 s, a loop death seen within 1 s, watchdog ping intervals) or against a CPU-time
 budget (the simulation, a shaper step), is marked ``realtime``. ``make test`` runs
-the others on three pytest-xdist workers (``-m "not realtime" -n 3 --dist loadgroup``:
-many wait on real-time moves and process starts, so three keep two cores busy),
+the others on two pytest-xdist workers (``-m "not realtime" -n 2 --dist loadgroup``),
 then the ``realtime`` ones alone, one after another (``-m realtime``): on a 2-core
 machine a real-time target beside another worker's test misses its deadlines, which
 the first split (realtime tests on one worker while the other worker ran the rest)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import time
 
 import httpx
 import pytest
@@ -22,8 +23,6 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 def _poll(url: str, move_id: str, timeout_s: float = 60.0) -> dict:
-    import time
-
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         rec = httpx.get(f"{url}/moves/{move_id}").json()
@@ -52,6 +51,12 @@ def test_deploy_move_poll_download(stack, tmp_path):
     status = httpx.get(f"{url}/status").json()
     assert status["state"] == "ACTIVE"
     assert status["active"]["controller"] == "seed-pd"
+    # The session's stack is shared: a move another test started may still be running.
+    deadline = time.monotonic() + 30.0
+    while status["move"] is not None:
+        assert time.monotonic() < deadline, status
+        time.sleep(0.05)
+        status = httpx.get(f"{url}/status").json()
     start_m = status["position_m"]
 
     r = httpx.post(
@@ -69,7 +74,11 @@ def test_deploy_move_poll_download(stack, tmp_path):
     metrics = rec["metrics"]
     for key in ("residual_vibration_m", "rise_time_s", "settling_time_s", "peak_following_error_m"):
         assert key in metrics, metrics
-    assert metrics["step_m"] == pytest.approx(0.1, abs=1e-9)
+    # The reference ends exactly on the commanded position; it starts where the base is
+    # at the move's first tick, which a stage still settling from an earlier move may
+    # have left since the status read (the seed's loaded mode, ~1 mm after a 0.1 m move).
+    assert metrics["final_m"] == pytest.approx(start_m + 0.1, abs=1e-9)
+    assert metrics["step_m"] == pytest.approx(0.1, abs=2e-3)
 
     runs = httpx.get(f"{url}/runs").json()["runs"]
     run_id = accepted["run_id"]

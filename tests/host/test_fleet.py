@@ -33,10 +33,11 @@ SHAPERS = {
 }
 # A move of 0.1 m: 10 s of target time, ~0.1 s of wall time on the virtual clock.
 MOVE = {"velocity_m_s": 0.01, "dwell_s": 0.3}
-# The concurrency test's 0.3 m: 150 s of target time, 0.6-2 s of wall time with three
-# targets on two cores, wide against the spread of three starts on a loaded machine
-# (30 s of target time, ~0.2 s at 250x, was overtaken by it once).
-SLOW_MOVE = {"velocity_m_s": 0.002, "dwell_s": 0.3}
+# The concurrency test's 0.3 m: 500 s of target time, 0.35 s of wall time even at the
+# split layout's 1500x (loop alone, quiet machine), several seconds on a loaded one:
+# wide against the spread of three starts (150 s of target time was overtaken by it
+# once at load ~8, and 30 s once at 250x).
+SLOW_MOVE = {"velocity_m_s": 0.0006, "dwell_s": 0.3}
 
 
 @pytest.fixture(scope="module")
