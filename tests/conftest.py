@@ -57,6 +57,13 @@ REALTIME = (
     "tests/target/test_command_plane.py",  # every reply within 0.5 s
     "tests/target/test_sdnotify.py",  # watchdog ping intervals
     "tests/host/test_zenoh_client.py",  # a query's timeout between 0.45 and 1.6 s
+    # In the parallel pass these failed in both fresh-clone runs they had there: three
+    # virtual-clock targets, one of which went offline and whose loop declared its
+    # service lost (host_lost_s 1 s); not reproduced alone or beside three CPU burners.
+    "tests/host/test_fleet.py",
+    # a move from where the stage is: in the session stack's group a stage still
+    # settling from another test's move was 0.77 mm further on at the move's start
+    "tests/host/test_end_to_end.py",
     # CPU-time budgets measured with perf_counter
     "tests/common/test_models.py::test_simulation_is_fast_enough_for_an_optimiser",
     "tests/common/test_shapers_discrete.py::test_step_cost_is_a_few_taps_not_the_delay_line",
@@ -73,10 +80,8 @@ WALLCLOCK = (
     "tests/target/test_service.py",
     "tests/target/test_loop_process.py",
     "tests/target/test_cia402_stack.py",
-    "tests/host/test_fleet.py",
     "tests/host/test_telemetry_stream.py",
     "tests/host/test_faults.py",
-    "tests/host/test_end_to_end.py",
     "tests/host/test_doc_client.py",
     "tests/host/test_ops_cmd.py::test_up_starts_target_and_host_until_terminated",
 )
@@ -104,7 +109,6 @@ SESSION_STACK = (
     "tests/host/test_design_api.py",
     "tests/host/test_live_page.py",
     "tests/host/test_ops_cmd.py",
-    "tests/host/test_end_to_end.py",
     "tests/host/test_telemetry_stream.py",
 )
 

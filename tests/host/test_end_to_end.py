@@ -57,7 +57,13 @@ def test_deploy_move_poll_download(stack, tmp_path):
         assert time.monotonic() < deadline, status
         time.sleep(0.05)
         status = httpx.get(f"{url}/status").json()
-    start_m = status["position_m"]
+    # ... and the stage may still settle after it: start once the base stands still.
+    start_m = None
+    while start_m != status["position_m"]:
+        assert time.monotonic() < deadline, status
+        start_m = status["position_m"]
+        time.sleep(0.2)
+        status = httpx.get(f"{url}/status").json()
 
     r = httpx.post(
         f"{url}/moves",
