@@ -285,6 +285,36 @@ def _references(position_at: Any, k0: int, n: int, period_s: float, out: np.ndar
         out[i] = position_at((k0 + i) * period_s)
 
 
+def fill_params(
+    p: np.ndarray, period_s: float, safety: Any, ctl: Any, mv: Any, shaped: bool
+) -> None:
+    """The kernel's parameters (``P_*`` of ``p``) from the loop's period [s], its safety
+    layer, the controller stepper and the move (for :func:`batch` and ``target.loop_rt``)."""
+    p[P_PERIOD] = period_s
+    p[P_INV_PERIOD] = safety.inv_period
+    p[P_V_ENC] = safety._v_enc
+    p[P_V_MAX] = safety._v_max
+    p[P_T_MIN] = safety._t_min
+    p[P_T_MAX] = safety._t_max
+    p[P_F_MAX] = safety._f_max
+    p[P_ACCEL_SAME_MAX] = safety._accel_same_max
+    p[P_U_MAX] = safety._u_max
+    p[P_CTL_LIM] = ctl.output_limit_v
+    p[P_ANTI_WINDUP] = 1.0 if ctl.anti_windup else 0.0
+    p[P_ARRIVE_S] = mv.arrive_s
+    p[P_END_S] = mv.end_s
+    p[P_HOST_DEADLINE_S] = mv.host_deadline_s
+    p[P_SHAPED] = 1.0 if shaped else 0.0
+
+
+def fill_safety_state(st: np.ndarray, safety: Any) -> None:
+    """The safety layer's part of the kernel's state (``S_*`` of ``st``)."""
+    st[S_PREV_BASE] = safety._prev_base_m
+    st[S_VELOCITY] = safety.velocity_m_s
+    st[S_ACCEL_PREV] = safety._accel_prev
+    st[S_ACCEL_SAME] = safety._accel_same
+
+
 def batch(loop: Any, nmax: int, records: np.ndarray) -> int:
     """Run up to ``nmax`` ordinary ticks of ``loop`` (a :class:`target.loop.Loop` on the
     virtual clock) into ``records`` (the ring as :data:`SAMPLE_DTYPE`); 0 if not ordinary.
@@ -316,26 +346,9 @@ def batch(loop: Any, nmax: int, records: np.ndarray) -> int:
     start_tick = mv.start_tick
     _references(mv.position_at, seq0 - start_tick, nmax, period, refs)
     p = buf.p
-    p[P_PERIOD] = period
-    p[P_INV_PERIOD] = safety.inv_period
-    p[P_V_ENC] = safety._v_enc
-    p[P_V_MAX] = safety._v_max
-    p[P_T_MIN] = safety._t_min
-    p[P_T_MAX] = safety._t_max
-    p[P_F_MAX] = safety._f_max
-    p[P_ACCEL_SAME_MAX] = safety._accel_same_max
-    p[P_U_MAX] = safety._u_max
-    p[P_CTL_LIM] = ctl.output_limit_v
-    p[P_ANTI_WINDUP] = 1.0 if ctl.anti_windup else 0.0
-    p[P_ARRIVE_S] = mv.arrive_s
-    p[P_END_S] = mv.end_s
-    p[P_HOST_DEADLINE_S] = mv.host_deadline_s
-    p[P_SHAPED] = 1.0 if shaper is not None else 0.0
+    fill_params(p, period, safety, ctl, mv, shaper is not None)
     st = buf.st
-    st[S_PREV_BASE] = safety._prev_base_m
-    st[S_VELOCITY] = safety.velocity_m_s
-    st[S_ACCEL_PREV] = safety._accel_prev
-    st[S_ACCEL_SAME] = safety._accel_same
+    fill_safety_state(st, safety)
     st[S_BASE] = sensors.base_m
     st[S_ACCEL] = sensors.accel_v
     st[S_TIP] = sensors.tip_m

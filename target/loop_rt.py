@@ -41,21 +41,6 @@ from target.drivers.sim import SimDriver
 from target.loop_fast import (
     N_PARAMS,
     N_STATE,
-    P_ACCEL_SAME_MAX,
-    P_ANTI_WINDUP,
-    P_ARRIVE_S,
-    P_CTL_LIM,
-    P_END_S,
-    P_F_MAX,
-    P_HOST_DEADLINE_S,
-    P_INV_PERIOD,
-    P_PERIOD,
-    P_SHAPED,
-    P_T_MAX,
-    P_T_MIN,
-    P_U_MAX,
-    P_V_ENC,
-    P_V_MAX,
     S_ACCEL,
     S_ACCEL_PREV,
     S_ACCEL_SAME,
@@ -253,28 +238,10 @@ class RtFast:
         self._fit(len(ctl._b), max(len(ctl._a), 1), nz, max(len(pairs), 1), size)
         f, ki = self.f, self.ki
         f[:N_PARAMS] = 0.0
-        p = f[:N_PARAMS]
-        p[P_PERIOD] = loop.period_s
-        p[P_INV_PERIOD] = safety.inv_period
-        p[P_V_ENC] = safety._v_enc
-        p[P_V_MAX] = safety._v_max
-        p[P_T_MIN] = safety._t_min
-        p[P_T_MAX] = safety._t_max
-        p[P_F_MAX] = safety._f_max
-        p[P_ACCEL_SAME_MAX] = safety._accel_same_max
-        p[P_U_MAX] = safety._u_max
-        p[P_CTL_LIM] = ctl.output_limit_v
-        p[P_ANTI_WINDUP] = 1.0 if ctl.anti_windup else 0.0
-        p[P_ARRIVE_S] = mv.arrive_s
-        p[P_END_S] = mv.end_s
-        p[P_HOST_DEADLINE_S] = mv.host_deadline_s
-        p[P_SHAPED] = 1.0 if shaper is not None else 0.0
+        loop_fast.fill_params(f[:N_PARAMS], loop.period_s, safety, ctl, mv, shaper is not None)
         st = f[N_PARAMS : N_PARAMS + N_STATE]
         st[:] = 0.0
-        st[S_PREV_BASE] = safety._prev_base_m
-        st[S_VELOCITY] = safety.velocity_m_s
-        st[S_ACCEL_PREV] = safety._accel_prev
-        st[S_ACCEL_SAME] = safety._accel_same
+        loop_fast.fill_safety_state(st, safety)
         st[S_BASE] = plant.base_m
         st[S_ACCEL] = plant.accel_v
         st[S_TIP] = plant.tip_m
