@@ -18,7 +18,8 @@ saturation → driver. Other threads never touch the loop's state directly:
 Nothing in the tick blocks on a lock, and no exception leaves it: a failure
 becomes FAULT with a reason.
 
-On the real-time clock the ordinary ticks of a move run compiled
+On the real-time clock the ordinary ticks of a move, and the ticks of a stage
+holding still (ACTIVE, no move, not recording), run compiled
 (:mod:`target.loop_rt`, :meth:`Loop.enable_rt_fast`): the same samples bit for
 bit, one numba call a tick, its state written back to the loop's objects before
 any command or any tick that is not ordinary. ``tet_us`` is from the start of
@@ -335,6 +336,8 @@ class Loop:
 
     def apply_active(self, new: Active) -> dict:
         """Swap in a validated deployment (between moves only)."""
+        if self._rt is not None:
+            self._rt_exit()  # holding compiled: the steppers' state back first
         if self.move is not None:
             raise StateError("deploy refused: a move is in progress", field="state")
         self.active = new
@@ -348,6 +351,8 @@ class Loop:
 
     def start_move(self, ms: MoveStart) -> dict:
         """Start a validated move on the next tick; opens its run."""
+        if self._rt is not None:
+            self._rt_exit()  # holding compiled: the loop's objects as the last tick left them
         state = self.lifecycle.state
         if state is not State.ACTIVE:
             raise StateError(f"move refused in state {state.value}", field="state")
@@ -532,8 +537,9 @@ class Loop:
         t_start = time.perf_counter()
         rt = self._rt
         if rt is not None:
-            # An ordinary tick of a move, compiled (target.loop_rt): the reference here,
-            # the rest in one call; 0 back means not ordinary: the Python tick runs it.
+            # An ordinary tick of a move or of holding, compiled (target.loop_rt): the
+            # reference here, the rest in one call; 0 back means not ordinary: the
+            # Python tick runs it.
             seq = self.written
             late_us = late_s * 1e6
             done = self._rt_step(rt, seq, late_us, 0)
@@ -562,12 +568,13 @@ class Loop:
             self._fault_sample()
         if not self.mailbox.empty():
             self._drain_mailbox()
-        if self._rt_path is not None and self.move is not None:
+        if self._rt_path is not None:
             self._rt_enter()
 
     def enable_rt_fast(self) -> bool:
-        """Real time: tick the ordinary ticks of a move compiled (``target.loop_rt``), unless
-        ``LSCTL_LOOP_FAST=0``; compiles (or loads) the kernel now. Returns whether it is on."""
+        """Real time: tick the ordinary ticks of a move, and of holding, compiled
+        (``target.loop_rt``), unless ``LSCTL_LOOP_FAST=0``; compiles (or loads) the kernel
+        now. Returns whether it is on."""
         if self.virtual or os.environ.get("LSCTL_LOOP_FAST", "1") == "0":
             return False
         try:
@@ -588,10 +595,12 @@ class Loop:
         (and what it reads) in the caches. Returns the kernel's answer, 0 on a failure
         (the Python tick then meets it and faults with it)."""
         try:
-            if rt.primed_seq == seq:  # the clock's prime computed it before the deadline
+            mv = rt.mv
+            if mv is None:  # holding
+                ref_raw = rt.hold_m
+            elif rt.primed_seq == seq:  # the clock's prime computed it before the deadline
                 ref_raw = rt.primed_ref
             else:
-                mv = rt.mv
                 ref_raw = mv.position_at((seq - mv.start_tick) * self.period_s)
             return rt.step(rt.f, rt.ki, rt.plant, rt.ring, ref_raw, seq, self.clock.tick,
                            late_us, self._overrun_flag, dry)  # fmt: skip
@@ -609,6 +618,9 @@ class Loop:
             return
         seq = self.written
         mv = rt.mv
+        if mv is None:  # holding: the reference is hold_m
+            self._rt_step(rt, seq, 0.0, 1)
+            return
         try:
             rt.primed_ref = mv.position_at((seq - mv.start_tick) * self.period_s)
             rt.primed_seq = seq
@@ -618,7 +630,8 @@ class Loop:
         self._rt_step(rt, seq, 0.0, 1)
 
     def _rt_enter(self) -> None:
-        """After a Python tick: the next ticks compiled, if the move is ordinary."""
+        """After a Python tick: the next ticks compiled, if the move is ordinary or the
+        stage holds (``target.loop_rt``)."""
         if self._rt is None and self._rt_path.enter(self):
             self._rt = self._rt_path
 

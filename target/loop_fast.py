@@ -78,7 +78,8 @@ P_ARRIVE_S = 11
 P_END_S = 12
 P_HOST_DEADLINE_S = 13
 P_SHAPED = 14
-N_PARAMS = 15
+P_HOLD = 15  # 1: holding ticks (no move: no accelerometer check, not recorded)
+N_PARAMS = 16
 
 
 @numba.njit(cache=True)
@@ -107,6 +108,7 @@ def run_batch(n, seq0, tick0, start_tick, refs, p, st, taps_k, taps_a, sbuf, cb,
     end_s = p[P_END_S]
     host_deadline_s = p[P_HOST_DEADLINE_S]
     shaped = p[P_SHAPED] != 0.0
+    hold = p[P_HOLD] != 0.0
     size = sbuf.size
     ntaps = taps_k.size
     nz = cz.size
@@ -184,7 +186,9 @@ def run_batch(n, seq0, tick0, start_tick, refs, p, st, taps_k, taps_a, sbuf, cb,
             flags |= _F_SAT
         stuck = False
         same = int(st[S_ACCEL_SAME])
-        if accel != st[S_ACCEL_PREV]:
+        if hold:
+            pass  # Safety.check_accel runs during a move only
+        elif accel != st[S_ACCEL_PREV]:
             same = 0
         else:
             same += 1
@@ -196,8 +200,9 @@ def run_batch(n, seq0, tick0, start_tick, refs, p, st, taps_k, taps_a, sbuf, cb,
         # --- the tick is ordinary: commit
         st[S_PREV_BASE] = base
         st[S_VELOCITY] = v
-        st[S_ACCEL_PREV] = accel
-        st[S_ACCEL_SAME] = same
+        if not hold:
+            st[S_ACCEL_PREV] = accel
+            st[S_ACCEL_SAME] = same
         if shaped:
             st[S_SHEAD] = h
         for k in range(nz):
@@ -206,7 +211,7 @@ def run_batch(n, seq0, tick0, start_tick, refs, p, st, taps_k, taps_a, sbuf, cb,
         st[S_UNSAT] = yc
         st[S_U] = u
         st[S_REF_RAW] = ref_raw
-        flags |= _F_AMP | _F_REC
+        flags |= _F_AMP if hold else _F_AMP | _F_REC
         tip = st[S_TIP]
         base_true = st[S_BASE_TRUE]
         # Driver.write: the amplifier is enabled and u is finite here
@@ -289,7 +294,10 @@ def fill_params(
     p: np.ndarray, period_s: float, safety: Any, ctl: Any, mv: Any, shaped: bool
 ) -> None:
     """The kernel's parameters (``P_*`` of ``p``) from the loop's period [s], its safety
-    layer, the controller stepper and the move (for :func:`batch` and ``target.loop_rt``)."""
+    layer, the controller stepper and the move (for :func:`batch` and ``target.loop_rt``).
+
+    ``mv`` None: holding ticks (``target.loop_rt``): no end, no watchdog deadline, never
+    moving (``P_ARRIVE_S`` -inf), not shaped, no accelerometer check, not recorded."""
     p[P_PERIOD] = period_s
     p[P_INV_PERIOD] = safety.inv_period
     p[P_V_ENC] = safety._v_enc
@@ -301,10 +309,18 @@ def fill_params(
     p[P_U_MAX] = safety._u_max
     p[P_CTL_LIM] = ctl.output_limit_v
     p[P_ANTI_WINDUP] = 1.0 if ctl.anti_windup else 0.0
+    if mv is None:
+        p[P_ARRIVE_S] = -math.inf
+        p[P_END_S] = math.inf
+        p[P_HOST_DEADLINE_S] = math.inf
+        p[P_SHAPED] = 0.0
+        p[P_HOLD] = 1.0
+        return
     p[P_ARRIVE_S] = mv.arrive_s
     p[P_END_S] = mv.end_s
     p[P_HOST_DEADLINE_S] = mv.host_deadline_s
     p[P_SHAPED] = 1.0 if shaped else 0.0
+    p[P_HOLD] = 0.0
 
 
 def fill_safety_state(st: np.ndarray, safety: Any) -> None:

@@ -1,4 +1,5 @@
-"""The real-time clock's ordinary tick, compiled: one numba call per tick (both layouts).
+"""The real-time clock's ordinary tick (of a move, or holding), compiled: one numba call
+per tick (both layouts).
 
 On the real-time clock the Python tick (:meth:`target.loop.Loop._tick_body`) costs
 ~2 µs when its code and data are in the CPU's caches, but the loop sleeps ~0.8 ms
@@ -13,14 +14,19 @@ same as the Python tick's in the same order (IEEE, no fastmath) and the samples
 are bit-identical (tested against the Python tick, ``tests/target/test_loop_rt.py``).
 The profile's reference stays Python (``position_at``, one call).
 
+The stage holding still is ordinary too (ACTIVE, no move, not recording: the
+reference is ``hold_m``, no shaper, no accelerometer check, the sample not
+recorded; ``loop_fast.P_HOLD``), so an idle target's ticks run compiled as well.
+
 While a move is ordinary (ACTIVE, not stopping, no open-loop step, recording, the
-simulated stage's driver enabled) the loop keeps the tick's state in these arrays
-(:meth:`RtFast.enter`, after a tick); it is written back to the Python objects
-(:meth:`RtFast.exit`) before anything else looks at or changes it: a command, a
-stop, a trip, a host's presence, and before any tick that is not ordinary (the
-kernel returns 0 and changes nothing; the Python tick then runs it: trips, the end
-of the move, the watchdog's deadline) or after a tick whose sim kernel raised a
-flag. ``LSCTL_LOOP_FAST=0`` turns it off, as the virtual clock's batch.
+simulated stage's driver enabled), or the stage holds, the loop keeps the tick's
+state in these arrays (:meth:`RtFast.enter`, after a tick); it is written back to
+the Python objects (:meth:`RtFast.exit`) before anything else looks at or changes
+it: a command, a move's start, a deploy, a stop, a trip, a host's presence, and
+before any tick that is not ordinary (the kernel returns 0 and changes nothing;
+the Python tick then runs it: trips, the end of the move, the watchdog's deadline,
+the end of a run's recording) or after a tick whose sim kernel raised a flag.
+``LSCTL_LOOP_FAST=0`` turns it off, as the virtual clock's batch.
 
 The kernel is called through its compiled entry point for the argument types
 fixed at :meth:`RtFast.__init__` (~0.4 µs less per call than numba's dispatcher,
@@ -145,9 +151,13 @@ def rt_tick(f, ki, plant, ring, ref_raw, seq, tick, late_us, flags_in, dry):  # 
 
 
 def _ordinary(loop: Any) -> bool:
-    """Whether ``loop``'s move can tick compiled from now on (see the module docstring)."""
+    """Whether ``loop`` can tick compiled from now on (see the module docstring): an
+    ordinary move, or holding (no move, not recording)."""
     mv = loop.move
-    if mv is None or mv.stopping or mv.open_loop is not None or not loop.recording:
+    if mv is None:
+        if loop.recording:
+            return False  # a run's tail: the Python tick ends it (run_end)
+    elif mv.stopping or mv.open_loop is not None or not loop.recording:
         return False
     if loop.lifecycle.state.value != "ACTIVE" or not loop.amp_enabled or loop.virtual:
         return False
@@ -163,7 +173,7 @@ def _ordinary(loop: Any) -> bool:
     ctl = loop.active.controller
     if not hasattr(ctl, "_z"):
         return False
-    return not mv.shaped or hasattr(loop.active.shaper, "_pairs")
+    return mv is None or not mv.shaped or hasattr(loop.active.shaper, "_pairs")
 
 
 class RtFast:
@@ -192,7 +202,8 @@ class RtFast:
             (self.f, self.ki, self.plant, ring, 0.0, 0, 0, 0.0, 0, 0)
         )  # compiled (or loaded from numba's cache) now, not at the first move
         self.shaper: Any = None
-        self.mv: Any = None
+        self.mv: Any = None  # the move ticking compiled; None: holding at hold_m
+        self.hold_m = 0.0  # [m]
         self.primed_seq = -1  # the seq whose raw reference primed_ref [m] is
         self.primed_ref = 0.0
 
@@ -224,10 +235,10 @@ class RtFast:
         ticks). Returns whether the next ticks run compiled."""
         if not _ordinary(loop):
             return False
-        mv = loop.move
+        mv = loop.move  # None: holding at loop.hold_m
         active = loop.active
         ctl = active.controller
-        shaper = active.shaper if mv.shaped else None
+        shaper = active.shaper if mv is not None and mv.shaped else None
         safety = loop.safety
         plant = loop.driver.plant
         if plant._b.dtype != np.float64 or not plant._b.flags.c_contiguous:
@@ -249,7 +260,7 @@ class RtFast:
         st[S_SAT] = 1.0 if ctl.saturated else 0.0
         st[S_UNSAT] = ctl.last_unsat_v
         st[S_U] = loop.u_v
-        st[S_REF_RAW] = mv.prev_raw_m
+        st[S_REF_RAW] = mv.prev_raw_m if mv is not None else loop.hold_m
         o = ki[K_CB]
         f[o : o + len(ctl._b)] = ctl._b
         o = ki[K_CA]
@@ -263,11 +274,12 @@ class RtFast:
             o = ki[K_SB]
             f[o : o + size] = shaper._buf
             st[S_SHEAD] = shaper._head
-        ki[K_START_TICK] = mv.start_tick
+        ki[K_START_TICK] = mv.start_tick if mv is not None else 0
         ki[K_MASK] = loop._mask
         self.plant = plant._b
         self.shaper = shaper
         self.mv = mv
+        self.hold_m = loop.hold_m
         self.primed_seq = -1
         return True
 
@@ -306,7 +318,8 @@ class RtFast:
         if kflags:
             plant._on_flags(kflags)
             f[N_PARAMS + S_KFLAGS] = 0.0
-        self.mv.prev_raw_m = st[S_REF_RAW]
+        if self.mv is not None:
+            self.mv.prev_raw_m = st[S_REF_RAW]
         loop.u_v = st[S_U]
         loop.driver.read()  # the sensors object as the Python tick leaves it
         self.shaper = None
