@@ -16,6 +16,15 @@ through the event channel without waiting (a full channel drops the event
 and counts it), and after a tick that produced events or answered commands a
 snapshot of the slower status (state, fault, move, active files) follows them.
 
+Doorbells (:class:`target.shm.Doorbell`): the loop rings the service's after it
+posted a reply (at once) or events and snapshots (with the next publication of
+``written``), and on the virtual clock after each publication that advanced
+``written``; one non-blocking write, dropped if the FIFO is full. The real-time
+loop never waits on its own doorbell (the mailbox is drained between ticks as
+before; the bell is emptied every 1024 ticks); the virtual clock's idle wait blocks
+on it for at most one beat (:data:`target.shm_client.BEAT_S`), its heartbeat and
+its look at the service's.
+
 Failure semantics:
 
 - The service stops beating for ``host_lost_s``: a move in progress is stopped
@@ -80,6 +89,10 @@ _B_MOVING = STATUS_BITS["moving"]
 _B_REC = STATUS_BITS["recording"]
 _B_STOPPING = STATUS_BITS["stopping"]
 _WATCH_MASK = 63  # check the service's heartbeat every 64 ticks
+_BELL_MASK = 1023  # real time: empty the loop's doorbell every 1024 ticks (nobody waits on it)
+# Virtual clock, idle: the longest wait on the doorbell [s] (the heartbeat in the status
+# block and the look at the service's come at least this often), as the service's beat.
+_IDLE_BEAT_S = 0.02
 _VIRTUAL_BATCH = 1024  # virtual clock: ticks between two publications at most
 # Virtual clock, ticks in Python: publish (the heartbeat with it) at least this often
 # [ns]; a driver that waits on its bus each tick (cia402 in lockstep, ~1 ms) would
@@ -171,13 +184,16 @@ class _Mailbox:
         return (lambda: fn(*args)), _Reply(loop, call_id)
 
     def get(self, timeout: float) -> tuple[Any, Any]:
+        """The next command, waiting up to ``timeout`` [s] on the doorbell for one."""
         import queue
 
+        bell = self._loop.segment.to_loop
         deadline = time.monotonic() + timeout
         while self._ch.empty():
-            if time.monotonic() > deadline:
+            left = deadline - time.monotonic()
+            if left <= 0:
                 raise queue.Empty
-            time.sleep(0.0002)
+            bell.wait(left)
         return self.get_nowait()
 
 
@@ -201,6 +217,7 @@ class _Reply:
         loop.snap_due = True
         loop.flush()  # the command's events and the state after it, then the reply
         loop.post(("reply", self._id, ok, value))
+        loop.ring_service()  # somebody waits for this one
 
 
 class _Events:
@@ -263,6 +280,12 @@ class ProcLoop(Loop):
         self.fast_batch: Any = None
         self.rt_report: dict = {}
         self._post_raw = segment.events.try_put
+        self._bell = segment.to_service
+        self._bell_due = False  # something was posted since the last ring
+        self._rung_written = 0  # virtual clock: ``written`` at the last ring
+        self._ring_on_samples = bool(self.virtual)
+        host_lost_s = self.host_lost_ns / 1e9
+        self._idle_wait_s = min(_IDLE_BEAT_S, host_lost_s / 20)
         self.commands = {
             "start_move": self.start_move,
             "stop_move": self.stop_move,
@@ -283,8 +306,15 @@ class ProcLoop(Loop):
             ok = self._post_raw(pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL))
         except Exception:  # too large or not picklable: never let it reach the tick
             ok = False
-        if not ok:
+        if ok:
+            self._bell_due = True
+        else:
             self._hdr[H_EVT_DROPPED] += 1
+
+    def ring_service(self) -> None:
+        """Ring the service's doorbell (one non-blocking write)."""
+        self._bell_due = False
+        self._bell.ring()
 
     def snapshot(self, with_files: bool = False) -> dict:
         """The slower part of status (everything but the per-tick fields)."""
@@ -338,8 +368,10 @@ class ProcLoop(Loop):
     # ------------------------------------------------------------------ per tick
 
     def publish(self) -> None:
-        """Make the samples written visible and write the status block."""
-        self._hdr[H_WRITTEN] = self.written
+        """Make the samples written visible and write the status block; ring the service
+        if something was posted (or, on the virtual clock, samples were written)."""
+        written = self.written
+        self._hdr[H_WRITTEN] = written
         mv = self.move
         bits = (
             (_B_AMP if self.amp_enabled else 0)
@@ -355,6 +387,9 @@ class ProcLoop(Loop):
             self.hold_generation, stats.ticks, stats.overruns, tet.count, late.count,
             tet.max_us, late.max_us, time.monotonic_ns(),
         )  # fmt: skip
+        if self._bell_due or (self._ring_on_samples and written != self._rung_written):
+            self._rung_written = written
+            self.ring_service()
 
     def watch_service(self) -> None:
         """Stop a move whose service went quiet for ``host_lost_s``; then it faults host_lost."""
@@ -405,6 +440,7 @@ class ProcLoop(Loop):
         wait_next = clock.wait_next
         tick = self.tick
         publish = self.publish
+        drain_bell = self.segment.to_loop.drain
         k = 0
         while not self.stop_requested:
             late_s, skipped = wait_next()
@@ -418,12 +454,15 @@ class ProcLoop(Loop):
             k += 1
             if not k & _WATCH_MASK:
                 self.watch_service()
+                if not k & _BELL_MASK:
+                    drain_bell()
 
     def _run_virtual_segment(self) -> None:
         clock = self.clock
         hdr = self._hdr
         mb = self.mailbox
-        idle_k = 0
+        bell = self.segment.to_loop
+        idle_wait_s = self._idle_wait_s
         fast = self.fast_batch
         records = self.segment.ring._records
         while not self.stop_requested:
@@ -434,10 +473,10 @@ class ProcLoop(Loop):
                     self.publish()
                     continue
                 self.publish()  # heartbeat while idle
-                idle_k += 1
-                if not idle_k & 15:
-                    self.watch_service()
-                time.sleep(0.0002)
+                self.watch_service()
+                # Until a command rings (the bell is drained before the mailbox is
+                # looked at again: a command posted meanwhile rings anew) or a beat.
+                bell.wait(idle_wait_s)
                 continue
             lead = hdr[H_READER_LEAD] or self.ring_size // 2
             ahead = lead - (self.written - hdr[H_CONSUMED])

@@ -9,8 +9,12 @@ every ``status_period_s``.
 On the virtual clock (loop in this process) the loop ticks far faster than
 ``telemetry_period_s``: it hands each batch over itself, on its own thread
 (:meth:`Publisher.hand_over`), so the recorder's process works alongside it
-instead of after it; the two drain one at a time. The wiring (the Zenoh session,
-the publishers, the status object) is :class:`target.service.TargetService`'s.
+instead of after it; the two drain one at a time. With the loop in a process of
+its own on the virtual clock, the thread waits on the link's ``produced`` event
+(:attr:`target.shm_client.LoopClient.produced`, set when samples or events came)
+for at most ``telemetry_period_s``, instead of looking at the ring every 2 ms
+while nothing is written. The wiring (the Zenoh session, the publishers, the
+status object) is :class:`target.service.TargetService`'s.
 """
 
 from __future__ import annotations
@@ -34,8 +38,9 @@ _REC = FLAG_BITS["recording"]
 # Samples queued at the recorder before the virtual clock is held back (as batches:
 # 400 of real time's 50 samples, 20 of the virtual clock's 1000).
 _REC_HIGH_SAMPLES = 20_000
-# The loop in its own process on the virtual clock: how often the publisher looks at
-# its ring [s] (it runs ahead by up to half the ring, and waits for this process).
+# The loop in its own process on the virtual clock, without a ``produced`` event to
+# wait on: how often the publisher looks at its ring [s] (it runs ahead by up to half
+# the ring, and waits for this process).
 _REMOTE_VIRTUAL_POLL_S = 0.002
 
 
@@ -76,6 +81,10 @@ class Publisher:
         self._remote = remote
         self._telemetry_pub: BatchPublisher | None = None
         self._stop = threading.Event()
+        # The loop process on the virtual clock: wait on what it produces, not a timer.
+        self._produced: threading.Event | None = (
+            getattr(loop, "produced", None) if remote and loop.virtual else None
+        )
         self._drain_lock = threading.Lock()  # virtual clock: the loop drains too
         self._thread: threading.Thread | None = None
         self._read = 0
@@ -104,6 +113,8 @@ class Publisher:
     def stop(self, timeout_s: float = 10.0) -> None:
         """Stop the thread after its final drain; wait up to ``timeout_s`` [s] for it."""
         self._stop.set()
+        if self._produced is not None:
+            self._produced.set()  # wake the wait now
         if self._thread is not None:
             self._thread.join(timeout=timeout_s)
 
@@ -151,10 +162,23 @@ class Publisher:
             self._error(err)
             time.sleep(self.cfg.telemetry_period_s)
 
+    def _idle(self, period_s: float) -> bool:
+        """Wait for the next round; True when the thread is to stop.
+
+        The loop process on the virtual clock: until it produced something (the
+        event is cleared before the round reads the ring, so nothing produced after
+        the read is missed) or ``period_s`` [s] passed; else a timed wait."""
+        produced = self._produced
+        if produced is None:
+            return self._stop.wait(self._wait_s(period_s))
+        produced.wait(period_s)
+        produced.clear()
+        return self._stop.is_set()
+
     def _publish_loop(self) -> None:
         next_status = 0.0
         period = self.cfg.telemetry_period_s
-        while not self._stop.wait(self._wait_s(period)):
+        while not self._idle(period):
             try:
                 self._forward()
                 if self.recorder is not None:

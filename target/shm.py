@@ -17,6 +17,13 @@ Layout (offsets in the header, so a reader needs only the name)::
     events      :class:`Channel`, loop → service (replies, events, snapshots)
     ring        slots x :data:`SAMPLE_DTYPE` records (:class:`SampleRing`)
 
+Two doorbells (:class:`Doorbell`) go with it, one a direction, so neither side polls
+the channels: named FIFOs next to the segment (``/dev/shm/<name>.to-loop``,
+``.to-service``) that the writer of a channel rings after it posted, and the reader
+waits on with ``poll`` when it has nothing else to do. Named, so a restarted service
+opens the same ones (:meth:`Segment.attach`); header word ``H_BELLS`` says they exist
+(else both sides poll, as on a system without FIFOs).
+
 Memory ordering: the writers store the data, then the counter that publishes
 it (an aligned 8-byte store through a ``memoryview`` cast to ``Q``); readers
 load the counter, then the data, then the counter again. That is correct on
@@ -30,7 +37,9 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import os
 import platform
+import select
 import struct
 import time
 from dataclasses import dataclass
@@ -47,10 +56,12 @@ __all__ = [
     "MAGIC",
     "STATUS_FIELDS",
     "Channel",
+    "Doorbell",
     "Layout",
     "SampleRing",
     "Segment",
     "StatusBlock",
+    "bell_paths",
     "require_tso",
     "segment_name",
 ]
@@ -80,6 +91,7 @@ H_LOOP_READY = 22  # 1 once the loop ticks; 2 after it shut down cleanly
 H_T0_NS = 23  # the loop clock's deadline 0 on time.monotonic_ns() (0: virtual clock)
 H_ATTACH = 24  # incremented by each service that attaches (a new consumer)
 H_EVT_DROPPED = 25  # loop: events it could not post (the channel was full)
+H_BELLS = 26  # 1: the doorbell FIFOs next to the segment exist (the loop made them)
 
 _STATUS_BYTES = 256
 _ALIGN = 64
@@ -388,6 +400,110 @@ class Channel:
         return out
 
 
+# ---------------------------------------------------------------------------- doorbells
+
+_SHM_DIR = Path("/dev/shm")
+
+
+def bell_paths(name: str) -> tuple[Path, Path] | None:
+    """The doorbell FIFOs of segment ``name``: (to the loop, to the service), or None
+    where there is no ``/dev/shm`` (the channels are polled there)."""
+    if not _SHM_DIR.is_dir() or not hasattr(os, "mkfifo"):
+        return None
+    return _SHM_DIR / f"{name}.to-loop", _SHM_DIR / f"{name}.to-service"
+
+
+class Doorbell:
+    """A wake-up from one process to another over a named FIFO; ringing never blocks.
+
+    Both ends open the FIFO read-write and non-blocking (Linux allows ``O_RDWR`` on a
+    FIFO: the open never waits for the other end, a write never fails with ``EPIPE``,
+    a read never sees end-of-file). :meth:`ring` writes one byte; a write that would
+    block (64 KiB unread) is dropped: the reader drains everything anyway.
+    :meth:`wait` blocks in ``poll`` until a ring or the timeout, then drains the bytes.
+
+    No wake-up is lost: the ringer posts its message, then rings; the waiter drains
+    the bell, then the channel. A message posted before the waiter read the channel
+    is read there; one posted after rings the bell again, and the next wait returns
+    at once (at worst one wake-up too many).
+
+    Without a FIFO (``path`` None, or it cannot be opened) :meth:`ring` does nothing
+    and :meth:`wait` sleeps ``poll_s``: the reader polls, as it did before doorbells.
+
+    Parameters
+    ----------
+    path : Path or None
+        The FIFO (made by :meth:`make`).
+    poll_s : float
+        The polling period without a FIFO [s].
+    """
+
+    def __init__(self, path: Path | None, poll_s: float = 0.0005) -> None:
+        self.path = path
+        self.poll_s = poll_s
+        self.fd = -1
+        self._poller: select.poll | None = None
+        if path is not None:
+            with contextlib.suppress(OSError):
+                self.fd = os.open(path, os.O_RDWR | os.O_NONBLOCK | os.O_CLOEXEC)
+        if self.fd >= 0:
+            self._poller = select.poll()
+            self._poller.register(self.fd, select.POLLIN)
+
+    @property
+    def active(self) -> bool:
+        """True when this is a FIFO (False: the reader polls)."""
+        return self.fd >= 0
+
+    @staticmethod
+    def make(path: Path) -> bool:
+        """Make the FIFO ``path`` afresh (a stale one removed first); False if impossible."""
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+        try:
+            os.mkfifo(path, 0o600)
+        except OSError:
+            return False
+        return True
+
+    def ring(self) -> None:
+        """Wake the waiter (never blocks; a full or missing FIFO drops the ring)."""
+        if self.fd >= 0:
+            with contextlib.suppress(OSError):  # BlockingIOError: 64 KiB unread already
+                os.write(self.fd, b"\x01")
+
+    def drain(self) -> None:
+        """Take every ring so far (never blocks)."""
+        if self.fd >= 0:
+            with contextlib.suppress(OSError):  # BlockingIOError: empty
+                while len(os.read(self.fd, 4096)) == 4096:
+                    pass
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block until rung or ``timeout_s`` [s] passed, then drain; True if rung.
+
+        Without a FIFO: sleep ``min(timeout_s, poll_s)`` and return True (the caller
+        looks at its channel as if rung).
+        """
+        if self._poller is None:
+            if timeout_s > 0:
+                time.sleep(min(timeout_s, self.poll_s))
+            return True
+        ms = max(0, int(timeout_s * 1000.0 + 0.999))  # never a busy spin below 1 ms
+        if not self._poller.poll(ms):
+            return False
+        self.drain()
+        return True
+
+    def close(self) -> None:
+        """Close this end (idempotent); the FIFO stays for the other side."""
+        if self.fd >= 0:
+            self._poller = None
+            with contextlib.suppress(OSError):
+                os.close(self.fd)
+            self.fd = -1
+
+
 # ---------------------------------------------------------------------------- status
 
 
@@ -501,6 +617,22 @@ class Segment:
         ring_end = layout.ring_offset + layout.ring_slots * _RECORD
         self.ring = SampleRing(buf[layout.ring_offset : ring_end], self.header, layout.ring_slots)
         self._views = [self.header, hist, self.tet_bins, self.late_bins]
+        #: Rung by the service after it posts a command; the loop waits on it when idle.
+        self.to_loop = Doorbell(None, poll_s=0.0002)
+        #: Rung by the loop after it posts on the event channel; the link thread waits on it.
+        self.to_service = Doorbell(None, poll_s=0.0005)
+
+    def _open_bells(self) -> None:
+        """Open both doorbells if the loop made them (``H_BELLS``), else keep polling."""
+        paths = bell_paths(self.name)
+        if paths is None or self.header[H_BELLS] != 1:
+            return
+        to_loop, to_service = Doorbell(paths[0], 0.0002), Doorbell(paths[1], 0.0005)
+        if to_loop.active and to_service.active:
+            self.to_loop, self.to_service = to_loop, to_service
+        else:
+            to_loop.close()
+            to_service.close()
 
     @classmethod
     def create(cls, name: str, layout: Layout, *, replace: bool = False) -> Segment:
@@ -543,6 +675,10 @@ class Segment:
             (H_HIST_BINS, layout.hist_bins),
         ):
             h[i] = v
+        paths = bell_paths(name)
+        if paths is not None and all(Doorbell.make(p) for p in paths):
+            h[H_BELLS] = 1
+            seg._open_bells()
         h[H_MAGIC] = MAGIC  # last: an attacher sees a complete header or none
         return seg
 
@@ -586,12 +722,16 @@ class Segment:
             )
         finally:
             hdr.release()
-        return cls(shm, layout, owner=False)
+        seg = cls(shm, layout, owner=False)
+        seg._open_bells()
+        return seg
 
     def close(self) -> None:
-        """Unmap (views released first). Idempotent."""
+        """Unmap (views released first) and close the doorbells. Idempotent."""
         if self.shm is None:
             return
+        self.to_loop.close()
+        self.to_service.close()
         for obj in (self.status, self.commands, self.events, self.ring):
             for attr in ("_records", "_buf", "_ctl", "_data", "buf"):
                 v = obj.__dict__.pop(attr, None)
@@ -605,9 +745,13 @@ class Segment:
         self.shm = None
 
     def unlink(self) -> None:
-        """Remove the segment's name (creator only; mappings stay valid)."""
+        """Remove the segment's name and its doorbells' (creator only; mappings and open
+        doorbells stay valid)."""
         with contextlib.suppress(FileNotFoundError):
             shared_memory.SharedMemory(name=self.name).unlink()
+        for p in bell_paths(self.name) or ():
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
 
 
 def _untrack(shm: shared_memory.SharedMemory) -> None:

@@ -12,9 +12,13 @@ over the shared-memory segment of a loop process (:mod:`target.loop_proc`):
   after a change (state, fault, move, active files).
 
 One thread (``lsctl-loop-link``) reads the event channel, beats the service's
-heartbeat into the header every millisecond and watches the loop process: if it
-exits or its heartbeat stops for ``loop_lost_s``, the client reports FAULT
-``internal``, closes an open run as not complete, and refuses commands.
+heartbeat into the header and watches the loop process: if it exits or its
+heartbeat stops for ``loop_lost_s``, the client reports FAULT ``internal``, closes
+an open run as not complete, and refuses commands. It does not poll: it blocks on
+the segment's doorbell (:class:`target.shm.Doorbell`), which the loop rings after
+it posts on the event channel, for at most one beat (:data:`BEAT_S`, less for short
+``host_lost_s`` or ``loop_lost_s``), the period of its heartbeat and of its look at
+the loop. A command posted here rings the loop's doorbell.
 
 A service that starts while a loop process for its stage and data directory
 runs attaches to it instead of starting one (:meth:`LoopClient.start`).
@@ -64,7 +68,9 @@ _STATES = list(State)
 _B_AMP = STATUS_BITS["amp_enabled"]
 _B_MOVING = STATUS_BITS["moving"]
 _B_REC = STATUS_BITS["recording"]
-_LINK_PERIOD_S = 0.0005
+#: The service's heartbeat period and the period of its look at the loop [s] when no
+#: event wakes the link thread earlier; at most 1/20 of ``host_lost_s`` and ``loop_lost_s``.
+BEAT_S = 0.02
 _REPO = Path(__file__).resolve().parents[1]
 
 
@@ -181,6 +187,13 @@ class LoopClient:
         self.active: Any = None
         self.dead: str = ""  # why the loop process is taken as gone
         self._loop_lost_ns = int(loop_lost_s * 1e9)
+        host_lost_s = float(getattr(cfg, "host_lost_s", 1.0))
+        self.beat_s = min(BEAT_S, host_lost_s / 20, loop_lost_s / 20)
+        #: Set by the link thread when samples or events came (the virtual clock's
+        #: publisher waits on it instead of polling the ring).
+        self.produced = threading.Event()
+        #: The link thread's wake-ups (rung or timed out), for tests.
+        self.link_wakeups = 0
         self._watched_ns = time.monotonic_ns()  # the last look at the loop's heartbeat
         self._resumed_ns = 0  # when this process last came back from a stall of its own
         self._ids = itertools.count(1)
@@ -305,6 +318,7 @@ class LoopClient:
                 time.sleep(0.005)
             time.sleep(0.01)  # the link thread takes the last events
         self._stop.set()
+        self.segment.to_service.ring()
         self._link.join(2.0)
         self._drain_events()
         if self.proc is not None:
@@ -314,6 +328,7 @@ class LoopClient:
     def close(self) -> None:
         """Detach (the loop process goes on if it runs)."""
         self._stop.set()
+        self.segment.to_service.ring()  # the link thread wakes now, not after a beat
         if self._link.is_alive():
             self._link.join(2.0)
         with contextlib.suppress(Exception):
@@ -364,6 +379,7 @@ class LoopClient:
         try:
             with self._send_lock:
                 self.segment.commands.put(data, timeout_s)
+            self.segment.to_loop.ring()
             if not slot[0].wait(timeout_s):
                 raise LsctlTimeoutError(
                     f"the loop process did not answer {name} within {timeout_s} s", field="loop"
@@ -420,19 +436,37 @@ class LoopClient:
         data = pickle.dumps((0, name, args), protocol=pickle.HIGHEST_PROTOCOL)
         with self._send_lock, contextlib.suppress(LsctlError):
             self.segment.commands.put(data, 1.0)
+            self.segment.to_loop.ring()
 
     # ------------------------------------------------------------------ link thread
 
     def _run_link(self) -> None:
+        """The one reader of the event channel: drain it, beat, look at the loop; then
+        block on the doorbell until the loop rings or the next beat is due.
+
+        The doorbell is drained (in its ``wait``) before the channel is: a message the
+        loop posts after this drain rings again, so none waits for the next beat.
+        """
         hdr = self._hdr
-        k = 0
-        while not self._stop.is_set():  # the one reader of the event channel
-            hdr[H_SERVICE_HB_NS] = time.monotonic_ns()
-            if not self._drain_events():
-                time.sleep(_LINK_PERIOD_S)
-            k += 1
-            if not k % 20 and not self.dead:
-                self._watch_loop()
+        bell = self.segment.to_service
+        ring = self.segment.ring
+        beat_ns = int(self.beat_s * 1e9)
+        next_beat = 0
+        last_written = -1
+        while not self._stop.is_set():
+            now = time.monotonic_ns()
+            hdr[H_SERVICE_HB_NS] = now
+            got = self._drain_events()
+            w = ring.written
+            if got or w != last_written:
+                last_written = w
+                self.produced.set()
+            if now >= next_beat:
+                next_beat = now + beat_ns
+                if not self.dead:
+                    self._watch_loop()
+            bell.wait((next_beat - time.monotonic_ns()) / 1e9)
+            self.link_wakeups += 1
 
     def _drain_events(self) -> bool:
         with self._drain_lock:

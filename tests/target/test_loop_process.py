@@ -29,7 +29,7 @@ from target.config import TargetConfig
 from target.deployment import build_active
 from target.loop import MoveStart
 from target.shm import H_LOOP_PID, segment_name
-from target.shm_client import LoopClient
+from target.shm_client import BEAT_S, LoopClient
 
 REPO = Path(__file__).resolve().parents[2]
 _REC = FLAG_BITS["recording"]
@@ -101,6 +101,54 @@ def _collect(c: LoopClient, until_run_end: bool = True, timeout_s: float = 60.0)
             break
         time.sleep(0.001)
     return (np.concatenate(chunks) if chunks else np.zeros(0)), events
+
+
+def _round_trips_s(c: LoopClient, n: int = 30) -> list[float]:
+    """``n`` commands answered by the loop process, one after the other [s each]."""
+    out = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        c.invoke("hello", os.getpid())
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def _wakeups(pid: int) -> int:
+    """Context switches of every thread of ``pid`` so far (each sleep and wake-up is one)."""
+    n = 0
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(OSError):
+            for line in (task / "status").read_text().splitlines():
+                if line.startswith(("voluntary_ctxt_switches", "nonvoluntary_ctxt_switches")):
+                    n += int(line.split()[1])
+    return n
+
+
+@pytest.mark.parametrize("virtual", [True, False], ids=["virtual", "real-time"])
+def test_an_idle_link_waits_on_its_doorbell_and_commands_ring_through(start, virtual):
+    """Nothing polls while idle: the service's link thread wakes about once a beat
+    (BEAT_S, 20 ms), not every 0.5 ms, and on the virtual clock the idle loop process
+    sleeps on its doorbell as long. Structural counts, not timings: over 2 s a beat
+    gives ~100 wake-ups; the bound is 3x that plus 100 (a loaded machine splits waits),
+    against ~4000 of a 0.5 ms poll (and ~10 000 of the virtual loop's 0.2 ms). Commands
+    still come through at once: each rings the loop, and its reply rings back."""
+    c = start(virtual_clock=virtual, spin_us=0)
+    assert c.segment.to_loop.active and c.segment.to_service.active
+    assert c.beat_s == BEAT_S
+    time.sleep(0.3)
+    window_s = 2.0
+    bound = int(3 * window_s / BEAT_S) + 100
+    link0, loop0 = c.link_wakeups, _wakeups(c.pid)
+    time.sleep(window_s)
+    link, loop = c.link_wakeups - link0, _wakeups(c.pid) - loop0
+    assert link <= bound, f"link thread woke {link} times in {window_s} s"
+    assert link >= window_s / BEAT_S / 4  # it still beats (the loop's host_lost_s watch)
+    if virtual:
+        assert loop <= bound, f"idle virtual loop process woke {loop} times in {window_s} s"
+    rt = sorted(_round_trips_s(c))
+    # a command waits for no beat: the median well under one (the old poll gave ~1 ms)
+    assert rt[len(rt) // 2] < BEAT_S / 2, rt
+    assert rt[-1] < 1.0, rt
 
 
 def test_a_move_in_the_loop_process_streams_every_sample_and_event(start):
@@ -228,6 +276,10 @@ def test_service_killed_the_loop_faults_host_lost_and_a_new_service_reattaches(s
                     break
             time.sleep(0.1)
         assert c is not None and c.pid == loop_pid and c.proc is None
+        # the reattached service rings and is rung: the loop's doorbells, opened by name
+        assert c.segment.to_loop.active and c.segment.to_service.active
+        rt = sorted(_round_trips_s(c, 20))
+        assert rt[len(rt) // 2] < BEAT_S / 2, rt
         st = c.status()
         assert st["state"] == "FAULT" and st["fault"]["code"] == "host_lost"
         assert st["last_move"]["move_id"] == "slow"

@@ -17,7 +17,17 @@ import pytest
 
 from common.errors import NotFoundError, StateError, ValidationError
 from common.wire import SAMPLE_DTYPE
-from target.shm import H_WRITTEN, Channel, Layout, Segment, StatusBlock, segment_name
+from target.shm import (
+    H_BELLS,
+    H_WRITTEN,
+    Channel,
+    Doorbell,
+    Layout,
+    Segment,
+    StatusBlock,
+    bell_paths,
+    segment_name,
+)
 
 _SAMPLE = struct.Struct("<QdddddddffIdd")
 
@@ -289,3 +299,107 @@ def test_status_block_alone(seg):
 
 def test_channel_size_for():
     assert Channel.size_for(16, 64) == 64 + 16 * 64
+
+
+# ---------------------------------------------------------------------------- doorbells
+
+
+def test_doorbells_exist_with_the_segment_and_go_with_its_name(seg):
+    assert seg.header[H_BELLS] == 1
+    assert seg.to_loop.active and seg.to_service.active
+    to_loop, to_service = bell_paths(seg.name)
+    assert to_loop.exists() and to_service.exists()
+    other = Segment.attach(seg.name)  # a (re)attaching service opens the same FIFOs
+    try:
+        assert other.to_loop.active and other.to_service.active
+        other.to_loop.ring()
+        assert seg.to_loop.wait(1.0)
+        seg.to_service.ring()
+        assert other.to_service.wait(1.0)
+    finally:
+        other.close()
+    seg.unlink()
+    assert not to_loop.exists() and not to_service.exists()
+
+
+def test_doorbell_wait_times_out_unrung_and_drains_every_ring(seg):
+    bell = seg.to_service
+    t0 = time.monotonic()
+    assert not bell.wait(0.05)
+    waited = time.monotonic() - t0
+    assert 0.04 < waited < 1.0  # poll's ms granularity; a loaded machine wakes it late
+    for _ in range(10):
+        bell.ring()
+    assert bell.wait(1.0)
+    assert not bell.wait(0.0)  # all ten rings taken by one wait
+
+
+def test_doorbell_ring_never_blocks_when_nobody_drains(seg):
+    """The loop rings without ever waiting: past the FIFO's capacity (64 KiB on
+    Linux) a ring is dropped, and the reader still wakes and drains all of it."""
+    bell = seg.to_service
+    t0 = time.monotonic()
+    for _ in range(100_000):
+        bell.ring()
+    assert time.monotonic() - t0 < 10.0
+    assert bell.wait(0.0)
+    assert not bell.wait(0.0)
+
+
+def test_doorbell_without_a_fifo_polls():
+    bell = Doorbell(None, poll_s=0.001)
+    assert not bell.active
+    bell.ring()  # nothing, no error
+    t0 = time.monotonic()
+    assert bell.wait(10.0)  # "look at the channel": after poll_s, not the timeout
+    assert time.monotonic() - t0 < 1.0
+
+
+def test_attach_without_doorbells_polls(seg):
+    """A segment whose loop made no FIFOs (``H_BELLS`` 0): the attacher polls."""
+    seg.header[H_BELLS] = 0
+    other = Segment.attach(seg.name)
+    try:
+        assert not other.to_loop.active and not other.to_service.active
+        assert other.to_service.poll_s == 0.0005 and other.to_loop.poll_s == 0.0002
+    finally:
+        other.close()
+
+
+def _pong(name: str, n: int) -> None:
+    """Child: answer each command on the event channel as the loop does: wait on the
+    doorbell, drain the channel, post, ring."""
+    seg = Segment.attach(name)
+    try:
+        got = 0
+        while got < n:
+            seg.to_loop.wait(5.0)
+            while (raw := seg.commands.get()) is not None:
+                assert seg.events.try_put(raw)
+                seg.to_service.ring()
+                got += 1
+    finally:
+        seg.close()
+
+
+def test_doorbells_between_two_processes_lose_no_wake_up(seg):
+    """Ping-pong across processes through both doorbells: every message answered,
+    none left waiting for a timeout (each wait here is 5 s; the run takes far less)."""
+    n = 300
+    ctx = multiprocessing.get_context("spawn")
+    proc = ctx.Process(target=_pong, args=(seg.name, n))
+    proc.start()
+    try:
+        t0 = time.monotonic()
+        for i in range(n):
+            assert seg.commands.try_put(str(i).encode())
+            seg.to_loop.ring()
+            while (raw := seg.events.get()) is None:
+                assert seg.to_service.wait(5.0), f"message {i}: no ring in 5 s"
+            assert raw == str(i).encode()
+        assert time.monotonic() - t0 < 60.0
+        proc.join(10)
+        assert proc.exitcode == 0
+    finally:
+        if proc.is_alive():
+            proc.kill()
