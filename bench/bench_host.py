@@ -61,6 +61,9 @@ CLIENTS = 50
 ROUND_S = 3.0
 ROUNDS = 3
 TARGET_P99_MS = 10.0
+#: A folder: the host traces itself there (``LSCTL_HOST_TRACE``, host/trace.py) and each
+#: timed move's monotonic times go to ``moves-<layout>.jsonl`` beside it.
+TRACE_DIR = os.environ.get("LSCTL_BENCH_HOST_TRACE") or None
 
 
 def _telemetry_listener(endpoint: str, stage: str):
@@ -169,6 +172,7 @@ class _HttpConnection:
         self._timeout_s = timeout_s
         self._sock = self._connect()
         self._buf = b""
+        self.sent_s: float | None = None  # when the last request was sent [s, monotonic]
 
     def _connect(self) -> socket.socket:
         sock = socket.create_connection(self._addr, timeout=self._timeout_s)
@@ -197,6 +201,7 @@ class _HttpConnection:
         if body is not None:
             head += f"Content-Type: application/json\r\nContent-Length: {len(data)}\r\n"
         self._sock.sendall(head.encode() + b"\r\n" + data)
+        self.sent_s = time.monotonic()  # for LSCTL_BENCH_HOST_TRACE: the client's own delay
         while b"\r\n\r\n" not in self._buf:
             self._recv()
         raw_head, self._buf = self._buf.split(b"\r\n\r\n", 1)
@@ -222,7 +227,9 @@ class _HttpConnection:
         self._sock.close()
 
 
-def _move_latency(base_url: str, token: str, endpoint: str, stage: str) -> dict:
+def _move_latency(
+    base_url: str, token: str, endpoint: str, stage: str, timeline: list | None = None
+) -> dict:
     session, ticks = _telemetry_listener(endpoint, stage)
     auth = {"Authorization": f"Bearer {token}"}
     lat_ms, rtt_ms, direct_ms, missing = [], [], [], 0
@@ -243,10 +250,11 @@ def _move_latency(base_url: str, token: str, endpoint: str, stage: str) -> dict:
                     t_post = time.monotonic()
                     code, reply = raw.request("POST", "/moves", body, token)
                     t_reply = time.monotonic()
+                    t_sent = raw.sent_s
                     if code != 202:
                         raise RuntimeError(f"POST /moves answered {code}: {reply}")
                 else:
-                    t_post = time.monotonic()
+                    t_post = t_sent = time.monotonic()
                     r = http.post("/moves", json=body, headers=auth)
                     t_reply = time.monotonic()
                     r.raise_for_status()
@@ -272,12 +280,23 @@ def _move_latency(base_url: str, token: str, endpoint: str, stage: str) -> dict:
                     missing += 1
                 else:
                     lat_ms.append((t0 + ran - t_post) * 1e3)
+                if timeline is not None:
+                    timeline.append(
+                        {"kind": "host", "id": move_id, "t_post": t_post, "t_reply": t_reply,
+                         "t_sent": t_sent,
+                         "t_tick": None if ran is None else t0 + ran}
+                    )  # fmt: skip
                 if i % 2 == 1:  # the baseline, interleaved so both see the same load
                     goal = pos + 0.001
                     t_send, tick = _direct_move(session, stage, goal, i)
                     ran = _first_tick(ticks, tick)
                     if ran is not None:
                         direct_ms.append((t0 + ran - t_send) * 1e3)
+                    if timeline is not None:
+                        timeline.append(
+                            {"kind": "direct", "t_post": t_send,
+                             "t_tick": None if ran is None else t0 + ran}
+                        )  # fmt: skip
                     goal = pos
                     t_send, tick = _direct_move(session, stage, goal, i + MOVES)
     finally:
@@ -379,6 +398,11 @@ def _one_stack(layout: str, with_load: bool) -> dict:
     from host.stack import LocalStack, StackConfig
 
     token = secrets.token_urlsafe(16)
+    timeline: list | None = None
+    if TRACE_DIR is not None:
+        Path(TRACE_DIR).mkdir(parents=True, exist_ok=True)
+        os.environ["LSCTL_HOST_TRACE"] = str(Path(TRACE_DIR) / f"host-{layout}.jsonl")
+        timeline = []
     with tempfile.TemporaryDirectory(prefix="lsctl-bench-host-") as tmp:
         stack = LocalStack(
             StackConfig(
@@ -388,11 +412,19 @@ def _one_stack(layout: str, with_load: bool) -> dict:
         )  # fmt: skip
         try:
             stack.start(timeout_s=90.0)
-            out = {"moves": _move_latency(stack.base_url, token, stack.zenoh_endpoint, "bench1")}
+            out = {
+                "moves": _move_latency(
+                    stack.base_url, token, stack.zenoh_endpoint, "bench1", timeline
+                )
+            }
             if with_load:
                 out["load"] = _throughput(stack.base_url)
         finally:
             stack.stop()
+            os.environ.pop("LSCTL_HOST_TRACE", None)
+    if timeline is not None:
+        with open(Path(TRACE_DIR) / f"moves-{layout}.jsonl", "w") as f:  # type: ignore[arg-type]
+            f.writelines(json.dumps(m) + "\n" for m in timeline)
     return out
 
 

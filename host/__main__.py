@@ -16,8 +16,9 @@ if TYPE_CHECKING:
 __all__ = ["main", "serve", "warm_up"]
 
 
-def warm_up() -> None:
-    """Import what requests will need, then move every object so far out of the
+def warm_up(app: object | None = None) -> None:
+    """Import what requests will need, build the routes' request-time state
+    (:func:`host.api.warm.warm_routes`), then move every object so far out of the
     garbage collector's view (``gc.freeze``).
 
     A full collection that walks pandas, numpy and pydantic's objects took 140 ms
@@ -26,6 +27,11 @@ def warm_up() -> None:
     """
     import gc
     import importlib
+
+    if app is not None:
+        from host.api.warm import warm_routes
+
+        warm_routes(app)
 
     for name in (
         "common.models",
@@ -53,8 +59,14 @@ def serve(settings: Settings) -> None:
     logging.basicConfig(
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    from host import trace
+
     app = create_app(settings)
-    warm_up()
+    # The server's own threads get settings.rt_priority (host.priority) once Zenoh's
+    # exist; an app built in a test process leaves that process's threads alone.
+    app.state.command_priority = True
+    warm_up(app)
+    trace.install()
     sys.setswitchinterval(settings.switch_interval_us * 1e-6)
     uvicorn.run(
         app,

@@ -42,6 +42,7 @@ from typing import Any
 from common.errors import LsctlError, LsctlTimeoutError, NotFoundError, StateError
 from common.schemas import MoveRequest
 from common.strict_json import strict_json
+from host import trace
 from host.deploy import deploy, known_limits
 from host.registry import Registry
 from host.runstore import RunStore
@@ -97,9 +98,13 @@ def compute_metrics(path: str) -> dict[str, Any]:
     from pipelines.io import load_run
     from pipelines.metrics import move_metrics
 
+    trace.mark("metrics_thread_start")
     loaded = load_run(path)  # (samples, metadata[, events])
     df, meta = loaded[0], loaded[1]
-    return strict_json(move_metrics(df, meta))
+    trace.mark("metrics_loaded")
+    out = strict_json(move_metrics(df, meta))
+    trace.mark("metrics_thread_end")
+    return out
 
 
 class MoveTracker:
@@ -180,6 +185,7 @@ class MoveTracker:
         """
         from common.profiles import make_profile
 
+        trace.mark("move_route")
         stage = self.zenoh.resolve(req.target)
         if stage in self._busy:
             raise StateError(
@@ -191,11 +197,13 @@ class MoveTracker:
             # A shaped move decides on the deployed shaper: that must not come from a
             # published status older than a deploy that just changed it.
             status = await self._status(stage, fresh=req.shaper is not None)
+            trace.mark("move_status")
             _check_state(stage, status)
             # The move starts from the position the loop holds (else the measured one).
             start_m = status.get("hold_m", status.get("position_m"))
             start_m = float(start_m) if isinstance(start_m, (int, float)) else 0.0
             profile = make_profile(req, start_m, known_limits(status))
+            trace.mark("move_profile")
             active_shaper = (status.get("active") or {}).get("shaper")
             if req.shaper is not None and req.shaper != active_shaper:
                 await deploy(
@@ -217,7 +225,9 @@ class MoveTracker:
             # (the move id above, the host id validated when the client was built);
             # the target validates it as a MoveCommand in any case.
             cmd = {**request, "target": stage, "move_id": move_id, "host_id": self.zenoh.host_id}
+            trace.mark("move_cmd", id=move_id)
             result = await self.zenoh.command(stage, "move", cmd)
+            trace.mark("move_reply", id=move_id)
         except BaseException:
             self._busy.pop(stage, None)
             raise
@@ -360,11 +370,13 @@ class MoveTracker:
         # The target is free for the next move as soon as its move has ended.
         if self._busy.get(rec.target) == rec.id:
             del self._busy[rec.target]
+        trace.mark("collect_start", id=rec.id)
         try:
             await self._store_run(rec, state)
         finally:
             if rec.state == "running":
                 self._finish(rec, state)
+            trace.mark("collect_end", id=rec.id)
 
     async def _store_run(self, rec: MoveRecord, state: str, *, analyze: bool = True) -> None:
         """Pull the move's run and (``done``) compute its metrics; errors go to ``run_error``."""
@@ -372,6 +384,7 @@ class MoveTracker:
             if rec.run_id:
                 wait_s = self.run_wait_s if state == "done" else min(self.run_wait_s, 5.0)
                 await self.runs.pull(rec.target, rec.run_id, wait_s=wait_s)
+                trace.mark("collect_pulled", id=rec.id)
                 rec.run_stored = True
                 rec.run_error = ""
                 if state == "done" and analyze:
@@ -380,6 +393,7 @@ class MoveTracker:
                     path = str(self.runs.mcap_path(rec.run_id))
                     try:
                         rec.metrics = await asyncio.to_thread(compute_metrics, path)
+                        trace.mark("collect_metrics", id=rec.id)
                         await asyncio.to_thread(
                             self.runs.update, rec.run_id, metrics=rec.metrics, move_id=rec.id
                         )

@@ -28,6 +28,7 @@ import collections
 import contextlib
 import json
 import math
+import threading
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -86,7 +87,7 @@ def decimate(batch: np.ndarray, last_t_s: float, period_s: float) -> tuple[np.nd
     Returns
     -------
     kept : ndarray
-        The kept samples.
+        The kept samples (a view of ``batch`` when it keeps one sample or none).
     last_t_s : float
         Target time of the last kept sample [s]. A time that goes backwards (the
         target restarted) restarts the decimation.
@@ -97,6 +98,12 @@ def decimate(batch: np.ndarray, last_t_s: float, period_s: float) -> tuple[np.nd
         if t >= last_t_s + step_s or t < last_t_s - 1.0:
             keep.append(i)
             last_t_s = t
+    # A batch keeps one sample or none (a 20 ms period, 20-sample batches): a view of
+    # it then, not numpy's fancy indexing (30 us a batch on this machine, twice the loop).
+    if not keep:
+        return batch[:0], last_t_s
+    if len(keep) == 1:
+        return batch[keep[0] : keep[0] + 1], last_t_s
     return batch[keep], last_t_s
 
 
@@ -272,6 +279,9 @@ class TelemetryHub:
         self.dropped: dict[str, int] = collections.defaultdict(int)
         self._history: dict[str, collections.deque[tuple[int, str]]] = {}
         self._clients: set[_Client] = set()
+        # Orders "points into history" (worker) against "history snapshot + client added"
+        # (loop): each point reaches a client once, from history or pushed, never both.
+        self._lock = threading.Lock()
         self._loop: asyncio.AbstractEventLoop | None = None
 
     def bind(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -279,7 +289,12 @@ class TelemetryHub:
         self._loop = loop
 
     def on_batch(self, stage: str, batch: np.ndarray) -> None:
-        """Telemetry worker thread: decimate one batch, serialise its points, hand them over."""
+        """Telemetry worker thread: decimate one batch, serialise its points, keep them in
+        history and hand them to the stream clients.
+
+        The event loop is woken only when a client is there: an idle host's loop
+        does nothing for the ~50 batches a second of each stage.
+        """
         if len(batch) == 0:
             return
         seqs = batch["seq"]
@@ -299,21 +314,27 @@ class TelemetryHub:
         kept, self._last_t[stage] = decimate(
             batch, self._last_t.get(stage, -math.inf), self.period_s
         )
-        if len(kept) and self._loop is not None and not self._loop.is_closed():
-            points = _points(kept)
+        loop = self._loop
+        if not len(kept) or loop is None or loop.is_closed():
+            return
+        points = _points(kept)
+        with self._lock:
+            hist = self._history.get(stage)
+            if hist is None:
+                hist = self._history[stage] = collections.deque(maxlen=self._hist_len)
+            hist.extend(points)
+            # tuple(set) runs in C, without a thread switch: the loop may discard meanwhile
+            clients = [c for c in tuple(self._clients) if c.wants(stage)]
+        if clients:
             with contextlib.suppress(RuntimeError):  # the loop is closing
-                self._loop.call_soon_threadsafe(self._publish, stage, points)
+                loop.call_soon_threadsafe(self._publish, stage, points, clients)
 
-    def _publish(self, stage: str, points: list[tuple[int, str]]) -> None:
-        hist = self._history.get(stage)
-        if hist is None:
-            hist = self._history[stage] = collections.deque(maxlen=self._hist_len)
-        hist.extend(points)
-        for client in self._clients:
-            if client.wants(stage):
-                lost = client.push(stage, points)
-                if lost:
-                    self.dropped[stage] += lost
+    def _publish(self, stage: str, points: list[tuple[int, str]], clients: list[_Client]) -> None:
+        """Loop thread: push ``points`` to the clients there when they went into history."""
+        for client in clients:
+            lost = client.push(stage, points)
+            if lost:
+                self.dropped[stage] += lost
 
     def _open(self, target: str | None, last_event_id: str | None) -> _Client:
         """A new client: resumed after ``last_event_id`` from history, else the recent points."""
@@ -321,7 +342,10 @@ class TelemetryHub:
         if target is not None:
             resume = {s: q for s, q in resume.items() if s == target}
         client = _Client(target, self.buffer_points, resume)
-        for stage, hist in self._history.items():
+        with self._lock:  # history as of now, and every later point pushed (on_batch)
+            self._clients.add(client)
+            history = {stage: list(hist) for stage, hist in self._history.items()}
+        for stage, hist in history.items():
             if not client.wants(stage) or not hist:
                 continue
             if stage not in resume:
@@ -338,10 +362,10 @@ class TelemetryHub:
             client.push(stage, points)
         return client
 
-    def _recent(self, hist: collections.deque[tuple[int, str]]) -> list[tuple[int, str]]:
+    def _recent(self, hist: list[tuple[int, str]]) -> list[tuple[int, str]]:
         """The points a new client starts with (no more than its buffer holds)."""
         n = min(self._start_len, self.buffer_points)
-        return list(hist)[-n:] if n else []
+        return hist[-n:] if n else []
 
     async def stream(
         self,
@@ -358,7 +382,6 @@ class TelemetryHub:
         sent every ``heartbeat_s`` [s] of silence so proxies and clients see a live stream.
         """
         client = self._open(target, last_event_id)
-        self._clients.add(client)
         try:
             yield f": lsctl telemetry stream\nretry: {RETRY_MS}\n\n"
             while True:
@@ -377,7 +400,7 @@ class TelemetryHub:
 
 
 def _after(
-    hist: collections.deque[tuple[int, str]], seq: int
+    hist: list[tuple[int, str]], seq: int
 ) -> tuple[list[tuple[int, str]] | None, tuple[int, int] | None]:
     """Points of ``hist`` after ``seq``, and the ``(from_seq, to_seq)`` range missing.
 
@@ -385,7 +408,7 @@ def _after(
     another). None for the points when ``seq`` is beyond the newest point (the
     client saw a run the history no longer has).
     """
-    items = list(hist)
+    items = hist
     i = len(items)
     while i > 0 and items[i - 1][0] > seq and (i == len(items) or items[i - 1][0] < items[i][0]):
         i -= 1

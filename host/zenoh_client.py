@@ -44,6 +44,7 @@ from common.errors import (
     ValidationError,
 )
 from common.zenoh_config import zenoh_config
+from host import trace
 
 __all__ = ["TargetInfo", "ZenohClient", "session_config"]
 
@@ -173,6 +174,11 @@ class ZenohClient:
     # ------------------------------------------------------------------ lifecycle
 
     @property
+    def telemetry_thread_id(self) -> int | None:
+        """Native id of the telemetry worker thread (None before :meth:`start`)."""
+        return None if self._worker is None else self._worker.native_id
+
+    @property
     def is_open(self) -> bool:
         """True while the session is open."""
         return self._session is not None
@@ -256,6 +262,7 @@ class ZenohClient:
         return False
 
     def _telemetry_worker(self, sub: Any) -> None:
+        stages: dict[str, str] = {}  # key expression -> its stage id, validated once
         while True:
             try:
                 sample = sub.recv()
@@ -264,8 +271,11 @@ class ZenohClient:
             key = str(sample.key_expr)
             if not self._encoding_ok(key, sample.encoding, wire.ENCODING_BATCH):
                 continue
+            t0 = time.monotonic() if trace.ENABLED else 0.0
             try:
-                stage = wire.stage_id_from_key(key)
+                stage = stages.get(key)
+                if stage is None:
+                    stage = stages[key] = wire.stage_id_from_key(key)
                 batch = wire.decode_batch(sample.payload.to_bytes())
             except ValidationError as err:
                 log.warning("dropped a telemetry batch: %s", err)
@@ -275,6 +285,8 @@ class ZenohClient:
                     fn(stage, batch)
                 except Exception:  # a listener bug must not end the worker
                     log.exception("telemetry listener failed")
+            if trace.ENABLED:
+                trace.mark("telemetry", dt_ms=(time.monotonic() - t0) * 1e3, n=len(batch))
 
     # ------------------------------------------------------------------ target table (loop thread)
 
@@ -468,6 +480,7 @@ class ZenohClient:
         pending = _Pending(loop.create_future())
 
         def on_reply(reply: Any) -> None:  # zenoh thread
+            trace.mark("query_reply", key=key)
             if reply.ok is not None:
                 pending.chunks.append((reply.ok.payload.to_bytes(), str(reply.ok.encoding)))
             else:
@@ -479,6 +492,7 @@ class ZenohClient:
             waited_s = time.monotonic() - started_s
             self._post(_resolve, pending, key, waited_s >= 0.9 * timeout_s, timeout_s)
 
+        trace.mark("query_sent", key=key)
         session.get(
             key,
             # Run on Zenoh's own thread (indirect=False): the default starts a Python
@@ -498,6 +512,7 @@ class ZenohClient:
 
 
 def _resolve(pending: _Pending, key: str, timed_out: bool, timeout_s: float) -> None:
+    trace.mark("query_resolved", key=key)
     if pending.future.done():
         return
     if pending.chunks:

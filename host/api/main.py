@@ -18,6 +18,7 @@ from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from common import __version__
+from host import trace
 from host.api.deps import Services
 from host.api.errors import document_body_errors, error_status, install_error_handlers
 from host.api.routes import ROUTERS, design, run_views, sysid, tune_jobs
@@ -74,6 +75,12 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         store_dir=data_dir / "moves",
     )
     await zenoh.start()
+    if getattr(app.state, "command_priority", False):  # set by host.__main__.serve only
+        from host.priority import apply_command_priority
+
+        worker = zenoh.telemetry_thread_id
+        rt = apply_command_priority(settings.rt_priority, () if worker is None else (worker,))
+        log.info("command path scheduling: %s", rt)
     app.state.services = Services(settings, token, zenoh, registry, runs, moves, hub)
     try:
         yield
@@ -81,6 +88,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.services = None
         await moves.close()
         await zenoh.stop()
+        trace.dump()
 
 
 def create_app(settings: Settings) -> FastAPI:
@@ -100,6 +108,8 @@ def create_app(settings: Settings) -> FastAPI:
     )
     app.state.settings = settings
     app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_body_bytes)
+    if trace.ENABLED:  # LSCTL_HOST_TRACE: the outermost layer, so it sees the whole request
+        app.add_middleware(trace.TraceMiddleware)
     install_error_handlers(app)
     for router in (*ROUTERS, design.router, run_views.router, sysid.router, tune_jobs.router):
         app.include_router(router)

@@ -78,6 +78,10 @@ class Settings(BaseSettings):
     # Python's 5 ms default put that much on a request's latency whenever the
     # telemetry worker or a metrics thread held it.
     switch_interval_us: Annotated[float, Field(ge=10, le=5000)] = 500.0
+    # SCHED_FIFO priority of the command path (the event loop's thread, Zenoh's threads,
+    # the telemetry worker) when permitted, as the target's Zenoh threads; null: an
+    # ordinary process. Batch work (metrics, reports, tune jobs) never gets it.
+    rt_priority: Annotated[int, Field(ge=1, le=99)] | None = 1
     zenoh_config: Path | None = None  # Zenoh JSON5 file the session starts from (TLS, ACL)
 
     @field_validator("zenoh", mode="before")
