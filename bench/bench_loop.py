@@ -14,6 +14,8 @@ compared with its round's floor. A naive ``time.sleep(0.001)`` loop is measured
 once for scale. ``LSCTL_BENCH_LOOP_S`` sets each target run's duration (default
 20), ``LSCTL_BENCH_LOOP_ROUNDS`` the rounds (default 2),
 ``LSCTL_BENCH_LOOP_LAYOUTS`` the layouts (default ``single,split``).
+``LSCTL_BENCH_LOOP_PHASE=hold`` measures the stage holding still instead (no move:
+the idle target's ticks, streamed but not recorded, each run as long).
 
 Goals (the loop-process issue): lateness p99 <= 2x the floor's (the floor taken
 as at least 5 us) and p99.9 <= 2x the floor's (at least 20 us); overruns per
@@ -96,25 +98,35 @@ def _naive(duration_s: float) -> dict:
     }
 
 
-def _measure_target(duration_s: float, extra: list[str]) -> dict:
-    """One target process, one slow move of ``duration_s`` [s]: its per-tick figures."""
+def _measure_target(duration_s: float, extra: list[str], phase: str = "move") -> dict:
+    """One target process, one slow move of ``duration_s`` [s] (``phase`` ``"hold"``:
+    the stage holding still as long, no move): its per-tick figures."""
     rec_flag = FLAG_BITS["recording"]
+    idle_flags = rec_flag | FLAG_BITS["moving"] | FLAG_BITS["fault"]
     with target_session(virtual=False, stage_id="benchloop", extra=extra) as ts:
         col = Collector()
         sub = ts.subscribe(telemetry_key(ts.stage_id), col)
         time.sleep(0.5)
         before = ts.call("status")
-        velocity = 0.5 / duration_s
-        ts.call(
-            "move",
-            {"move_id": "b1", "position_m": 0.5, "velocity_m_s": velocity, "dwell_s": 0.0},
-        )
-        st = ts.wait_move("b1", timeout_s=duration_s * 3 + 60, poll_s=0.1)
+        if phase == "hold":
+            col.take()  # from here on: holding ticks only
+            time.sleep(duration_s)
+            st = ts.call("status")
+        else:
+            velocity = 0.5 / duration_s
+            ts.call(
+                "move",
+                {"move_id": "b1", "position_m": 0.5, "velocity_m_s": velocity, "dwell_s": 0.0},
+            )
+            st = ts.wait_move("b1", timeout_s=duration_s * 3 + 60, poll_s=0.1)
         time.sleep(0.3)
         sub.undeclare()
         samples, arrival_s = col.take()
     t0_mono = st["clock"]["t0_monotonic_s"]
-    keep = (samples["flags"] & rec_flag) != 0
+    if phase == "hold":
+        keep = (samples["flags"] & idle_flags) == 0
+    else:
+        keep = (samples["flags"] & rec_flag) != 0
     rec = samples[keep]
     drift = _drift_ppm(rec["t_s"], rec["late_us"].astype(float), arrival_s[keep], t0_mono)
     seq = rec["seq"].astype(np.int64)
@@ -132,7 +144,9 @@ def _measure_target(duration_s: float, extra: list[str]) -> dict:
         "tet_us": _pcts(rec["tet_us"].astype(float)),
         "status_timing": st["timing"],
         "rt": st.get("rt"),
-        "recorder": {k: st["recorder"].get(k) for k in ("samples_written", "dropped_samples")},
+        "recorder": {
+            k: (st.get("recorder") or {}).get(k) for k in ("samples_written", "dropped_samples")
+        },
     }
 
 
@@ -215,12 +229,15 @@ def run() -> dict:
     rounds = int(os.environ.get("LSCTL_BENCH_LOOP_ROUNDS", "2"))
     layouts = os.environ.get("LSCTL_BENCH_LOOP_LAYOUTS", "single,split").split(",")
     config = os.environ.get("LSCTL_BENCH_LOOP_CONFIG")  # a target YAML to try settings
+    phase = os.environ.get("LSCTL_BENCH_LOOP_PHASE", "move")
     base = ["--config", config] if config else []
     runs: list[dict] = []
     for k in range(rounds):
         order = layouts if k % 2 == 0 else layouts[::-1]
         floor_before = _floor(duration_s / 2)
-        measured = {name: _measure_target(duration_s, base + _LAYOUT_ARGS[name]) for name in order}
+        measured = {
+            name: _measure_target(duration_s, base + _LAYOUT_ARGS[name], phase) for name in order
+        }
         floor = _pool(floor_before, _floor(duration_s / 2))
         for name in order:
             runs.append({"round": k, "layout": name, "target": measured[name], "floor": floor,
@@ -266,8 +283,8 @@ def run() -> dict:
         f"naive sleep(0.001): mean period {naive['mean_period_us']:.1f} us "
         f"(drift {naive['drift_pct']:+.1f}%), jitter p99 {naive['period_jitter_us']['p99']:.0f} us"
     )
-    return {"duration_s": duration_s, "rounds": rounds, "runs": runs, "by_layout": by_layout,
-            "naive": naive, "summary": "\n".join(lines)}  # fmt: skip
+    return {"duration_s": duration_s, "rounds": rounds, "phase": phase, "runs": runs,
+            "by_layout": by_layout, "naive": naive, "summary": "\n".join(lines)}  # fmt: skip
 
 
 def _floor(duration_s: float) -> tuple[dict, np.ndarray]:
