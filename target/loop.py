@@ -542,7 +542,18 @@ class Loop:
             # Python tick runs it.
             seq = self.written
             late_us = late_s * 1e6
-            done = self._rt_step(rt, seq, late_us, 0)
+            mv = rt.mv
+            try:  # _rt_step, inlined (a call less a tick, on cold caches)
+                if mv is None:  # holding
+                    ref_raw = rt.hold_m
+                elif rt.primed_seq == seq:  # the clock's prime computed it
+                    ref_raw = rt.primed_ref
+                else:
+                    ref_raw = mv.position_at((seq - mv.start_tick) * self.period_s)
+                done = rt.step(rt.f, rt.ki, rt.plant, rt.ring, ref_raw, seq, self.clock.tick,
+                               late_us, self._overrun_flag, 0)  # fmt: skip
+            except Exception:
+                done = 0  # the Python tick meets the failure and faults with it
             if done:
                 rt.pack_tet(rt.ring_buf, (seq & self._mask) * _RECORD_BYTES + rt.tet_offset,
                             (time.perf_counter() - t_start) * 1e6)  # fmt: skip
@@ -589,7 +600,8 @@ class Loop:
         return True
 
     def _rt_step(self, rt: Any, seq: int, late_us: float, dry: int) -> int:
-        """The compiled tick of sample ``seq`` (``dry``: read only, see ``loop_rt.rt_tick``).
+        """The compiled tick of sample ``seq`` (``dry``: read only, see ``loop_rt.rt_tick``;
+        :meth:`tick` has the same lines inlined).
 
         The prime runs this same code dry before the deadline, so the tick finds it
         (and what it reads) in the caches. Returns the kernel's answer, 0 on a failure

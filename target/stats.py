@@ -108,10 +108,37 @@ class TimingStats:
         self.overruns = 0
 
     def add(self, tet_us: float, late_us: float) -> None:
-        """Count one executed tick: its execution time and wake-up lateness [µs]."""
+        """Count one executed tick: its execution time and wake-up lateness [µs].
+
+        :meth:`Histogram.add` of each, inlined: this runs every tick after the TET, on
+        caches the loop's sleep left cold, where two calls fewer are ~25 % of it."""
         self.ticks += 1
-        self.tet.add(tet_us)
-        self.lateness.add(late_us)
+        h = self.tet
+        if tet_us > h.max_us:
+            h.max_us = tet_us
+        if tet_us < _FINE_US:
+            i = int(tet_us) if tet_us > 0 else 0
+        elif tet_us < _MID_US:
+            i = _FINE_US + int((tet_us - _FINE_US) * 0.1)
+        elif tet_us < HIST_MAX_US:
+            i = _FINE_US + _N_MID + int((tet_us - _MID_US) * 0.01)
+        else:
+            i = _N_BINS - 1
+        h._bins[i] += 1
+        h.count += 1
+        h = self.lateness
+        if late_us > h.max_us:
+            h.max_us = late_us
+        if late_us < _FINE_US:
+            i = int(late_us) if late_us > 0 else 0
+        elif late_us < _MID_US:
+            i = _FINE_US + int((late_us - _FINE_US) * 0.1)
+        elif late_us < HIST_MAX_US:
+            i = _FINE_US + _N_MID + int((late_us - _MID_US) * 0.01)
+        else:
+            i = _N_BINS - 1
+        h._bins[i] += 1
+        h.count += 1
 
     def add_tet(self, tet_us: float) -> None:
         """Count one tick of a virtual clock: its execution time [µs]. Its lateness is

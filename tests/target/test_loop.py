@@ -193,3 +193,25 @@ def test_stop_is_a_controlled_stop(sim_loop):
     assert s["ref_m"][-1] == pytest.approx(raw[-1], abs=1e-9)
     assert loop.hold_m == pytest.approx(raw[-1], abs=1e-9)
     assert loop.stop_move()["stopped"] is False  # nothing left to stop
+
+
+def test_timing_stats_add_counts_as_the_histograms_own_add():
+    """TimingStats.add inlines Histogram.add (the loop's per-tick cost): the same bins,
+    counts and maxima for values in every bin width, on the edges, below 0, past the
+    last edge and NaN (which lands in the last bin, as Histogram.add puts it)."""
+    from target.stats import HIST_MAX_US, Histogram, TimingStats
+
+    values = [-3.0, 0.0, 0.4, 1.0, 255.999, 256.0, 257.5, 2559.9, 2560.0, 2561.0,
+              HIST_MAX_US - 0.01, HIST_MAX_US, 1e9, float("nan"), 12.5, 12.5]  # fmt: skip
+    stats = TimingStats()
+    tet, late = Histogram(), Histogram()
+    for k, v in enumerate(values):
+        w = values[-1 - k]
+        stats.add(v, w)
+        tet.add(v)
+        late.add(w)
+    for got, want in ((stats.tet, tet), (stats.lateness, late)):
+        assert list(got._bins) == list(want._bins)
+        assert got.count == want.count == len(values)
+        assert got.max_us == want.max_us == 1e9
+    assert stats.ticks == len(values)
