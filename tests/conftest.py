@@ -23,7 +23,12 @@ when the test is not ``realtime``), which saves ~40 % of an idle target's CPU.
 On an xdist worker every test gets an ``xdist_group``: a test is grouped with its
 module, so a module-scoped fixture (a target + host stack, a recorded run, a dask
 cluster) is built once, on one worker; the modules that share the session-scoped
-stack of tests/host/conftest.py form one group (``SESSION_STACK``) for the same reason.
+stack of tests/host/conftest.py form one group (``SESSION_STACK``) for the same reason
+(that stack is killed after the group's last test, not at the end of the worker's
+session). The tests of a long module whose tests share no costly fixture, and the
+parts of the schemathesis fuzz, are groups of their own (``PER_TEST``), and a long
+module with two costly module-scoped fixtures is one group per fixture
+(``BY_FIXTURE``), so both workers can take them.
 
 The serial pass re-runs a failed real-time test up to twice (``--reruns 2``): this VM
 skips ticks now and then whatever the target does (the floor in docs/target.md), and a
@@ -86,16 +91,52 @@ WALLCLOCK = (
     "tests/host/test_ops_cmd.py::test_up_starts_target_and_host_until_terminated",
 )
 
-#: Groups that take longest, longest first (a full run's ``--durations``, on 2 cores).
+#: Long modules whose tests (each parametrised case) are groups of their own: no
+#: module-scoped fixture, or (test_schemathesis) one stack a worker, shared by the parts
+#: that worker runs one after the other.
+PER_TEST = (
+    "tests/host/test_schemathesis.py",
+    "tests/target/test_cia402_stack.py",
+    "tests/reliability/test_process_faults.py",
+    "tests/reliability/test_move_reconcile.py",
+    "tests/host/test_faults.py",
+    "tests/security/test_zenoh_tls_acl.py",
+    "tests/pipelines/test_scheduler.py",  # two_runs: two recorded runs, < 1.2 s
+)
+
+#: Long modules whose tests are grouped by the module-scoped fixture they use (the first
+#: of these in the test's fixture closure; a test that uses none is a group of its own):
+#: each fixture is built once, on the worker that runs its tests.
+BY_FIXTURE = {
+    "tests/host/test_tune_family.py": ("default_run", "design_run"),  # a tune run each
+    "tests/pipelines/test_sysid_nl.py": ("stage_runs", "linear_stage"),  # recorded runs
+}
+
+#: Groups that take longest, longest first, so that neither worker is left with a long
+#: one at the end (the durations of a full parallel pass on 2 cores, ``--durations``,
+#: summed per group: about 90, 76, 55, 43, 38, 30, 29, 4 x 25, 23, 20, 3 x 18, 17,
+#: 15 s); an entry ranks every group whose name starts with it.
 SLOW_FIRST = (
     "session-stack",
-    "tests/host/test_schemathesis.py",
-    "wheel-demo",
-    "tests/target/test_cia402_stack.py",
-    "tests/pipelines/test_scheduler.py",
-    "tests/pipelines/test_dask.py",
     "tests/host/test_console.py",
+    "wheel-demo",
+    "tests/target/test_service.py",
+    "tests/target/test_cia402_stack.py::test_seed_moves",
+    "tests/host/test_tune_family.py::default_run",
+    "tests/pipelines/test_dask.py",
+    "tests/host/test_schemathesis.py",
+    "tests/target/test_loop_process.py",
+    "tests/target/test_cia402_stack.py",
+    "tests/reliability/test_process_faults.py",
+    "tests/pipelines/test_scheduler.py::test_worker_killed_midway",
+    "tests/pipelines/test_sysid_nl.py::stage_runs",
     "tests/host/test_tune_family.py",
+    "tests/reliability/test_move_reconcile.py",
+    "tests/pipelines/test_sysid_nl.py",
+    "tests/host/test_faults.py",
+    "tests/pipelines/test_scheduler.py",
+    "tests/security/test_zenoh_tls_acl.py",
+    "tests/reliability/test_disk_full.py",
     "tests/security/test_auth.py",
 )
 
@@ -117,14 +158,30 @@ SESSION_STACK = (
 WHEEL_DEMO = ("tests/test_packaging.py", "tests/host/test_demo.py")
 
 
-def _group(nodeid: str) -> str:
+def _group(item: pytest.Item) -> str:
+    nodeid = item.nodeid
+    module = nodeid.split("::", 1)[0]
     if nodeid.startswith(REALTIME):
         return "realtime"
     if nodeid.startswith(SESSION_STACK):
         return "session-stack"
     if nodeid.startswith(WHEEL_DEMO):
         return "wheel-demo"
-    return nodeid.split("::", 1)[0]
+    if module in BY_FIXTURE:
+        used = [name for name in BY_FIXTURE[module] if name in item.fixturenames]
+        nodeid = f"{module}::{used[0]}" if used else nodeid
+        return nodeid.replace("[", "(").replace("]", ")")
+    if nodeid.startswith(PER_TEST):  # no "]" in a group name: xdist would not see it
+        return nodeid.replace("[", "(").replace("]", ")")
+    return module
+
+
+def _rank(group: str) -> int:
+    """Place of ``group`` in the queue: its ``SLOW_FIRST`` entry's, else after them."""
+    for i, name in enumerate(SLOW_FIRST):
+        if group.startswith(name):
+            return i
+    return len(SLOW_FIRST)
 
 
 @pytest.hookimpl(tryfirst=True)  # before ``-m`` selects on the mark added here
@@ -138,11 +195,10 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
                 item.add_marker(pytest.mark.flaky(reruns=2, reruns_delay=1))
     if not hasattr(config, "workerinput"):  # not an xdist worker: the plain order
         return
-    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
     for item in items:
-        item.add_marker(pytest.mark.xdist_group(_group(item.nodeid)))
+        item.add_marker(pytest.mark.xdist_group(_group(item)))
     # stable: the tests of one group keep their order (module fixtures stay contiguous)
-    items.sort(key=lambda item: rank.get(_group(item.nodeid), len(rank)))
+    items.sort(key=lambda item: _rank(_group(item)))
 
 
 def pytest_ignore_collect(collection_path, config: pytest.Config) -> bool | None:

@@ -49,11 +49,21 @@ def kill_stack(stack: LocalStack) -> None:
     stack.stop()
 
 
+#: The session's ``stack`` while it runs: its fixture definition and request, for
+#: ``pytest_runtest_teardown`` to finish it early.
+_live: dict = {}
+
+
 @pytest.fixture(scope="session")
-def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LocalStack]:
-    """One target + host shared by the tests that leave it ACTIVE and online."""
+def stack(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[LocalStack]:
+    """One target + host shared by the tests that leave it ACTIVE and online; killed as
+    soon as no test still to run needs it (``pytest_runtest_teardown`` below)."""
     s = start_stack(tmp_path_factory.mktemp("stack"))
+    _live["stack"] = (request._fixturedef, request)
     yield s
+    _live.pop("stack", None)
     kill_stack(s)
 
 
@@ -62,6 +72,42 @@ def client(stack: LocalStack) -> Iterator[HostClient]:
     """An authenticated client of the module's host."""
     with HostClient(stack.base_url, TOKEN, timeout_s=30.0) as c:
         yield c
+
+
+def _uses_stack(item: pytest.Item | None) -> bool:
+    return item is not None and "stack" in getattr(item, "fixturenames", ())
+
+
+def _xdist_group(item: pytest.Item | None) -> str | None:
+    mark = item.get_closest_marker("xdist_group") if item is not None else None
+    return mark.args[0] if mark is not None else None
+
+
+@pytest.hookimpl(wrapper=True, trylast=True)
+def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None):
+    """Kill the session's ``stack`` after the last test that may need it, not at the end
+    of the session: an idle real-time target + host cost ~40 % of a core (measured with
+    psutil), and on an xdist worker the stack's group (tests/conftest.py) runs first and
+    the worker then runs other groups for minutes. On an xdist worker that is when the
+    next test is of another group and does not use it; in a plain run, after its last
+    user in the collection (its users are not contiguous there). Its fixture (and
+    ``client``, ``run`` and the module fixtures built on it) is finished as pytest would
+    at the session's end; a later test that needs it would start a new one."""
+    result = yield
+    if "stack" not in _live or _uses_stack(nextitem):
+        return result
+    if hasattr(item.config, "workerinput"):
+        if nextitem is not None and _xdist_group(nextitem) == _xdist_group(item):
+            return result
+    elif _uses_stack(item) or nextitem is None:
+        items = item.session.items
+        if any(_uses_stack(later) for later in items[items.index(item) + 1 :]):
+            return result
+    else:
+        return result  # between two users in a plain run: checked after the user
+    fixturedef, request = _live.pop("stack")
+    fixturedef.finish(request)
+    return result
 
 
 @pytest.fixture

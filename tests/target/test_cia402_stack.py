@@ -34,6 +34,7 @@ from common import sample_pb
 from common.wire import FLAG_BITS
 from host.http_client import HostClient
 from host.stack import LocalStack, StackConfig
+from tests._loop_procs import kill_loop_processes
 from tests.target._cia402_emulator import Emulator
 
 pytestmark = pytest.mark.slow
@@ -201,5 +202,7 @@ def test_each_drive_fault_leaves_the_drive_disabled_and_the_run_readable(tmp_pat
         finally:
             stack.kill("target", signal.SIGKILL)
             stack.stop()
+            # the killed target's loop process would hold the stage for 30 s (by design)
+            kill_loop_processes(tmp_path / "stack")
     finally:
         emulator.stop()
