@@ -12,6 +12,11 @@ buffered into one ``event: telemetry`` per stage, so a slow client (or an event
 loop that stalled while the Zenoh channel filled) gets fewer, larger events
 instead of losing points. A slow client never slows the others.
 
+With no client connected the points still go into history (on the worker
+thread, under a lock that orders them against a client's arrival), and the event
+loop is not woken for them; the worker then takes the batches in bursts
+(``ZenohClient.set_telemetry_demand``), and a client's arrival wakes it.
+
 Every event carries an SSE ``id:``: the last ``seq`` sent per stage,
 ``stage:seq[,stage:seq...]``. The hub keeps the last ``replay_s`` of points per
 stage; a client that reconnects with ``Last-Event-ID`` gets the points after
@@ -29,7 +34,7 @@ import contextlib
 import json
 import math
 import threading
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from typing import Any
 
 import numpy as np
@@ -283,6 +288,12 @@ class TelemetryHub:
         # (loop): each point reaches a client once, from history or pushed, never both.
         self._lock = threading.Lock()
         self._loop: asyncio.AbstractEventLoop | None = None
+        #: Called when a client connects (ZenohClient.set_telemetry_demand's waker).
+        self.on_demand: Callable[[], None] | None = None
+
+    def has_clients(self) -> bool:
+        """Whether a stream client is connected (any thread): points are awaited."""
+        return bool(self._clients)
 
     def bind(self, loop: asyncio.AbstractEventLoop) -> None:
         """Deliver points on ``loop``."""
@@ -345,6 +356,8 @@ class TelemetryHub:
         with self._lock:  # history as of now, and every later point pushed (on_batch)
             self._clients.add(client)
             history = {stage: list(hist) for stage, hist in self._history.items()}
+        if self.on_demand is not None:  # batches drained in bursts meanwhile: now
+            self.on_demand()
         for stage, hist in history.items():
             if not client.wants(stage) or not hist:
                 continue

@@ -3,7 +3,8 @@
 Threading model: Zenoh runs callbacks on its own threads. They do nothing but
 hand the raw sample to the asyncio loop with ``loop.call_soon_threadsafe`` (status,
 liveliness, query replies) or drop it into a Zenoh ring channel drained by one
-worker thread (telemetry, which arrives at ~50 batches/s per target). A query's
+worker thread (telemetry, which arrives at ~50 batches/s per target; in bursts every
+0.2 s while no stream client waits for it). A query's
 reply callbacks run on Zenoh's network thread itself (``indirect=False``): a
 Python thread started per query would cost the loop more than the query. Every
 state this module keeps (the target table, pending queries) is touched only on
@@ -120,6 +121,14 @@ Listener = Callable[[str, Any], None]
 #: as unreachable [s] (well inside the 2 s in which an outage must show).
 UNREACHABLE_GRACE_S = 0.5
 
+#: With no listener waiting for telemetry points, the worker drains its channel this
+#: often [s] (:meth:`ZenohClient.set_telemetry_demand`) instead of waking per batch.
+TELEMETRY_IDLE_DRAIN_S = 0.2
+
+#: Telemetry batches the subscriber's ring channel holds (all stages): 1.5 s of 16
+#: stages at 50 batches/s, so a drain every 0.2 s never loses one.
+TELEMETRY_CHANNEL_BATCHES = 1200
+
 #: How long a withdrawn liveliness token may take to come back before the target
 #: counts as offline [s] (a SIGKILLed target still shows offline within ~0.3 s).
 LIVELINESS_GRACE_S = 0.25
@@ -163,6 +172,8 @@ class ZenohClient:
         self._worker: threading.Thread | None = None
         self._watch_task: asyncio.Task | None = None
         self._status_inflight: dict[str, asyncio.Future] = {}
+        self._telemetry_wanted: Callable[[], bool] = lambda: True
+        self._telemetry_wake = threading.Event()
         self._warned: set[tuple[str, str]] = set()  # (key, encoding) already logged
         self._listeners: dict[str, list[Listener]] = {
             "status": [],
@@ -172,6 +183,18 @@ class ZenohClient:
         }
 
     # ------------------------------------------------------------------ lifecycle
+
+    def set_telemetry_demand(self, wanted: Callable[[], bool]) -> Callable[[], None]:
+        """Tell the telemetry worker when its listeners wait for points.
+
+        ``wanted()`` (called on the worker thread, must not block) False: the worker
+        drains batches in bursts every :data:`TELEMETRY_IDLE_DRAIN_S`; True: it hands
+        each over as it arrives (the default, for any listener). Returns the function
+        to call (from any thread) when ``wanted()`` turns True, so the batches waiting
+        go out at once.
+        """
+        self._telemetry_wanted = wanted
+        return self._telemetry_wake.set
 
     @property
     def telemetry_thread_id(self) -> int | None:
@@ -212,7 +235,9 @@ class ZenohClient:
             live.declare_subscriber(wire.alive_key("*"), self._on_alive, history=True)
         )
         self._decls.append(s.declare_subscriber("lsctl/*/status", self._on_status))
-        tele = s.declare_subscriber("lsctl/*/telemetry", zenoh.handlers.RingChannel(256))
+        tele = s.declare_subscriber(
+            "lsctl/*/telemetry", zenoh.handlers.RingChannel(TELEMETRY_CHANNEL_BATCHES)
+        )
         self._decls.append(tele)
         self._worker = threading.Thread(
             target=self._telemetry_worker, args=(tele,), name="lsctl-telemetry", daemon=True
@@ -228,6 +253,7 @@ class ZenohClient:
         if session is None:
             return
         await asyncio.to_thread(session.close)  # also ends the telemetry worker's recv()
+        self._telemetry_wake.set()  # and its wait between two drains
         if self._worker is not None:
             await asyncio.to_thread(self._worker.join, 2.0)
         self._decls.clear()
@@ -262,31 +288,51 @@ class ZenohClient:
         return False
 
     def _telemetry_worker(self, sub: Any) -> None:
+        """Hand every telemetry batch to the listeners, until the session closes.
+
+        While :meth:`set_telemetry_demand`'s predicate says nobody waits for the
+        points, the channel is drained every :data:`TELEMETRY_IDLE_DRAIN_S` instead of
+        waking for each batch: the same batches in the same order, in bursts. Measured
+        on an idle host (load 6-9), a batch cost this thread ~300 us of CPU when it
+        woke for it alone, caches cold, against a few tens in a burst.
+        """
         stages: dict[str, str] = {}  # key expression -> its stage id, validated once
-        while True:
+        while self._session is not None:
+            if not self._telemetry_wanted():
+                self._telemetry_wake.wait(TELEMETRY_IDLE_DRAIN_S)
+                self._telemetry_wake.clear()
+                try:
+                    while (sample := sub.try_recv()) is not None:
+                        self._telemetry_sample(sample, stages)
+                except Exception:  # the session closed
+                    return
+                continue
             try:
                 sample = sub.recv()
             except Exception:  # the session closed: the channel is empty and closed
                 return
-            key = str(sample.key_expr)
-            if not self._encoding_ok(key, sample.encoding, wire.ENCODING_BATCH):
-                continue
-            t0 = time.monotonic() if trace.ENABLED else 0.0
+            self._telemetry_sample(sample, stages)
+
+    def _telemetry_sample(self, sample: Any, stages: dict[str, str]) -> None:
+        key = str(sample.key_expr)
+        if not self._encoding_ok(key, sample.encoding, wire.ENCODING_BATCH):
+            return
+        t0 = time.monotonic() if trace.ENABLED else 0.0
+        try:
+            stage = stages.get(key)
+            if stage is None:
+                stage = stages[key] = wire.stage_id_from_key(key)
+            batch = wire.decode_batch(sample.payload.to_bytes())
+        except ValidationError as err:
+            log.warning("dropped a telemetry batch: %s", err)
+            return
+        for fn in self._listeners["telemetry"]:
             try:
-                stage = stages.get(key)
-                if stage is None:
-                    stage = stages[key] = wire.stage_id_from_key(key)
-                batch = wire.decode_batch(sample.payload.to_bytes())
-            except ValidationError as err:
-                log.warning("dropped a telemetry batch: %s", err)
-                continue
-            for fn in self._listeners["telemetry"]:
-                try:
-                    fn(stage, batch)
-                except Exception:  # a listener bug must not end the worker
-                    log.exception("telemetry listener failed")
-            if trace.ENABLED:
-                trace.mark("telemetry", dt_ms=(time.monotonic() - t0) * 1e3, n=len(batch))
+                fn(stage, batch)
+            except Exception:  # a listener bug must not end the worker
+                log.exception("telemetry listener failed")
+        if trace.ENABLED:
+            trace.mark("telemetry", dt_ms=(time.monotonic() - t0) * 1e3, n=len(batch))
 
     # ------------------------------------------------------------------ target table (loop thread)
 

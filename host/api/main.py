@@ -64,6 +64,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     )
     hub.bind(asyncio.get_running_loop())
     zenoh.subscribe("telemetry", hub.on_batch)
+    hub.on_demand = zenoh.set_telemetry_demand(hub.has_clients)
     registry = Registry(data_dir / "registry")
     runs = RunStore(data_dir, zenoh)
     moves = MoveTracker(
