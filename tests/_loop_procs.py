@@ -17,6 +17,8 @@ import signal
 import time
 from pathlib import Path
 
+from target.shm import bell_paths
+
 __all__ = ["LAYOUT_ARGS", "kill_loop_processes", "loop_processes"]
 
 
@@ -47,7 +49,8 @@ def loop_processes(data_dir: Path) -> dict[int, str]:
 
 def kill_loop_processes(data_dir: Path, timeout_s: float = 5.0) -> list[int]:
     """SIGKILL every loop process of ``data_dir`` (see :func:`loop_processes`), wait for
-    each to be gone and remove its shared-memory segment; returns their pids."""
+    each to be gone and remove its shared-memory segment and the segment's two doorbell
+    FIFOs (``target.shm.bell_paths``); returns their pids."""
     found = loop_processes(data_dir)
     for pid in found:
         with contextlib.suppress(ProcessLookupError):
@@ -57,8 +60,10 @@ def kill_loop_processes(data_dir: Path, timeout_s: float = 5.0) -> list[int]:
         while _running(pid) and time.monotonic() < deadline:
             time.sleep(0.02)
     for name in found.values():
-        with contextlib.suppress(OSError):
-            os.unlink(f"/dev/shm/{name.lstrip('/')}")
+        name = name.lstrip("/")
+        for path in (f"/dev/shm/{name}", *(bell_paths(name) or ())):
+            with contextlib.suppress(OSError):
+                os.unlink(path)
     return list(found)
 
 
