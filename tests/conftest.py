@@ -74,6 +74,21 @@ REALTIME = (
     "tests/common/test_shapers_discrete.py::test_step_cost_is_a_few_taps_not_the_delay_line",
 )
 
+#: Tests of ``REALTIME`` files that read no clock (validation, a refused start, imports):
+#: the parallel pass (the serial pass took ~20 s of wall time over them, mostly starting
+#: an emulator or a target process per test).
+UNTIMED = (
+    "tests/target/test_cia402.py::test_bad_options_name_the_field",
+    "tests/target/test_cia402.py::test_unsupported_mode_is_refused_by_the_drive",
+    "tests/target/test_cia402.py::test_bad_target_config_fails_before_any_bus_traffic",
+    "tests/target/test_cia402.py::test_registered_and_lazy",
+)
+
+
+def _realtime(nodeid: str) -> bool:
+    return nodeid.startswith(REALTIME) and not nodeid.startswith(UNTIMED)
+
+
 #: Files whose real-time targets or wall-clock bounds have seconds of margin: the
 #: parallel pass, each test re-run up to twice before it fails.
 WALLCLOCK = (
@@ -161,7 +176,7 @@ WHEEL_DEMO = ("tests/test_packaging.py", "tests/host/test_demo.py")
 def _group(item: pytest.Item) -> str:
     nodeid = item.nodeid
     module = nodeid.split("::", 1)[0]
-    if nodeid.startswith(REALTIME):
+    if _realtime(nodeid):
         return "realtime"
     if nodeid.startswith(SESSION_STACK):
         return "session-stack"
@@ -187,7 +202,7 @@ def _rank(group: str) -> int:
 @pytest.hookimpl(tryfirst=True)  # before ``-m`` selects on the mark added here
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
-        if item.nodeid.startswith(REALTIME):
+        if _realtime(item.nodeid):
             item.add_marker(pytest.mark.realtime)
         elif item.nodeid.startswith(WALLCLOCK):
             item.add_marker(pytest.mark.wallclock)

@@ -22,6 +22,7 @@ import pytest
 from common.errors import LsctlTimeoutError, StateError
 from common.wire import alive_key, cmd_key, encode_json, run_key, status_key
 from common.zenoh_config import zenoh_config
+from tests._loop_procs import kill_loop_processes
 from tests.target.conftest import (
     EXAMPLES,
     TargetClient,
@@ -243,6 +244,7 @@ def test_host_process_over_tls_with_acl(tmp_path, pki):
         for name in ("host", "target"):
             stack.kill(name, signal.SIGKILL)
         stack.stop()
+        kill_loop_processes(tmp_path / "stack")  # it would wait 30 s for a new target
 
 
 @pytest.mark.slow
