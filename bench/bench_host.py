@@ -27,6 +27,14 @@ Both target layouts are measured in turn, each with a target and a host of its o
 main thread, or in a process of its own with ``--loop-process``), and the
 direct-Zenoh baseline interleaved within each; the goals are p99 <= 10 ms and
 <= 2x the direct command's p99. ``LSCTL_BENCH_HOST_MOVES`` sets the moves (200).
+   ``LSCTL_BENCH_HOST_TRACE=<folder>``: the host traces itself into
+   ``<folder>/host-<layout>.jsonl`` (``LSCTL_HOST_TRACE``, host/trace.py: each step of
+   a request with its thread's CPU and run-queue time, garbage collections, slow
+   event-loop callbacks, the telemetry worker's batches) and each timed move's
+   monotonic times (request start, sent, 202, first tick; the direct ones too) go to
+   ``<folder>/moves-<layout>.jsonl``, to tell what the host did during a slow one.
+   The trace costs the host a few reads of /proc a request: a traced run is for
+   finding where time goes, not for the figures.
 2. Throughput (the first layout only): 50 concurrent asyncio clients (50 keep-alive HTTP/1.1
    connections, a minimal client) call ``GET /status`` (a Zenoh query to the target per request)
    for a fixed time, then ``GET /health`` (no Zenoh) the same way, alternating
