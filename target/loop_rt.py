@@ -17,6 +17,12 @@ The profile's reference stays Python (``position_at``, one call).
 The stage holding still is ordinary too (ACTIVE, no move, not recording: the
 reference is ``hold_m``, no shaper, no accelerometer check, the sample not
 recorded; ``loop_fast.P_HOLD``), so an idle target's ticks run compiled as well.
+Measured on the shared 2-core VM (load 8-13), two idle stacks side by side
+(``spin_us: 0``, split layout) over the same 10 s windows, against the code
+that held in Python: the loop process 6.6 against 8.6 % of a core (median of 8
+windows, ratio 0.77, range 0.68-0.97; the bare 1 kHz wait alone costs ~4 %), and
+a holding tick's TET (``bench_loop``, ``LSCTL_BENCH_LOOP_PHASE=hold``) p50 4-6
+against 16-22 µs, p99 26-40 against 63-176 µs.
 
 While a move is ordinary (ACTIVE, not stopping, no open-loop step, recording, the
 simulated stage's driver enabled), or the stage holds, the loop keeps the tick's
