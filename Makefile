@@ -19,10 +19,10 @@ demo: $(STAMP)
 
 # Two workers on CI's 2 cores (a third was no faster, 18 CPU-min in 11.5 min of wall
 # time, and made the end-to-end tests' timing flakier). tests/conftest.py groups the
-# tests by module (those of a shared stack or wheel together), queues the slowest groups
-# first and re-runs a "wallclock" test (a real-time target, seconds of margin) up to
-# twice. Then the "realtime" ones (ms latencies, lateness, CPU budgets) alone, one after
-# another.
+# tests by module (those of a shared stack or wheel together; a long module's tests by
+# test or by module fixture), queues the slowest groups first and re-runs a "wallclock"
+# test (a real-time target, seconds of margin) up to twice. Then the "realtime" ones
+# (ms latencies, lateness, CPU budgets) alone, one after another.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -m 'not realtime' -n 2 --dist loadgroup --no-loadscope-reorder
 	$(BIN)/python -m pytest -q -m realtime --reruns 2 --reruns-delay 1
