@@ -138,3 +138,44 @@ def test_idle_hub_keeps_history_without_waking_the_loop():
 
     assert seqs(first) == [100, 120, 140, 160, 180]  # the last 5 of history
     assert seqs(second) == [200]
+
+
+_TRACE_CHILD = textwrap.dedent(
+    """
+    import asyncio, gc
+    from host import trace
+
+    trace.install()
+    trace.mark("move_route", id="m1")
+
+    async def main():
+        await asyncio.sleep(0)
+        sum(range(3_000_000))  # a callback of the loop longer than 1 ms
+
+    asyncio.run(main())
+    gc.collect()
+    trace.dump()
+    """
+)
+
+
+def test_trace_is_written_only_when_asked(tmp_path):
+    """LSCTL_HOST_TRACE=<file>: marks with the thread's CPU and run-queue time, garbage
+    collections and slow loop callbacks, as JSON lines; without it, nothing."""
+    import os
+
+    path = tmp_path / "trace.jsonl"
+    env = {**os.environ, "LSCTL_HOST_TRACE": str(path)}
+    subprocess.run([sys.executable, "-c", _TRACE_CHILD], env=env, timeout=60, check=True)
+    events = [json.loads(line) for line in path.read_text().splitlines()]
+    names = {e["ev"] for e in events}
+    assert {"move_route", "gc_start", "gc_stop", "slow_callback"} <= names
+    mark = next(e for e in events if e["ev"] == "move_route")
+    assert mark["id"] == "m1" and mark["th"] == "MainThread"
+    assert mark["cpu_ms"] >= 0 and mark["rq_ms"] >= 0
+    assert any(e["ev"] == "slow_callback" and e["dt_ms"] > 1.0 for e in events)
+    env.pop("LSCTL_HOST_TRACE")
+    quiet = tmp_path / "quiet"
+    quiet.mkdir()
+    subprocess.run([sys.executable, "-c", _TRACE_CHILD], env=env, cwd=quiet, timeout=60, check=True)
+    assert list(quiet.iterdir()) == []
