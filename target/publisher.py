@@ -91,6 +91,10 @@ class Publisher:
         self._pending: collections.deque = collections.deque()
         self.run_open = False
         self.recent_events: collections.deque = collections.deque(maxlen=20)
+        # A move ended or the loop faulted: the status goes out after this batch, not at
+        # the next status period (a host following the move, or checking the stage before
+        # the next one, sees ``last_move`` or the fault within a telemetry period).
+        self._status_due = False
         self.published = 0
         self.lost = 0
         self.batches = 0
@@ -184,7 +188,8 @@ class Publisher:
                 if self.recorder is not None:
                     self.recorder.poll()  # a closed run's status goes out now
                 now = time.monotonic()
-                if now >= next_status:
+                if now >= next_status or self._status_due:
+                    self._status_due = False
                     next_status = now + self.cfg.status_period_s
                     self._publish_status()
             except Exception as err:  # keep publishing; report in status
@@ -259,6 +264,8 @@ class Publisher:
                 rec.finish_run(complete=payload["complete"], reason=payload["reason"])
             self.run_open = False
         else:
+            if payload.get("type") in ("move_end", "fault"):
+                self._status_due = True
             self.recent_events.append(payload)
             if rec is not None and self.run_open:
                 rec.event(payload)

@@ -325,6 +325,28 @@ def test_recorder_as_a_thread_records_the_same(target_factory, tmp_path):
     assert len(samples) == 200 + 300 and samples.tobytes() == rec.tobytes()
 
 
+def test_status_is_published_when_a_move_ends(target_factory, tmp_path):
+    # status_period_s 10: a status with the ended move, while the run still records its
+    # 1 s dwell, can only be the publication on the move's end (target/publisher.py).
+    cfg = tmp_path / "target.yaml"
+    cfg.write_text("kind: target\nstatus_period_s: 10\n")
+    _tp, client = target_factory(virtual=False, extra=["--config", str(cfg)], name="pubend")
+    published = client.subscribe_status()
+    time.sleep(1.0)  # past the publisher's first status
+    n_before = len(published)
+    client.call("move", {"move_id": "e1", "position_m": 0.2, "dwell_s": 1.0})
+    deadline = time.monotonic() + 5.0
+    ended = []
+    while not ended and time.monotonic() < deadline:
+        ended = [
+            s for s in published[n_before:] if (s.get("last_move") or {}).get("move_id") == "e1"
+        ]
+        time.sleep(0.01)
+    assert ended, f"no status with the ended move within 5 s ({len(published) - n_before} seen)"
+    assert ended[0]["last_move"]["state"] == "done"
+    assert ended[0]["run_busy"], "published only when the run closed, not when the move ended"
+
+
 @pytest.mark.parametrize(
     ("recorder_process", "virtual"), [(True, True), (False, True), (True, False)]
 )
