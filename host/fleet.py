@@ -23,6 +23,7 @@ from pathlib import Path
 import httpx
 
 from common.errors import LsctlTimeoutError, StateError
+from host.http_client import tls_context
 from host.stack import free_port, reap, spawn_module
 
 __all__ = ["CLIENT_CONFIG", "FleetConfig", "LocalFleet"]
@@ -175,7 +176,7 @@ class LocalFleet:
 
     def targets(self) -> dict[str, dict]:
         """``GET /targets`` by id."""
-        reply = httpx.get(f"{self.base_url}/targets", timeout=2.0)
+        reply = httpx.get(f"{self.base_url}/targets", timeout=2.0, verify=tls_context())
         reply.raise_for_status()
         return {t["id"]: t for t in reply.json()["targets"]}
 

@@ -17,9 +17,11 @@ Example
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import os
+import ssl
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -36,10 +38,22 @@ from common.errors import (
 )
 from common.wire import validate_run_id
 
-__all__ = ["DEFAULT_HOST_URL", "HostClient", "default_token"]
+__all__ = ["DEFAULT_HOST_URL", "HostClient", "default_token", "tls_context"]
 
 DEFAULT_HOST_URL = "http://127.0.0.1:8000"
 _REGISTRY_KINDS = ("controller", "shaper", "plant", "limits")
+
+
+@functools.cache
+def tls_context() -> ssl.SSLContext:
+    """The process's one TLS context for HTTP clients (the CA bundle httpx would load).
+
+    httpx builds a context for every client it makes, and loading the CA bundle into
+    it costs ~25 ms of CPU (measured on this project's 2-core VM against 0.4 ms for a
+    client given this context): each ``httpx.get`` pays it, and so did every poll of a
+    stack's start and every CLI client. Pass it as ``verify=``.
+    """
+    return httpx.create_ssl_context()
 
 
 def plural(kind: str) -> str:
@@ -92,7 +106,9 @@ class HostClient:
         self.base_url = (base_url or os.environ.get("LSCTL_HOST") or DEFAULT_HOST_URL).rstrip("/")
         self.token = token if token is not None else default_token()
         headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
-        self._http = httpx.Client(base_url=self.base_url, timeout=timeout_s, headers=headers)
+        self._http = httpx.Client(
+            base_url=self.base_url, timeout=timeout_s, headers=headers, verify=tls_context()
+        )
 
     def close(self) -> None:
         """Close the connection pool (idempotent)."""

@@ -21,6 +21,7 @@ from typing import BinaryIO
 import httpx
 
 from common.errors import LsctlTimeoutError, StateError
+from host.http_client import tls_context
 
 __all__ = ["LocalStack", "StackConfig", "free_port", "reap", "spawn_module"]
 
@@ -163,7 +164,7 @@ class LocalStack:
                     log = Path(self.config.data_dir) / "logs" / f"{name}.log"
                     raise StateError(f"{name} process exited with {proc.returncode}; see {log}")
             try:
-                reply = httpx.get(f"{self.base_url}/targets", timeout=1.0)
+                reply = httpx.get(f"{self.base_url}/targets", timeout=1.0, verify=tls_context())
                 if reply.status_code == 200 and _online(reply.json(), self.config.stage_id):
                     return
             except httpx.HTTPError:
