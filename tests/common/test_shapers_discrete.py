@@ -14,7 +14,7 @@ import types
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 from scipy.signal import lfilter
@@ -32,6 +32,7 @@ from common.shapers import (
     zv,
     zvd,
 )
+from common.shapers.discrete import _ON_SAMPLE
 
 
 def _run(stepper: ShaperStepper, x: np.ndarray) -> np.ndarray:
@@ -59,6 +60,7 @@ def test_stepper_equals_lfilter(seq, discretization):
 
 
 @settings(max_examples=40, deadline=None)
+@example(times=[1e-11, 0.0], amps=[1.0, 0.0, 0.0, 0.0, 0.0, 0.0], fs=100.0)
 @given(
     times=st.lists(st.floats(0.0, 0.3), min_size=1, max_size=6),
     amps=st.lists(st.floats(-2.0, 2.0), min_size=6, max_size=6),
@@ -73,7 +75,13 @@ def test_stepper_equals_lfilter_for_any_sequence(times, amps, fs):
     # Splitting keeps the amplitude sum and the first moment (the impulse's time).
     assert taps.amplitudes.sum() == pytest.approx(seq.amplitude_sum, abs=1e-12)
     moment = float((taps.amplitudes * taps.delays).sum() / fs)
-    assert moment == pytest.approx(float((seq.amplitudes * seq.times_s).sum()), abs=1e-12)
+    # An impulse within _ON_SAMPLE of a sample is put on it (float noise: 0.3 s * 1 kHz =
+    # 299.99999999999994 samples), which moves its moment by up to |a| * _ON_SAMPLE / fs;
+    # the rest is rounding (1e-12). Hypothesis found 1e-11 s at 100 Hz: moment 0, not 1e-11.
+    snap_tol = float(np.abs(seq.amplitudes).sum()) * _ON_SAMPLE / fs
+    assert moment == pytest.approx(
+        float((seq.amplitudes * seq.times_s).sum()), abs=snap_tol + 1e-12
+    )
     stepper = ShaperStepper.from_taps(taps)
     x = np.random.default_rng(2).uniform(-1, 1, 800)
     assert_allclose(_run(stepper, x), lfilter(taps.to_fir(), [1.0], x), rtol=0, atol=1e-12)
