@@ -23,6 +23,8 @@ from __future__ import annotations
 import os
 import threading
 
+from common.os_threads import thread_ids
+
 __all__ = ["apply_command_priority"]
 
 #: OS thread names left at their policy (jemalloc's purge thread is no command path).
@@ -65,7 +67,7 @@ def apply_command_priority(priority: int | None, keep: tuple[int, ...] = ()) -> 
     report["threads"] = 1
     me = threading.get_native_id()
     python_threads = {t.native_id for t in threading.enumerate()} - set(keep)
-    for tid in _thread_ids():
+    for tid in thread_ids():
         if tid == me or tid in python_threads or _name(tid) in _SKIP_NAMES:
             continue
         try:
@@ -74,13 +76,6 @@ def apply_command_priority(priority: int | None, keep: tuple[int, ...] = ()) -> 
         except OSError as err:  # the thread ended meanwhile, or not permitted
             report["notes"].append(f"thread {tid}: {err}")
     return report
-
-
-def _thread_ids() -> list[int]:
-    try:
-        return [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        return []
 
 
 def _name(tid: int) -> str:

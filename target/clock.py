@@ -28,6 +28,8 @@ import threading
 import time
 from collections.abc import Callable
 
+from common.os_threads import thread_ids
+
 __all__ = ["RealTimeClock", "VirtualClock", "apply_rt_policy", "freeze_gc"]
 
 
@@ -167,7 +169,7 @@ def apply_rt_policy(
             report["notes"].append(f"SCHED_FIFO priority {priority} not permitted: {err}")
     if report["sched_fifo"] and helper_priority is not None:
         me = threading.get_native_id()
-        for tid in _thread_ids():
+        for tid in thread_ids():
             if tid == me:
                 continue
             try:
@@ -182,13 +184,6 @@ def apply_rt_policy(
         except (PermissionError, OSError, AttributeError) as err:
             report["notes"].append(f"pinning to CPUs {cpus} not permitted: {err}")
     return report
-
-
-def _thread_ids() -> list[int]:
-    try:
-        return [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        return []
 
 
 def freeze_gc() -> None:
